@@ -1,0 +1,54 @@
+"""quatsync_env: multi-agent velocity-free attitude synchronisation environments.
+
+Public entry points: :class:`SyncConfig`, :mod:`scenarios`, :func:`parallel_env` (PettingZoo),
+:func:`env` (AEC), ``gymnasium.make("QuatSync-v0", **overrides)`` and the batched
+:class:`~quatsync_env.core.Simulator` they all wrap.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium
+
+from . import graph, scenarios, so3
+from .config import SyncConfig, apply_overrides
+from .core import ObsLayout, Simulator
+from .gym_env import QuatSyncEnv
+from .parallel_env import QuatSyncParallelEnv
+
+__all__ = [
+    "SyncConfig",
+    "apply_overrides",
+    "Simulator",
+    "ObsLayout",
+    "QuatSyncParallelEnv",
+    "QuatSyncEnv",
+    "parallel_env",
+    "env",
+    "raw_env",
+    "scenarios",
+    "graph",
+    "so3",
+]
+__version__ = "0.1.0"
+
+
+def parallel_env(
+    config: SyncConfig | None = None, render_mode: str | None = None, **overrides: Any
+) -> QuatSyncParallelEnv:
+    """The PettingZoo ParallelEnv; ``overrides`` are :class:`SyncConfig` fields."""
+    return QuatSyncParallelEnv(config=config, render_mode=render_mode, **overrides)
+
+
+def env(config: SyncConfig | None = None, render_mode: str | None = None, **overrides: Any):
+    """The AEC form of :func:`parallel_env` (``pettingzoo.utils.parallel_to_aec``)."""
+    from pettingzoo.utils.conversions import parallel_to_aec
+
+    return parallel_to_aec(parallel_env(config=config, render_mode=render_mode, **overrides))
+
+
+raw_env = env
+
+if "QuatSync-v0" not in gymnasium.registry:
+    gymnasium.register(id="QuatSync-v0", entry_point="quatsync_env.gym_env:QuatSyncEnv")

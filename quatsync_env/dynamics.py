@@ -1,0 +1,107 @@
+"""Rigid-body dynamics, eqs. (1)-(2), and the integrator.
+
+    dQ/dt = 1/2 Q (x) [omega, 0]                 (1)
+    J dw/dt = -w x J w + tau                      (2)
+
+The torque is held constant over a control period ``dt`` (zero-order hold) and the state is
+advanced by ``substeps`` classical RK4 steps, each followed by a projection of ``Q`` onto the unit
+sphere. The projection changes the solution by O(h^5) per step, so the scheme stays fourth order
+(measured in ``tests/test_dynamics.py``) and ``|Q| = 1`` holds to rounding at every step.
+
+Measured accuracy (tests/test_dynamics.py), dt = 0.01 s, one substep, paper inertia:
+constant-torque trajectory over 10 s against ``solve_ivp`` (DOP853, rtol 1e-12): max quaternion
+error below 1e-10; torque-free motion over 10 s at |w| ~ 1 rad/s: relative drift of kinetic
+energy and inertial angular momentum below 1e-9.
+
+All functions are batched over any leading shape; ``inertia`` (N, 3, 3) broadcasts against
+``omega`` (..., N, 3).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .so3 import cross
+
+
+def quat_kinematics(quat: NDArray, omega: NDArray) -> NDArray:
+    """Quaternion kinematics, eq. (1): ``dQ/dt = 1/2 Q (x) [omega, 0]``.
+
+    Args:
+        quat: unit quaternions, scalar-last ``[q, eta]``, shape (..., 4).
+        omega: body angular velocity [rad/s], shape (..., 3).
+    Returns:
+        dQ/dt, shape (..., 4): ``(1/2 (eta w + q x w), -1/2 q.w)``.
+    """
+    v, e = quat[..., :3], quat[..., 3:]
+    dv = 0.5 * (e * omega + cross(v, omega))
+    de = -0.5 * np.sum(v * omega, axis=-1, keepdims=True)
+    return np.concatenate((dv, de), axis=-1)
+
+
+def _matvec(m: NDArray, x: NDArray) -> NDArray:
+    """(N, 3, 3) @ (..., N, 3) -> (..., N, 3), written out (faster than matmul on 3-vectors)."""
+    return m[..., 0] * x[..., 0:1] + m[..., 1] * x[..., 1:2] + m[..., 2] * x[..., 2:3]
+
+
+def euler_rates(omega: NDArray, torque: NDArray, inertia: NDArray, inertia_inv: NDArray) -> NDArray:
+    """Euler's equations, eq. (2): ``dw/dt = J^-1 (-w x J w + tau)``.
+
+    Args:
+        omega: body rates [rad/s], shape (..., N, 3).
+        torque: body torque [N m], shape (..., N, 3).
+        inertia: ``J_i`` [kg m^2], shape (N, 3, 3).
+        inertia_inv: ``J_i^-1``, shape (N, 3, 3).
+    """
+    jw = _matvec(inertia, omega)
+    return _matvec(inertia_inv, torque - cross(omega, jw))
+
+
+def rk4_step(
+    quat: NDArray, omega: NDArray, torque: NDArray, inertia: NDArray, inertia_inv: NDArray, h: float
+) -> tuple[NDArray, NDArray]:
+    """One classical RK4 step of eqs. (1)-(2) with constant torque, then ``Q <- Q / |Q|``."""
+    k1q = quat_kinematics(quat, omega)
+    k1w = euler_rates(omega, torque, inertia, inertia_inv)
+    q2, w2 = quat + 0.5 * h * k1q, omega + 0.5 * h * k1w
+    k2q = quat_kinematics(q2, w2)
+    k2w = euler_rates(w2, torque, inertia, inertia_inv)
+    q3, w3 = quat + 0.5 * h * k2q, omega + 0.5 * h * k2w
+    k3q = quat_kinematics(q3, w3)
+    k3w = euler_rates(w3, torque, inertia, inertia_inv)
+    q4, w4 = quat + h * k3q, omega + h * k3w
+    k4q = quat_kinematics(q4, w4)
+    k4w = euler_rates(w4, torque, inertia, inertia_inv)
+    quat_new = quat + (h / 6.0) * (k1q + 2.0 * (k2q + k3q) + k4q)
+    omega_new = omega + (h / 6.0) * (k1w + 2.0 * (k2w + k3w) + k4w)
+    quat_new /= np.linalg.norm(quat_new, axis=-1, keepdims=True)
+    return quat_new, omega_new
+
+
+def integrate(
+    quat: NDArray,
+    omega: NDArray,
+    torque: NDArray,
+    inertia: NDArray,
+    inertia_inv: NDArray,
+    dt: float,
+    substeps: int = 1,
+) -> tuple[NDArray, NDArray]:
+    """Advance eqs. (1)-(2) over one control period ``dt`` [s] with the torque held constant.
+
+    Args:
+        quat: (..., N, 4) unit quaternions; omega: (..., N, 3) [rad/s]; torque: (..., N, 3) [N m];
+        inertia, inertia_inv: (N, 3, 3).
+    Returns:
+        new ``(quat, omega)``; inputs are not modified.
+    """
+    h = dt / substeps
+    for _ in range(substeps):
+        quat, omega = rk4_step(quat, omega, torque, inertia, inertia_inv, h)
+    return quat, omega
+
+
+def kinetic_energy(omega: NDArray, inertia: NDArray) -> NDArray:
+    """``1/2 w^T J w`` [J] per agent, shape (..., N)."""
+    return 0.5 * np.sum(omega * _matvec(inertia, omega), axis=-1)

@@ -1,0 +1,222 @@
+"""Communication graphs: validation, generators, incidence matrix (eq. 7) and neighbour slots.
+
+Edges are undirected; each carries a fixed virtual orientation used only for analysis (Section IV):
+edge ``k = (src, dst)`` points from its tail ``src`` (the paper's ``j``) to its head ``dst`` (``i``),
+so ``H[dst, k] = +1``, ``H[src, k] = -1`` and the edge's relative quaternion is
+``Q~_k = Q_src (x) Q_dst^-1``.
+
+Neighbour slots: agent ``i``'s neighbours are listed in ascending agent index, slot 0 first; the
+observation's slot ``s`` of agent ``i`` holds the measurements of ``neighbors(i)[s]`` and unused
+slots (agents of degree below ``max_degree``) are zero with mask 0.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+# The ten-agent tree fixed by the project (the paper's figure is missing): 1-2, 1-3, 2-4, 2-5, 3-6,
+# 3-7, 4-8, 5-9, 6-10 in the paper's 1-based numbering; agent 1 (our agent 0) is the leader.
+PAPER_TREE_EDGES: tuple[tuple[int, int], ...] = (
+    (0, 1),
+    (0, 2),
+    (1, 3),
+    (1, 4),
+    (2, 5),
+    (2, 6),
+    (3, 7),
+    (4, 8),
+    (5, 9),
+)
+
+
+class NotATreeWarning(UserWarning):
+    """The graph is connected but has a cycle: the paper's guarantees assume a tree (Assumption 2)."""
+
+
+@dataclass(frozen=True, eq=False)
+class Graph:
+    """A validated undirected graph on ``n_agents`` vertices.
+
+    Attributes:
+        n_agents: number of vertices N.
+        edges: (M, 2) int array of ``(src, dst)`` pairs, in the order given.
+        neighbor_index: (N, D_max) int array, the neighbours of each agent in ascending order,
+            padded with ``-1``.
+        neighbor_mask: (N, D_max) float array, 1.0 for a used slot.
+    """
+
+    n_agents: int
+    edges: NDArray
+    neighbor_index: NDArray = field(repr=False)
+    neighbor_mask: NDArray = field(repr=False)
+
+    @classmethod
+    def from_edges(cls, n_agents: int, edges: Iterable[Iterable[int]], *, warn_not_tree: bool = True) -> Graph:
+        """Validate and build. Raises ``ValueError`` naming the offending edge or vertex."""
+        if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) or n_agents < 1:
+            raise ValueError(f"n_agents must be a positive integer, got {n_agents!r}")
+        n_agents = int(n_agents)
+        pairs = []
+        for e in edges:
+            e = tuple(e)
+            if len(e) != 2:
+                raise ValueError(f"graph edge {e!r} must be a pair (src, dst)")
+            try:
+                u, v = (int(x) for x in e)
+            except (TypeError, ValueError):
+                raise ValueError(f"graph edge {e!r} must hold two integer agent indices") from None
+            if any(float(x) != int(x) for x in e):
+                raise ValueError(f"graph edge {e!r} must hold integer agent indices")
+            pairs.append((u, v))
+        seen: set[frozenset[int]] = set()
+        for u, v in pairs:
+            for x in (u, v):
+                if not 0 <= x < n_agents:
+                    raise ValueError(f"graph edge ({u}, {v}): agent index {x} out of range [0, {n_agents - 1}]")
+            if u == v:
+                raise ValueError(f"graph edge ({u}, {v}) is a self-loop")
+            key = frozenset((u, v))
+            if key in seen:
+                raise ValueError(f"graph edge ({u}, {v}) is a duplicate")
+            seen.add(key)
+        if n_agents > 1 and not pairs:
+            raise ValueError(f"graph with {n_agents} agents has no edges; it must be connected")
+        # connectivity by union-find
+        parent = list(range(n_agents))
+
+        def find(x: int) -> int:
+            while parent[x] != x:
+                parent[x] = parent[parent[x]]
+                x = parent[x]
+            return x
+
+        for u, v in pairs:
+            parent[find(u)] = find(v)
+        roots = {find(x) for x in range(n_agents)}
+        if len(roots) > 1:
+            isolated = sorted(x for x in range(n_agents) if find(x) != find(0))
+            raise ValueError(f"graph is not connected: agents {isolated} cannot be reached from agent 0")
+        if warn_not_tree and len(pairs) != n_agents - 1:
+            warnings.warn(
+                f"graph has {len(pairs)} edges for {n_agents} agents, so it has a cycle: the paper's "
+                "stability guarantees assume an undirected tree (Assumption 2)",
+                NotATreeWarning,
+                stacklevel=2,
+            )
+        nbrs: list[list[int]] = [[] for _ in range(n_agents)]
+        for u, v in pairs:
+            nbrs[u].append(v)
+            nbrs[v].append(u)
+        d_max = max((len(x) for x in nbrs), default=0)
+        index = np.full((n_agents, max(d_max, 1)), -1, dtype=np.int64)
+        for i, lst in enumerate(nbrs):
+            lst.sort()
+            index[i, : len(lst)] = lst
+        index = index[:, :d_max] if d_max else index[:, :0]
+        mask = (index >= 0).astype(float)
+        edge_arr = np.array(pairs, dtype=np.int64).reshape(-1, 2)
+        for arr in (edge_arr, index, mask):
+            arr.setflags(write=False)
+        return cls(n_agents, edge_arr, index, mask)
+
+    @property
+    def n_edges(self) -> int:
+        return int(self.edges.shape[0])
+
+    @property
+    def src(self) -> NDArray:
+        """Tail of each edge, shape (M,)."""
+        return self.edges[:, 0]
+
+    @property
+    def dst(self) -> NDArray:
+        """Head of each edge, shape (M,)."""
+        return self.edges[:, 1]
+
+    @property
+    def max_degree(self) -> int:
+        """``D_max``, the number of neighbour slots in every observation."""
+        return int(self.neighbor_index.shape[1])
+
+    @property
+    def is_tree(self) -> bool:
+        return self.n_edges == self.n_agents - 1
+
+    def neighbors(self, i: int) -> list[int]:
+        """Neighbours of agent ``i`` in slot order (ascending index)."""
+        return [int(j) for j in self.neighbor_index[i] if j >= 0]
+
+    def incidence_matrix(self) -> NDArray:
+        """Incidence matrix ``H`` (N, M) of eq. (7): +1 at the head (dst), -1 at the tail (src)."""
+        h = np.zeros((self.n_agents, self.n_edges))
+        k = np.arange(self.n_edges)
+        h[self.dst, k] = 1.0
+        h[self.src, k] = -1.0
+        return h
+
+    def adjacency_matrix(self) -> NDArray:
+        a = np.zeros((self.n_agents, self.n_agents))
+        a[self.src, self.dst] = 1.0
+        a[self.dst, self.src] = 1.0
+        return a
+
+
+def path_edges(n_agents: int) -> tuple[tuple[int, int], ...]:
+    """Path graph 0-1-2-...-(N-1)."""
+    return tuple((i, i + 1) for i in range(n_agents - 1))
+
+
+def star_edges(n_agents: int) -> tuple[tuple[int, int], ...]:
+    """Star graph with agent 0 at the centre."""
+    return tuple((0, i) for i in range(1, n_agents))
+
+
+def random_tree_edges(n_agents: int, seed: int | np.random.Generator | None = 0) -> tuple[tuple[int, int], ...]:
+    """A random labelled tree, uniform over all ``N^(N-2)`` trees (decoded from a random Pruefer
+    sequence), seeded. Edges are ``(parent, child)`` pairs sorted by child."""
+    rng = np.random.default_rng(seed)
+    if n_agents <= 2:
+        return path_edges(n_agents)
+    seq = rng.integers(0, n_agents, size=n_agents - 2)
+    degree = np.ones(n_agents, dtype=np.int64)
+    np.add.at(degree, seq, 1)
+    edges = []
+    import heapq
+
+    leaves = [i for i in range(n_agents) if degree[i] == 1]
+    heapq.heapify(leaves)
+    for x in seq:
+        leaf = heapq.heappop(leaves)
+        edges.append((int(x), int(leaf)))
+        degree[x] -= 1
+        if degree[x] == 1:
+            heapq.heappush(leaves, int(x))
+    u, v = heapq.heappop(leaves), heapq.heappop(leaves)
+    edges.append((int(u), int(v)))
+    edges = [(min(a, b), max(a, b)) for a, b in edges]
+    return tuple(sorted(edges, key=lambda e: (e[1], e[0])))
+
+
+GRAPH_KINDS = ("default", "paper_tree", "path", "star", "random_tree")
+
+
+def make_edges(kind: str, n_agents: int, seed: int = 0) -> tuple[tuple[int, int], ...]:
+    """Edges of a named graph. ``default`` is the paper tree for 10 agents and a path otherwise."""
+    if kind == "default":
+        kind = "paper_tree" if n_agents == 10 else "path"
+    if kind == "paper_tree":
+        if n_agents != 10:
+            raise ValueError(f"graph='paper_tree' has 10 agents, got n_agents={n_agents}")
+        return PAPER_TREE_EDGES
+    if kind == "path":
+        return path_edges(n_agents)
+    if kind == "star":
+        return star_edges(n_agents)
+    if kind == "random_tree":
+        return random_tree_edges(n_agents, seed)
+    raise ValueError(f"unknown graph {kind!r}; expected one of {GRAPH_KINDS} or explicit edges")

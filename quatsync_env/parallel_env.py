@@ -1,0 +1,185 @@
+"""# QuatSync: velocity-free multi-agent attitude synchronisation (PettingZoo ParallelEnv)
+
+| | |
+|---|---|
+| Agents | ``N`` (default 10): ``agent_0 ... agent_{N-1}``; ``agent_0`` is the leader |
+| Action shape | (3,) per agent, ``Box(-1, 1)`` |
+| Observation shape | ``(3m(2 + D) + D + 1,)`` per agent, +3 with ``include_angular_velocity`` |
+| State shape | ``(7N,)``: all quaternions then all rates, float64 |
+| Import | ``quatsync_env.parallel_env(config=None, render_mode=None, **overrides)`` |
+
+A network of rigid bodies (eqs. 1-2) must reach a common attitude (leaderless) or the attitude
+``Q_d`` known only to ``agent_0`` (leader-follower), sharing body-frame measurements
+``b_i^l = R_i^T a_l`` of known inertial directions with neighbours on a tree graph.
+
+## Action Space
+``Box(-1, 1, (3,), float32)`` per agent: the body torque divided by ``max_torque`` [N m]. Values
+outside [-1, 1] are clipped and counted in ``infos[agent]["clipped"]``; NaN or inf raises.
+
+## Observation Space
+``Box(-1, 1)`` per agent (``omega_obs_bound`` for the rate part), float32, laid out as
+``[b_i | b_j for each neighbour slot | slot mask | leader flag | b_d | omega_i?]``: own
+measurements (m x 3), ``D = max degree`` neighbour slots (m x 3 each, neighbours in ascending
+index, zero-padded, mask 1 for a used slot), a flag that is 1 for the leader in leader-follower
+mode, the leader's reference vectors ``b_d^l = R_d^T a_l`` (zeros otherwise), and the body rate
+only when ``include_angular_velocity=True``. ``env.layout.decode(obs)`` splits it into named parts.
+
+## Rewards
+Minus the weighted sum, times ``dt``, of: each incident edge's ``1/2 sum_l c_l |b_i^l - b_j^l|^2``,
+the leader's ``sum_l c_l |b_0^l - b_d^l|^2``, ``1/2 w_i^T J_i w_i`` and ``|tau_i|^2``; 0 means
+synchronised at rest. Every term is in ``infos[agent]`` (``reward_attitude`` ...). With
+``shared_reward=True`` every agent gets the team mean.
+
+## Starting State
+Attitudes uniform on SO(3) (or within ``init_max_angle_deg`` of a random common attitude), rates
+uniform in a ball of radius ``init_max_rate``; ``Q_d`` random or given. ``reset(options=...)``
+takes ``quat`` (N, 4), ``omega`` (N, 3), ``quat_d`` (4,).
+
+## Episode End
+Truncation after ``max_steps`` control periods (default 40 s); no termination.
+
+## Arguments
+Any :class:`quatsync_env.SyncConfig` field as a keyword; ``render_mode="rgb_array"``.
+
+## Version History
+* v0: initial release.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import gymnasium
+import numpy as np
+from numpy.typing import NDArray
+from pettingzoo import ParallelEnv
+
+from .config import SyncConfig, apply_overrides
+from .core import Simulator, agent_name
+
+
+def observation_space_for(sim: Simulator) -> gymnasium.spaces.Box:
+    """Per-agent observation Box: measurements lie in [-1, 1], the rate in +-omega_obs_bound."""
+    low = -np.ones(sim.obs_dim, dtype=np.float32)
+    high = np.ones(sim.obs_dim, dtype=np.float32)
+    lay = sim.layout
+    low[lay.mask], low[lay.leader_flag] = 0.0, 0.0
+    if sim.config.include_angular_velocity:
+        low[lay.omega] = -sim.config.omega_obs_bound
+        high[lay.omega] = sim.config.omega_obs_bound
+    return gymnasium.spaces.Box(low, high, dtype=np.float32)
+
+
+def per_agent_info(info: dict[str, NDArray], b: int, i: int) -> dict[str, Any]:
+    """The info dict of agent ``i`` in copy ``b`` from the simulator's batched info arrays."""
+    out: dict[str, Any] = {}
+    for k, v in info.items():
+        out[k] = (int(v[b, i]) if v.dtype.kind in "iu" else float(v[b, i])) if v.ndim == 2 else float(v[b])
+    return out
+
+
+class QuatSyncParallelEnv(ParallelEnv):
+    __doc__ = __doc__
+
+    metadata = {"render_modes": ["rgb_array"], "name": "quatsync_v0", "render_fps": 25, "is_parallelizable": True}
+
+    def __init__(self, config: SyncConfig | None = None, render_mode: str | None = None, **overrides: Any):
+        self.config = apply_overrides(config, overrides)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.render_mode = render_mode
+        self.sim = Simulator(self.config, n_envs=1)
+        self.layout = self.sim.layout
+        self.possible_agents = [agent_name(i) for i in range(self.config.n_agents)]
+        self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        self.agents: list[str] = []
+        obs_space = observation_space_for(self.sim)
+        act_space = gymnasium.spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
+        self.observation_spaces = {a: obs_space for a in self.possible_agents}
+        self.action_spaces = {a: act_space for a in self.possible_agents}
+        n = self.config.n_agents
+        self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (7 * n,), dtype=np.float64)
+        self._renderer = None
+        self._has_reset = False
+
+    # PettingZoo asks that these return the same object every call
+    @functools.cache  # noqa: B019 - spaces are fixed per instance
+    def observation_space(self, agent: str) -> gymnasium.spaces.Box:
+        return self.observation_spaces[agent]
+
+    @functools.cache  # noqa: B019
+    def action_space(self, agent: str) -> gymnasium.spaces.Box:
+        return self.action_spaces[agent]
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        obs = self.sim.reset(seed=seed, options=options)
+        self.agents = list(self.possible_agents)
+        self._has_reset = True
+        return self._obs_dict(obs), {a: {} for a in self.agents}
+
+    def step(self, actions: dict[str, Any]):
+        if not self._has_reset:
+            raise RuntimeError("step() called before reset()")
+        if not self.agents:
+            raise RuntimeError("step() called after the episode ended; call reset()")
+        action = self._action_array(actions)
+        obs, reward, truncated, info = self.sim.step(action)
+        trunc = bool(truncated[0])
+        observations = self._obs_dict(obs)
+        rewards = {a: float(reward[0, i]) for a, i in self._index.items()}
+        terminations = {a: False for a in self.agents}
+        truncations = {a: trunc for a in self.agents}
+        infos = {a: per_agent_info(info, 0, i) for a, i in self._index.items()}
+        if trunc:
+            self.agents = []
+        return observations, rewards, terminations, truncations, infos
+
+    def _action_array(self, actions: dict[str, Any]) -> NDArray:
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict {{agent: action}}, got {type(actions).__name__}")
+        unknown = sorted(set(actions) - set(self._index), key=str)
+        if unknown:
+            raise ValueError(f"actions for unknown agent(s) {unknown}; agents are {self.possible_agents}")
+        missing = [a for a in self.agents if a not in actions]
+        if missing:
+            raise ValueError(f"actions missing for agent(s) {missing}")
+        out = np.zeros((1, self.config.n_agents, 3))
+        for a, act in actions.items():
+            try:
+                arr = np.asarray(act, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise ValueError(f"action for {a} must be numeric, got {act!r}") from None
+            if arr.shape != (3,):
+                raise ValueError(f"action for {a} must have shape (3,), got {arr.shape}")
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"action for {a} is not finite: {arr.tolist()}")
+            out[0, self._index[a]] = arr
+        return out
+
+    def _obs_dict(self, obs: NDArray) -> dict[str, NDArray]:
+        o = obs[0].astype(np.float32)
+        return {a: o[i] for a, i in self._index.items()}
+
+    def state(self) -> NDArray:
+        """The true global state ``[quat (N x 4, scalar last), omega (N x 3)]``, float64."""
+        return self.sim.state()[0].copy()
+
+    def render(self):
+        if self.render_mode is None:
+            gymnasium.logger.warn("render() called without render_mode; pass render_mode='rgb_array'")
+            return None
+        from .render import Renderer
+
+        if self._renderer is None:
+            self._renderer = Renderer(self.config)
+        return self._renderer.draw(
+            self.sim.quat[0],
+            self.sim.quat_d[0] if self.config.leader_follower else None,
+            t=self.sim.steps[0] * self.config.dt,
+        )
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

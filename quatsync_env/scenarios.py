@@ -1,0 +1,116 @@
+"""Section VII of the paper as configs: the ten-agent leaderless and leader-follower simulations.
+
+What the paper gives and we copy: ``J_i = diag(0.021, 0.018, 0.032)`` kg m^2 for every agent,
+``a_1 = [0, 1, 0]``, ``a_2 = [1, 0, 1] / sqrt(2)``, the initial attitudes
+``Q_i(0) = [u_i sin(theta_i / 2), cos(theta_i / 2)]``, the initial rates, ``P_i(0) = identity`` and the
+controller gains. What the paper leaves out and we chose (FACTS.md): the graph, the tree
+``1-2, 1-3, 2-4, 2-5, 3-6, 3-7, 4-8, 5-9, 6-10`` (1-based; agent 1 = our ``agent_0`` is the
+leader), and the reference attitude ``Q_d = identity``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from . import so3
+from .config import SyncConfig, apply_overrides
+from .graph import PAPER_TREE_EDGES
+
+PAPER_THETA_DEG = (35.0, 25.0, 45.0, 30.0, 20.0, 50.0, 28.0, 42.0, 22.0, 38.0)
+PAPER_AXES = (
+    (1, 0, 1),
+    (0, 1, 1),
+    (1, -1, 0),
+    (1, 1, 1),
+    (0, 1, -1),
+    (1, 0, -1),
+    (1, 2, 1),
+    (2, 0, 1),
+    (0, 2, 1),
+    (2, -1, 1),
+)
+PAPER_OMEGA0 = (
+    (0.1, -0.06, 0.08),
+    (-0.08, 0.05, 0.06),
+    (0.06, 0.12, -0.07),
+    (-0.05, -0.08, 0.1),
+    (0.12, -0.04, 0.05),
+    (-0.1, 0.09, -0.04),
+    (0.04, -0.11, 0.08),
+    (0.09, 0.05, -0.06),
+    (-0.07, 0.08, 0.07),
+    (0.05, -0.07, -0.09),
+)
+PAPER_INERTIA = np.diag([0.021, 0.018, 0.032])
+
+# Section VII gains. c_rho, c_gamma, c_d are per reference vector.
+PAPER_GAINS_LEADERLESS: dict[str, Any] = {
+    "k_q": 0.04,
+    "k_p": 0.1,
+    "c_rho": (2.0, 2.0),
+    "c_gamma": (2.0, 2.0),
+}
+PAPER_GAINS_LEADER_FOLLOWER: dict[str, Any] = {
+    "k_q": 0.08,
+    "k_p": 0.1,
+    "k_1": 0.16,
+    "c_rho": (1.0, 1.0),
+    "c_gamma": (2.0, 2.0),
+    "c_d": (1.0, 1.0),
+}
+
+
+def paper_initial_quat() -> np.ndarray:
+    """The paper's ``Q_i(0)``, shape (10, 4)."""
+    return so3.axis_angle(np.array(PAPER_AXES, dtype=float), np.deg2rad(PAPER_THETA_DEG))
+
+
+def _paper(mode: str, gains: dict[str, Any], **overrides: Any) -> SyncConfig:
+    base = SyncConfig(
+        n_agents=10,
+        mode=mode,
+        edges=PAPER_TREE_EDGES,
+        inertia=PAPER_INERTIA,
+        ref_vectors=((0.0, 1.0, 0.0), (1.0 / np.sqrt(2.0), 0.0, 1.0 / np.sqrt(2.0))),
+        dt=0.01,
+        init_quat=paper_initial_quat(),
+        init_omega=PAPER_OMEGA0,
+        aux_quat0=np.tile(so3.IDENTITY, (10, 1)),
+        quat_d=so3.IDENTITY if mode == "leader_follower" else None,
+        controller_gains=dict(gains),
+    )
+    return apply_overrides(base, overrides)
+
+
+def paper_leaderless(**overrides: Any) -> SyncConfig:
+    """Section VII, leaderless controller eq. (16): k_Q = 0.04, k_P = 0.1, c_rho = c_gamma = 2."""
+    return _paper("leaderless", PAPER_GAINS_LEADERLESS, **overrides)
+
+
+def paper_leader_follower(**overrides: Any) -> SyncConfig:
+    """Section VII, leader-follower controller eq. (30): k_Q = 0.08, k_P = 0.1, k_1 = 0.16,
+    c_rho = c_d = 1, c_gamma = 2, with our choice ``Q_d = identity``."""
+    return _paper("leader_follower", PAPER_GAINS_LEADER_FOLLOWER, **overrides)
+
+
+def default_training(**overrides: Any) -> SyncConfig:
+    """The default training scenario: the paper's leaderless network with random initial
+    conditions (attitudes uniform on SO(3), rates up to 0.15 rad/s) drawn each episode."""
+    base = SyncConfig(n_agents=10, mode="leaderless", edges=PAPER_TREE_EDGES, inertia=PAPER_INERTIA)
+    return apply_overrides(base, overrides)
+
+
+SCENARIOS = {
+    "paper_leaderless": paper_leaderless,
+    "paper_leader_follower": paper_leader_follower,
+    "default": default_training,
+}
+
+
+def make_scenario(name: str, **overrides: Any) -> SyncConfig:
+    """A named scenario (``paper_leaderless``, ``paper_leader_follower``, ``default``) with overrides."""
+    if name not in SCENARIOS:
+        raise ValueError(f"unknown scenario {name!r}; expected one of {sorted(SCENARIOS)}")
+    return SCENARIOS[name](**overrides)
