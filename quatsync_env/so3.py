@@ -137,21 +137,32 @@ def axis_angle(axis: NDArray, angle: NDArray | float) -> NDArray:
 
 
 def random_quat_within(rng: np.random.Generator, max_angle: float, size: tuple[int, ...] | int = ()) -> NDArray:
-    """Attitudes at most ``max_angle`` [rad] from identity: uniform axis, angle with density
-    proportional to the Haar measure restricted to the ball (``sin^2(theta/2)``), by rejection."""
+    """Attitudes at most ``max_angle`` [rad] from identity: the Haar measure restricted to that ball.
+
+    Uniform axis; the angle has density proportional to ``sin^2(theta/2)`` on ``[0, max_angle]``.
+    It is drawn by rejection from the proposal density ``~ theta^2`` (``theta = max_angle U^(1/3)``),
+    accepted with probability ``(sin(theta/2) / (theta/2))^2 >= 0.4``, so the cost does not grow as
+    ``max_angle`` shrinks (rejecting uniform attitudes outside the ball would need ~1/3e-5 draws
+    per sample at 5 deg). Returns shape ``size + (4,)``, ``eta >= 0``.
+    """
     size = (size,) if isinstance(size, int) else tuple(size)
     n = int(np.prod(size)) if size else 1
     if max_angle <= 0.0:
         return np.broadcast_to(IDENTITY, size + (4,)).copy()
     max_angle = min(float(max_angle), np.pi)
-    out = np.empty((n, 4))
+    theta = np.empty(n)
     filled = 0
     while filled < n:
-        cand = random_quat(rng, (2 * (n - filled) + 8,))
-        keep = cand[angle(cand) <= max_angle][: n - filled]
-        out[filled : filled + len(keep)] = keep
+        k = 2 * (n - filled) + 8
+        cand = max_angle * rng.random(k) ** (1.0 / 3.0)
+        half = 0.5 * cand
+        accept = rng.random(k) * half * half <= np.sin(half) ** 2
+        keep = cand[accept][: n - filled]
+        theta[filled : filled + len(keep)] = keep
         filled += len(keep)
-    return out.reshape(size + (4,))
+    axis = rng.standard_normal((n, 3))
+    axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+    return axis_angle(axis, theta).reshape(size + (4,))
 
 
 def angle(q: NDArray) -> NDArray:
