@@ -1,0 +1,186 @@
+"""An SB3 ``VecEnv`` over the batched :class:`quatsync_env.core.Simulator`: one slot per (copy, agent).
+
+Parameter sharing: every agent of every copy is one slot of the same vectorised environment, so a
+single SB3 policy controls all of them. Slot ``k = copy * N + agent``. Observations are the
+per-agent vectors of ``core.ObsLayout`` (float32, shape (n_copies * N, obs_dim)); actions are
+normalised torques in [-1, 1] (3,) per slot; the reward of a slot is its agent's reward (the
+``-dt * cost`` of ``quatsync_env.rewards``, per agent).
+
+All N slots of a copy truncate together at the time limit (``config.horizon`` control periods):
+``dones`` is True there, ``infos[k]["TimeLimit.truncated"] = True`` and
+``infos[k]["terminal_observation"]`` holds the last observation, so PPO/SAC bootstrap the value
+of the truncated state. The copy is then reset automatically (SB3 convention) and the returned
+observation is the first of the next episode.
+
+Seeding: ``seed(s)`` (what SB3 calls from ``PPO(..., seed=s)``) makes the next ``reset()`` reseed
+copy ``b`` with ``s + b``; ``reset()`` without a prior ``seed()`` draws fresh entropy the first
+time and otherwise continues each copy's generator (later auto-resets continue it too), so a run
+is a deterministic function of its seed.
+
+SuperSuit's ``pettingzoo_env_to_vec_env_v1`` + ``concat_vec_envs_v1`` is the usual alternative;
+with SB3 2.9 it loses ``TimeLimit.truncated`` and cannot be seeded (FACTS.md), hence this adapter.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import gymnasium
+import numpy as np
+from numpy.typing import NDArray
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
+
+from quatsync_env.config import SyncConfig
+from quatsync_env.core import Simulator
+from quatsync_env.parallel_env import observation_space_for
+
+
+class QuatSyncVecEnv(VecEnv):
+    """SB3 VecEnv with ``n_copies * N`` slots over ``Simulator(config, n_envs=n_copies)``.
+
+    Args:
+        config: the scenario.
+        n_copies: number B of independent environment copies (episodes run in lock step).
+        seed: if given, the first ``reset()`` seeds copy ``b`` with ``seed + b``.
+        render_mode: None or ``"rgb_array"`` (``get_images()`` returns one image per copy).
+    """
+
+    metadata = {"render_modes": ["rgb_array"]}
+
+    def __init__(
+        self, config: SyncConfig, n_copies: int, seed: int | None = None, render_mode: str | None = None
+    ) -> None:
+        if not isinstance(config, SyncConfig):
+            raise TypeError(f"config must be a SyncConfig, got {type(config).__name__}")
+        if isinstance(n_copies, bool) or not isinstance(n_copies, (int, np.integer)) or n_copies < 1:
+            raise ValueError(f"n_copies must be a positive integer, got {n_copies!r}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.config = config
+        self.sim = Simulator(config, n_envs=int(n_copies))
+        self.n_copies = int(n_copies)
+        self.n_agents = config.n_agents
+        self.layout = self.sim.layout
+        self.render_mode = render_mode
+        obs_space = observation_space_for(self.sim)
+        act_space = gymnasium.spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
+        super().__init__(self.n_copies * self.n_agents, obs_space, act_space)
+        self._base_seed: int | None = None if seed is None else int(seed)
+        self._actions: NDArray | None = None
+        self._renderers: dict[int, Any] = {}
+
+    # ------------------------------------------------------------------------------------
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:
+        """Make the next ``reset()`` seed copy ``b`` with ``seed + b`` (None: fresh entropy)."""
+        if seed is None:
+            self._base_seed = None
+            self.sim.seed(None)
+            return [None] * self.num_envs
+        self._base_seed = int(seed)
+        return [self._base_seed + k // self.n_agents for k in range(self.num_envs)]
+
+    def _copy_options(self) -> dict[str, Any] | None:
+        """Reset options set by ``set_options``; all N slots of a copy share one episode, so the
+        options of slot ``copy * N`` apply (one dict for every copy is the usual case)."""
+        opts = self._options[0] if self._options else {}
+        return dict(opts) if opts else None
+
+    def reset(self) -> NDArray:
+        obs = self.sim.reset(seed=self._base_seed, options=self._copy_options())
+        self._base_seed = None
+        self._reset_seeds()
+        self._reset_options()
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        return self._flat(obs)
+
+    def step_async(self, actions: NDArray) -> None:
+        self._actions = np.asarray(actions)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        if self._actions is None:
+            raise RuntimeError("step_wait() called without step_async()")
+        B, N = self.n_copies, self.n_agents
+        action = self._actions.reshape(B, N, 3)
+        self._actions = None
+        obs, reward, truncated, _info = self.sim.step(action)
+        rewards = reward.reshape(-1).astype(np.float32)
+        dones = np.repeat(truncated, N)
+        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        if truncated.any():
+            done_copies = np.flatnonzero(truncated)
+            terminal = obs[done_copies].astype(np.float32)  # (b', N, d), a copy: reset overwrites sim.obs
+            for j, b in enumerate(done_copies):
+                for i in range(N):
+                    infos[b * N + i] = {"terminal_observation": terminal[j, i], "TimeLimit.truncated": True}
+            obs = self.sim.reset(env_indices=done_copies)
+        return self._flat(obs), rewards, dones, infos
+
+    def _flat(self, obs: NDArray) -> NDArray:
+        return obs.reshape(self.num_envs, -1).astype(np.float32)
+
+    def close(self) -> None:
+        for r in self._renderers.values():
+            r.close()
+        self._renderers.clear()
+
+    # ------------------------------------------------------------------------------------
+    def get_images(self) -> Sequence[NDArray | None]:
+        """One ``rgb_array`` image per copy (its N slots share one scene)."""
+        if self.render_mode != "rgb_array":
+            return [None] * self.n_copies
+        from quatsync_env.render import Renderer
+
+        out = []
+        for b in range(self.n_copies):
+            if b not in self._renderers:
+                self._renderers[b] = Renderer(self.config)
+            qd = self.sim.quat_d[b] if self.config.leader_follower else None
+            out.append(self._renderers[b].draw(self.sim.quat[b], qd, t=float(self.sim.steps[b] * self.config.dt)))
+        return out
+
+    # ------------------------------------------------------------------------------------
+    def _indices(self, indices: VecEnvIndices) -> list[int]:
+        if indices is None:
+            return list(range(self.num_envs))
+        if isinstance(indices, (int, np.integer)):
+            return [int(indices)]
+        assert isinstance(indices, Iterable)
+        return [int(i) for i in indices]
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        """The attribute of this adapter (shared by every slot), or else of its Simulator."""
+        idx = self._indices(indices)
+        if attr_name in self.__dict__ or hasattr(type(self), attr_name):
+            value = getattr(self, attr_name)
+        elif hasattr(self.sim, attr_name):
+            value = getattr(self.sim, attr_name)
+        else:
+            raise AttributeError(f"QuatSyncVecEnv has no attribute {attr_name!r}")
+        return [value for _ in idx]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        """Set an attribute shared by all slots (per-slot values are not meaningful: slots share
+        one simulator); ``indices`` must be None or cover every slot."""
+        idx = self._indices(indices)
+        if sorted(idx) != list(range(self.num_envs)):
+            raise ValueError(f"set_attr({attr_name!r}) must address every slot (slots share one Simulator), got {idx}")
+        target = self.sim if (attr_name not in self.__dict__ and hasattr(self.sim, attr_name)) else self
+        setattr(target, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any):
+        """Call a method of the Simulator once and return its result for each addressed slot."""
+        idx = self._indices(indices)
+        method = getattr(self.sim, method_name, None)
+        if method is None or not callable(method):
+            raise AttributeError(f"Simulator has no method {method_name!r}")
+        result = method(*method_args, **method_kwargs)
+        return [result for _ in idx]
+
+    def env_is_wrapped(self, wrapper_class: type[gymnasium.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
+        return [False for _ in self._indices(indices)]
+
+
+def make_vec_env(config: SyncConfig, n_copies: int, seed: int | None = None, render_mode: str | None = None):
+    """The parameter-sharing SB3 VecEnv: ``n_copies * config.n_agents`` slots, slot = copy * N + agent."""
+    return QuatSyncVecEnv(config, n_copies, seed=seed, render_mode=render_mode)
