@@ -183,7 +183,12 @@ class SyncConfig:
 
         # graph
         if self.edges is not None:
-            edges = tuple(tuple(int(x) for x in e) if _is_pair(e) else e for e in self.edges)
+            # passed on unconverted: Graph.from_edges rejects non-integer indices such as 0.5
+            # (int() here would silently truncate them)
+            try:
+                edges = tuple(self.edges)
+            except TypeError:
+                raise ValueError(f"edges must be a sequence of (src, dst) pairs, got {self.edges!r}") from None
         else:
             edges = graph_mod.make_edges(self.graph, self.n_agents, self.graph_seed)
         g = graph_mod.Graph.from_edges(self.n_agents, edges)
@@ -286,13 +291,6 @@ class SyncConfig:
         if d.get("edges") is not None:
             d["edges"] = tuple(tuple(e) for e in d["edges"])
         return apply_overrides(None, d)
-
-
-def _is_pair(e: Any) -> bool:
-    try:
-        return len(e) == 2
-    except TypeError:
-        return False
 
 
 _FIELD_NAMES = frozenset(f.name for f in dataclasses.fields(SyncConfig))

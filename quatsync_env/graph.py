@@ -63,7 +63,10 @@ class Graph:
         n_agents = int(n_agents)
         pairs = []
         for e in edges:
-            e = tuple(e)
+            try:
+                e = tuple(e)
+            except TypeError:
+                raise ValueError(f"graph edge {e!r} must be a pair (src, dst)") from None
             if len(e) != 2:
                 raise ValueError(f"graph edge {e!r} must be a pair (src, dst)")
             try:

@@ -67,7 +67,8 @@ def paper_initial_quat() -> np.ndarray:
     return so3.axis_angle(np.array(PAPER_AXES, dtype=float), np.deg2rad(PAPER_THETA_DEG))
 
 
-def _paper(mode: str, gains: dict[str, Any], **overrides: Any) -> SyncConfig:
+def _paper(mode: str, gains: dict[str, Any], /, **overrides: Any) -> SyncConfig:
+    # positional-only, so that overrides named ``mode`` or ``gains`` reach apply_overrides
     base = SyncConfig(
         n_agents=10,
         mode=mode,
