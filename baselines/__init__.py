@@ -1,0 +1,29 @@
+"""Analytic reference policies for quatsync, with the same interface as a learned policy.
+
+- :class:`VelocityFreeController`: the paper's velocity-free laws, eqs. (13), (16), (17) (leaderless)
+  and (30) (leader-follower), decentralised, from measurements only.
+- :class:`RateFeedbackController`: a reference **with rate gyros** (needs ``include_angular_velocity``).
+- :class:`ZeroTorquePolicy`: the floor.
+- :class:`Gains`: the controller gains with the paper's Section VII values and their validation.
+- :mod:`baselines.theory`: the continuous-time closed loop, the Lyapunov functions eqs. (22)/(35),
+  undesired equilibria and their numerical linearisation (used by ``train.verify_theory``).
+"""
+
+from .controllers import (
+    ObservationPolicy,
+    RateFeedbackController,
+    VelocityFreeController,
+    ZeroTorquePolicy,
+    velocity_free_law,
+)
+from .gains import Gains, RepeatedEigenvalueWarning
+
+__all__ = [
+    "Gains",
+    "ObservationPolicy",
+    "RateFeedbackController",
+    "RepeatedEigenvalueWarning",
+    "VelocityFreeController",
+    "ZeroTorquePolicy",
+    "velocity_free_law",
+]

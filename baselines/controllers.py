@@ -1,0 +1,319 @@
+"""Analytic reference policies: the paper's velocity-free laws, a rate-feedback law, zero torque.
+
+Every policy reads **only observations** (the env's per-agent vectors, see
+:class:`quatsync_env.core.ObsLayout`) and the known inertial directions ``a_l`` (the paper assumes
+every agent knows them); agent ``i``'s action depends only on agent ``i``'s observation row and on
+agent ``i``'s own internal state. They share one interface with a learned policy:
+
+- ``policy(observations)``: dict ``{agent_name: obs (obs_dim,)}`` -> dict ``{agent_name: action (3,)}``
+  (needs ``n_envs == 1``; a subset of the agents may be given, only their internal states advance);
+- ``policy.act_batch(obs)``: ``obs`` (B, N, obs_dim) -> actions (B, N, 3), float64, in [-1, 1];
+- ``policy.reset(env_indices=None)``: restart the internal state of the given environment copies.
+
+**Timing contract.** A call to ``policy(...)`` or ``act_batch`` is one control period: it returns the
+action to hold over ``[t, t + dt)`` and advances any internal state (the auxiliary quaternions
+``P_i``) from ``t`` to ``t + dt``, with ``dt = config.dt``. Call it exactly once per ``env.step``.
+
+Actions are torques divided by ``config.max_torque``; a component beyond +-1 is clipped to the
+action box and counted in ``saturation_count``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from quatsync_env import so3
+from quatsync_env.config import SyncConfig
+from quatsync_env.core import ObsLayout, agent_name
+from quatsync_env.measurements import body_vectors
+
+from .gains import Gains
+
+
+def _weighted_cross_sum(x: NDArray, y: NDArray, c: NDArray) -> NDArray:
+    """``sum_l c_l (x^l x y^l)``; x, y (..., m, 3), c (m,) -> (..., 3)."""
+    return np.einsum("l,...li->...i", c, so3.cross(x, y))
+
+
+def velocity_free_law(
+    own: NDArray,
+    neighbors: NDArray,
+    mask: NDArray,
+    leader_flag: NDArray,
+    reference: NDArray,
+    aux_vectors: NDArray,
+    gains: Gains,
+) -> tuple[NDArray, NDArray]:
+    """Torque eq. (16) / eq. (30) and auxiliary input eq. (17) from one agent's measurements.
+
+    ``tau_i = k_Q sum_j sum_l c_rho_l (b_j^l x b_i^l) + k_P sum_l c_gamma_l (b~_i^l x b_i^l)
+    + k_1 [i is the leader] sum_l c_d_l (b_d^l x b_i^l)`` and ``beta_i = -sum_l c_gamma_l (b~_i^l x b_i^l)``.
+
+    Args:
+        own: ``b_i^l``, shape (..., m, 3).
+        neighbors: neighbour slots ``b_j^l``, shape (..., D, m, 3).
+        mask: 1 for a used slot, shape (..., D).
+        leader_flag: 1 for the leader in leader-follower mode (the paper's ``k_i = k_1`` for ``i = 1``),
+            shape (...).
+        reference: ``b_d^l`` (zeros for non-leaders), shape (..., m, 3).
+        aux_vectors: ``b~_i^l = R(P_i)^T a_l`` (eq. 15), shape (..., m, 3).
+        gains: the controller gains.
+    Returns:
+        ``(torque [N m], beta [rad/s])``, each (..., 3).
+    """
+    c_rho = np.asarray(gains.c_rho)
+    c_gamma = np.asarray(gains.c_gamma)
+    edge = np.einsum("...d,l,...dli->...i", mask, c_rho, so3.cross(neighbors, own[..., None, :, :]))
+    aux = _weighted_cross_sum(aux_vectors, own, c_gamma)
+    torque = gains.k_q * edge + gains.k_p * aux
+    if gains.k_1 is not None:
+        lead = _weighted_cross_sum(reference, own, np.asarray(gains.c_d))
+        torque = torque + (gains.k_1 * leader_flag)[..., None] * lead
+    return torque, -aux
+
+
+class ObservationPolicy:
+    """Base class: observation checks, the dict and batched forms, torque-to-action scaling.
+
+    Args:
+        config: the scenario (for the observation layout, ``a_l``, ``dt`` and ``max_torque``).
+        n_envs: number B of environment copies driven by :meth:`act_batch`.
+    """
+
+    label = "policy"
+
+    def __init__(self, config: SyncConfig, n_envs: int = 1) -> None:
+        if not isinstance(config, SyncConfig):
+            raise TypeError(f"config must be a SyncConfig, got {type(config).__name__}")
+        if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
+            raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
+        self.config = config
+        self.n_envs = int(n_envs)
+        self.n_agents = config.n_agents
+        self.layout = ObsLayout(config.n_vectors, config.graph_obj.max_degree, config.include_angular_velocity)
+        self.obs_dim = self.layout.dim
+        self.agent_names = [agent_name(i) for i in range(self.n_agents)]
+        self._index = {a: i for i, a in enumerate(self.agent_names)}
+        self.saturation_counts = np.zeros(self.n_envs, dtype=np.int64)
+        self.last_torque = np.zeros((self.n_envs, self.n_agents, 3))
+        """Unclipped torque [N m] of the last call, (B, N, 3) (for analysis: peak torque)."""
+
+    @property
+    def saturation_count(self) -> int:
+        """Torque components clipped to the action box so far (each copy's count restarts on its reset)."""
+        return int(self.saturation_counts.sum())
+
+    def _env_index(self, env_indices: Any) -> NDArray:
+        idx = np.arange(self.n_envs) if env_indices is None else np.atleast_1d(np.asarray(env_indices))
+        if idx.dtype.kind not in "iu" or (idx.size and (idx.min() < 0 or idx.max() >= self.n_envs)):
+            raise ValueError(f"env_indices must be integers in [0, {self.n_envs - 1}], got {env_indices!r}")
+        return idx.astype(np.int64)
+
+    def reset(self, env_indices: Any = None) -> None:
+        """Restart the internal state and saturation count of the given copies (all by default)."""
+        idx = self._env_index(env_indices)
+        self.saturation_counts[idx] = 0
+        self.last_torque[idx] = 0.0
+        self._reset_state(idx)
+
+    def _reset_state(self, idx: NDArray) -> None:  # subclasses with internal state override
+        pass
+
+    # ------------------------------------------------------------------------------------------
+    def __call__(self, observations: dict[str, Any]) -> dict[str, NDArray]:
+        """Dict form: ``{agent_name: obs (obs_dim,)}`` -> ``{agent_name: action (3,)}`` (one control period)."""
+        if self.n_envs != 1:
+            raise ValueError(f"the dict form drives one environment; this policy has n_envs={self.n_envs}")
+        if not isinstance(observations, dict):
+            raise ValueError(f"observations must be a dict {{agent: obs}}, got {type(observations).__name__}")
+        unknown = sorted(set(observations) - set(self._index), key=str)
+        if unknown:
+            raise ValueError(f"observations for unknown agent(s) {unknown}; agents are {self.agent_names}")
+        names = sorted(observations, key=self._index.__getitem__)
+        if not names:
+            return {}
+        rows = []
+        for a in names:
+            o = np.asarray(observations[a], dtype=np.float64)
+            if o.shape != (self.obs_dim,):
+                raise ValueError(f"observation of {a} must have shape ({self.obs_dim},), got {o.shape}")
+            rows.append(o)
+        agents = np.array([self._index[a] for a in names])
+        act = self._act(np.stack(rows)[None], agents)
+        return {a: act[0, k] for k, a in enumerate(names)}
+
+    def act_batch(self, obs: Any) -> NDArray:
+        """Batched form: obs (B, N, obs_dim) -> actions (B, N, 3) in [-1, 1], float64 (one control period)."""
+        o = np.asarray(obs, dtype=np.float64)
+        expected = (self.n_envs, self.n_agents, self.obs_dim)
+        if o.shape != expected:
+            raise ValueError(f"observations must have shape {expected}, got {o.shape}")
+        return self._act(o, np.arange(self.n_agents))
+
+    def _act(self, obs: NDArray, agents: NDArray) -> NDArray:
+        if not np.all(np.isfinite(obs)):
+            raise ValueError("observations must be finite")
+        torque = self._torque(self.layout.decode(obs), agents)
+        self.last_torque[:, agents] = torque
+        action = torque / self.config.max_torque
+        clipped = np.abs(action) > 1.0
+        if clipped.any():
+            self.saturation_counts += clipped.reshape(self.n_envs, -1).sum(axis=-1)
+            action = np.clip(action, -1.0, 1.0)
+        return action
+
+    def _torque(self, parts: dict[str, NDArray], agents: NDArray) -> NDArray:
+        """Torque [N m] (B, K, 3) for the agents ``agents`` (K,) from their decoded observations."""
+        raise NotImplementedError
+
+
+class ZeroTorquePolicy(ObservationPolicy):
+    """Reference floor: zero torque for every agent (the bodies keep tumbling at their initial rates)."""
+
+    label = "zero torque (floor)"
+
+    def _torque(self, parts: dict[str, NDArray], agents: NDArray) -> NDArray:
+        return np.zeros(parts["own"].shape[:-2] + (3,))
+
+
+class VelocityFreeController(ObservationPolicy):
+    """The paper's velocity-free law: eqs. (16)-(17) with the auxiliary system eq. (13) (leaderless) or
+    eq. (30) (leader-follower), by ``config.mode``; decentralised and measurement-only.
+
+    Agent ``i`` keeps its auxiliary quaternion ``P_i`` (``aux_quat``, shape (B, N, 4)), started at
+    ``config.aux_quat0`` (identity when None, as in Section VII). Each control period, at time ``t``:
+    ``b~_i^l = R(P_i(t))^T a_l`` (eq. 15), ``tau_i`` and ``beta_i`` from the observation at ``t`` and
+    ``b~_i``, then ``P_i(t + dt) = P_i(t) (x) exp([beta_i dt / 2, 0])``: the exact flow of eq. (13) with
+    ``beta_i`` held over the period (zero-order hold, as the torque).
+
+    Args:
+        config: the scenario.
+        gains: :class:`Gains`, or None for ``config.controller_gains`` when set, else ``Gains.paper(mode)``.
+            Validated (:meth:`Gains.validate`): ``ValueError`` for bad gains, a
+            :class:`~baselines.gains.RepeatedEigenvalueWarning` for ``W`` with repeated eigenvalues.
+        n_envs: number of environment copies B.
+    """
+
+    label = "velocity-free (paper, eqs. 13, 16, 17, 30)"
+
+    def __init__(self, config: SyncConfig, gains: Gains | None = None, n_envs: int = 1) -> None:
+        super().__init__(config, n_envs)
+        if gains is None:
+            gains = Gains.for_config(config)
+        elif isinstance(gains, dict):
+            gains = Gains.from_dict(gains)
+        elif not isinstance(gains, Gains):
+            raise ValueError(f"gains must be a Gains, a dict or None, got {type(gains).__name__}")
+        self.gains = gains.validate(config.ref_vectors, config.mode)
+        self.ref_vectors = np.asarray(config.ref_vectors)
+        if config.aux_quat0 is not None:
+            self.aux_quat0 = np.array(config.aux_quat0)
+        else:
+            self.aux_quat0 = np.tile(so3.IDENTITY, (self.n_agents, 1))
+        self.aux_quat = np.tile(self.aux_quat0, (self.n_envs, 1, 1))
+        """Auxiliary quaternions ``P_i`` (B, N, 4) at the time of the next observation."""
+        self.last_beta = np.zeros((self.n_envs, self.n_agents, 3))
+        """``beta_i`` [rad/s] held over the last period, (B, N, 3)."""
+
+    def _reset_state(self, idx: NDArray) -> None:
+        self.aux_quat[idx] = self.aux_quat0
+        self.last_beta[idx] = 0.0
+
+    def set_aux_quat(self, aux_quat: NDArray, env_indices: Any = None) -> None:
+        """Overwrite ``P_i`` of the given copies (for analysis and tests), shape (N, 4) or (B', N, 4)."""
+        idx = self._env_index(env_indices)
+        p = np.broadcast_to(np.asarray(aux_quat, dtype=float), (len(idx), self.n_agents, 4))
+        norms = np.linalg.norm(p, axis=-1)
+        if np.any(np.abs(norms - 1.0) > 1e-6):
+            raise ValueError(f"aux_quat must hold unit quaternions, got norms {norms.tolist()}")
+        self.aux_quat[idx] = p / norms[..., None]
+
+    def _torque(self, parts: dict[str, NDArray], agents: NDArray) -> NDArray:
+        p = self.aux_quat[:, agents]
+        aux_vectors = body_vectors(p, self.ref_vectors)
+        torque, beta = velocity_free_law(
+            parts["own"],
+            parts["neighbors"],
+            parts["mask"],
+            parts["leader_flag"],
+            parts["reference"],
+            aux_vectors,
+            self.gains,
+        )
+        p_next = so3.quat_mul(p, so3.exp_map(0.5 * self.config.dt * beta))
+        self.aux_quat[:, agents] = so3.quat_normalize(p_next)
+        self.last_beta[:, agents] = beta
+        return torque
+
+
+class RateFeedbackController(ObservationPolicy):
+    """Reference **with rate gyros** (not velocity-free): what one would do if ``omega_i`` were measured.
+
+    ``tau_i = k_q sum_j sum_l c_l (b_j^l x b_i^l) - k_w omega_i`` (+ ``k_1 sum_l c_d_l (b_d^l x b_i^l)`` for
+    the leader in leader-follower mode, the same reference term as eq. 30). Needs
+    ``config.include_angular_velocity=True`` (the observed rate), else ``ValueError``.
+
+    Args:
+        config: the scenario.
+        k_q: edge gain; None takes ``k_q`` of the scenario's (or the paper's) velocity-free gains.
+        k_w: rate-damping gain [N m s/rad]. The default 0.03 is our choice from a scan of
+            0.01 to 0.2 on the Section VII network (dt = 0.01 s): time to 1 deg was 7.7 s leaderless and
+            11.8 s leader-follower at 0.03 (0.05 is best leaderless, 6.2 s; 0.02 best leader-follower,
+            10.9 s); 0.2 is overdamped (never within 1 deg by 40 s leader-follower).
+        c: per-vector edge weights; None takes ``c_rho`` of the scenario's (or the paper's) gains.
+        k_1, c_d: leader gains (leader-follower mode); None takes the scenario's (or the paper's).
+        n_envs: number of environment copies.
+    """
+
+    label = "rate feedback (reference with rate gyros)"
+
+    def __init__(
+        self,
+        config: SyncConfig,
+        k_q: float | None = None,
+        k_w: float = 0.03,
+        c: Any = None,
+        k_1: float | None = None,
+        c_d: Any = None,
+        n_envs: int = 1,
+    ) -> None:
+        if not isinstance(config, SyncConfig):
+            raise TypeError(f"config must be a SyncConfig, got {type(config).__name__}")
+        if not config.include_angular_velocity:
+            raise ValueError(
+                "RateFeedbackController measures omega_i: it needs include_angular_velocity=True, got False"
+            )
+        super().__init__(config, n_envs)
+        base = Gains.for_config(config)
+        if config.leader_follower and base.k_1 is None:
+            base = Gains.paper("leader_follower")
+        lf = config.leader_follower
+        self.gains = Gains(
+            k_q=base.k_q if k_q is None else k_q,
+            k_p=1.0,  # unused: no auxiliary system
+            c_rho=base.c_rho if c is None else c,
+            c_gamma=base.c_rho if c is None else c,
+            k_1=(base.k_1 if k_1 is None else k_1) if lf else None,
+            c_d=(base.c_d if c_d is None else c_d) if lf else None,
+        )
+        self.gains.validate(config.ref_vectors, config.mode)
+        if isinstance(k_w, bool) or not isinstance(k_w, (int, float, np.integer, np.floating)) or not k_w > 0:
+            raise ValueError(f"k_w must be a positive number, got {k_w!r}")
+        self.k_w = float(k_w)
+
+    def _torque(self, parts: dict[str, NDArray], agents: NDArray) -> NDArray:
+        g = self.gains
+        edge = np.einsum(
+            "...d,l,...dli->...i",
+            parts["mask"],
+            np.asarray(g.c_rho),
+            so3.cross(parts["neighbors"], parts["own"][..., None, :, :]),
+        )
+        torque = g.k_q * edge - self.k_w * parts["omega"]
+        if g.k_1 is not None:
+            lead = _weighted_cross_sum(parts["reference"], parts["own"], np.asarray(g.c_d))
+            torque = torque + (g.k_1 * parts["leader_flag"])[..., None] * lead
+        return torque
