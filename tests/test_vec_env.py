@@ -13,7 +13,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecFrameStack, VecMonitor, 
 import quatsync_env
 from quatsync_env.core import Simulator
 from quatsync_env.scenarios import default_training, paper_leader_follower
-from train.vec_env import QuatSyncVecEnv, make_vec_env
+from train.vec_env import QuatSyncVecEnv, VecFrameDelta, make_vec_env
 
 N_AGENTS = 4
 
@@ -195,3 +195,27 @@ def test_centralised_gym_env_with_plain_sb3():
     model.learn(total_timesteps=32)
     act, _ = model.predict(env.reset(seed=0)[0], deterministic=True)
     assert act.shape == (9,)
+
+
+def test_frame_delta_wrapper():
+    cfg = small_config(max_steps=4)
+    base = make_vec_env(cfg, n_copies=2, seed=1)
+    env = VecFrameDelta(base, cfg.dt)
+    d = base.sim.obs_dim
+    assert env.observation_space.shape == (2 * d,)
+    obs = env.reset()
+    np.testing.assert_array_equal(obs[:, d:], 0.0)
+    prev = obs[:, :d]
+    act = np.full((base.num_envs, 3), 0.5, dtype=np.float32)
+    for k in range(4):
+        obs, _, done, infos = env.step(act)
+        assert env.observation_space.contains(obs[0])
+        if k < 3:
+            np.testing.assert_allclose(obs[:, d:], (obs[:, :d] - prev) / cfg.dt, rtol=1e-6)
+            assert np.abs(obs[:, d:]).max() > 0
+            prev = obs[:, :d]
+    assert done.all()
+    term = infos[0]["terminal_observation"]
+    assert term.shape == (2 * d,)
+    np.testing.assert_allclose(term[d:], (term[:d] - prev[0]) / cfg.dt, rtol=1e-6)
+    np.testing.assert_array_equal(obs[:, d:], 0.0)  # a new episode starts with a zero difference

@@ -29,7 +29,7 @@ from typing import Any
 import gymnasium
 import numpy as np
 from numpy.typing import NDArray
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn, VecEnvWrapper
 
 from quatsync_env.config import SyncConfig
 from quatsync_env.core import Simulator
@@ -184,3 +184,44 @@ class QuatSyncVecEnv(VecEnv):
 def make_vec_env(config: SyncConfig, n_copies: int, seed: int | None = None, render_mode: str | None = None):
     """The parameter-sharing SB3 VecEnv: ``n_copies * config.n_agents`` slots, slot = copy * N + agent."""
     return QuatSyncVecEnv(config, n_copies, seed=seed, render_mode=render_mode)
+
+
+class VecFrameDelta(VecEnvWrapper):
+    """Append the finite difference ``(o_t - o_{t-1}) / dt`` to each observation: ``[o_t, delta_t]``.
+
+    A fixed linear transform of a 2-frame stack (the same information, measurements only: still
+    velocity-free), which spares the MLP learning to difference two nearly equal frames. The body
+    vectors move at ``|omega x b| <= |omega|`` [rad/s], so the difference of the measurement parts
+    is of the order of the body rate. ``delta = 0`` on the first step of an episode.
+    """
+
+    def __init__(self, venv: VecEnv, dt: float) -> None:
+        if not dt > 0:
+            raise ValueError(f"dt must be positive, got {dt!r}")
+        space = venv.observation_space
+        assert isinstance(space, gymnasium.spaces.Box)
+        span = (space.high - space.low) / dt
+        low = np.concatenate((space.low, -span)).astype(np.float32)
+        high = np.concatenate((space.high, span)).astype(np.float32)
+        super().__init__(venv, observation_space=gymnasium.spaces.Box(low, high, dtype=np.float32))
+        self.dt = float(dt)
+        self._prev: NDArray | None = None
+
+    def reset(self) -> NDArray:
+        obs = self.venv.reset()
+        self._prev = obs.copy()
+        return np.concatenate((obs, np.zeros_like(obs)), axis=-1)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs, rew, done, infos = self.venv.step_wait()
+        assert self._prev is not None, "reset() first"
+        out = np.concatenate((obs, (obs - self._prev) / self.dt), axis=-1).astype(np.float32)
+        for k in np.flatnonzero(done):
+            term = infos[k].get("terminal_observation")
+            if term is not None:
+                infos[k]["terminal_observation"] = np.concatenate((term, (term - self._prev[k]) / self.dt)).astype(
+                    np.float32
+                )
+            out[k, obs.shape[-1] :] = 0.0
+        self._prev = obs.copy()
+        return out, rew, done, infos

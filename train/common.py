@@ -1,0 +1,369 @@
+"""Shared helpers of the training scripts: Args parsing, run folders, env stacks, policy loading.
+
+Run folder layout (``runs/<algo>__<scenario>__<seed>__<time>/``)::
+
+    config.json           args + SyncConfig.to_dict() (+ resumed_from, versions)
+    tb/                   TensorBoard logs
+    checkpoints/          ckpt_<n>_steps.zip (+ ckpt_vecnormalize_<n>_steps.pkl)
+    eval/evaluations.npz  EvalCallback's periodic evaluations (timesteps, results)
+    monitor.csv           not written: episode stats go to TensorBoard via VecMonitor
+    best_model.zip        best by periodic evaluation (+ best_vecnormalize.pkl)
+    final_model.zip       at the end of learn() (+ vecnormalize.pkl)
+
+A run folder is never overwritten: an existing name gets a ``_2``, ``_3`` ... suffix, and an
+explicit ``--run-dir`` that already exists is an error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime as _dt
+import json
+import os
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from quatsync_env.config import SyncConfig
+from quatsync_env.scenarios import SCENARIOS, make_scenario
+
+# ----------------------------------------------------------------------------------------------
+# Args dataclass -> argparse
+
+
+def _parse_bool(s: str) -> bool:
+    v = s.strip().lower()
+    if v in ("1", "true", "yes", "y", "on"):
+        return True
+    if v in ("0", "false", "no", "n", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected a boolean, got {s!r}")
+
+
+def build_parser(args_cls: type, description: str) -> argparse.ArgumentParser:
+    """An argparse parser from a CleanRL-style ``Args`` dataclass: field ``foo_bar`` -> ``--foo-bar``;
+    the docstring attribute comments are not available at runtime, so help text comes from
+    ``field(metadata={"help": ...})``."""
+    p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for f in dataclasses.fields(args_cls):
+        flag = "--" + f.name.replace("_", "-")
+        help_ = f.metadata.get("help", "")
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+        if kind == "bool":
+            p.add_argument(flag, type=_parse_bool, nargs="?", const=True, default=default, help=help_)
+        elif kind == "int":
+            p.add_argument(flag, type=int, default=default, help=help_)
+        elif kind == "float":
+            p.add_argument(flag, type=float, default=default, help=help_)
+        elif kind.startswith("list"):
+            p.add_argument(flag, nargs="*", default=list(default), help=help_)
+        elif kind in ("str | None", "Optional[str]"):
+            p.add_argument(flag, type=str, default=default, help=help_)
+        elif kind in ("int | None", "Optional[int]"):
+            p.add_argument(flag, type=int, default=default, help=help_)
+        else:
+            p.add_argument(flag, type=str, default=default, help=help_)
+    return p
+
+
+def parse_args(args_cls: type, argv: list[str] | None, description: str):
+    ns = build_parser(args_cls, description).parse_args(argv)
+    return args_cls(**vars(ns))
+
+
+# ----------------------------------------------------------------------------------------------
+# scenario overrides
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``["max_steps=50", "mode=leader_follower"]`` -> dict; values parsed as JSON when possible."""
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"override {item!r} must look like key=value")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v
+    return out
+
+
+def make_config(scenario: str, overrides: list[str] | dict[str, Any] | None = None) -> SyncConfig:
+    if scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario!r}; expected one of {sorted(SCENARIOS)}")
+    ov = parse_overrides(overrides) if isinstance(overrides, list) else dict(overrides or {})
+    return make_scenario(scenario, **ov)
+
+
+# ----------------------------------------------------------------------------------------------
+# run folders
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.UTC).strftime("%Y%m%d-%H%M%S")
+
+
+def new_run_dir(root: str | os.PathLike, algo: str, scenario: str, seed: int, explicit: str | None = None) -> Path:
+    """Create and return a fresh run folder; never reuses an existing one."""
+    if explicit is not None:
+        path = Path(explicit)
+        if path.exists():
+            raise FileExistsError(f"run folder {str(path)!r} already exists; refusing to overwrite it")
+        path.mkdir(parents=True)
+        return path
+    base = Path(root) / f"{algo}__{scenario}__{seed}__{_now()}"
+    path, k = base, 1
+    while True:
+        try:
+            path.mkdir(parents=True, exist_ok=False)
+            return path
+        except FileExistsError:
+            k += 1
+            path = base.with_name(f"{base.name}_{k}")
+
+
+def new_results_dir(root: str | os.PathLike, explicit: str | None = None) -> Path:
+    """A fresh results folder (never overwrites): ``explicit`` must not exist."""
+    if explicit is not None:
+        path = Path(explicit)
+        if path.exists():
+            raise FileExistsError(f"results folder {str(path)!r} already exists; refusing to overwrite it")
+        path.mkdir(parents=True)
+        return path
+    base = Path(root) / f"compare__{_now()}"
+    path, k = base, 1
+    while True:
+        try:
+            path.mkdir(parents=True, exist_ok=False)
+            return path
+        except FileExistsError:
+            k += 1
+            path = base.with_name(f"{base.name}_{k}")
+
+
+def write_config_json(run_dir: Path, algo: str, args: Any, config: SyncConfig, **extra: Any) -> None:
+    import stable_baselines3
+    import torch
+
+    payload = {
+        "algo": algo,
+        "args": dataclasses.asdict(args),
+        "sync_config": config.to_dict(),
+        "versions": {"stable_baselines3": stable_baselines3.__version__, "torch": torch.__version__},
+        **extra,
+    }
+    with open(run_dir / "config.json", "x") as fh:  # "x": never overwrite
+        json.dump(payload, fh, indent=2)
+
+
+def read_config_json(run_dir: str | os.PathLike) -> dict[str, Any]:
+    path = Path(run_dir) / "config.json"
+    if not path.is_file():
+        raise ValueError(f"{str(run_dir)!r} is not a run folder (no config.json)")
+    with open(path) as fh:
+        return json.load(fh)
+
+
+def latest_checkpoint(run_dir: str | os.PathLike) -> tuple[Path, Path | None, int]:
+    """The newest ``checkpoints/ckpt_<n>_steps.zip`` of a run folder: (model, vecnormalize or None, n)."""
+    ck = Path(run_dir) / "checkpoints"
+    found = []
+    for p in ck.glob("ckpt_*_steps.zip") if ck.is_dir() else []:
+        m = re.fullmatch(r"ckpt_(\d+)_steps\.zip", p.name)
+        if m:
+            found.append((int(m.group(1)), p))
+    if not found:
+        raise ValueError(f"no checkpoint in {str(ck)!r}; nothing to resume")
+    n, path = max(found)
+    vn = ck / f"ckpt_vecnormalize_{n}_steps.pkl"
+    return path, (vn if vn.is_file() else None), n
+
+
+# ----------------------------------------------------------------------------------------------
+# env stacks
+
+
+def set_torch_threads(n: int) -> None:
+    import torch
+
+    if n > 0:
+        torch.set_num_threads(n)
+
+
+def build_env(
+    config: SyncConfig,
+    n_copies: int,
+    seed: int | None,
+    frame_stack: int,
+    normalize_reward: bool,
+    normalize_obs: bool,
+    gamma: float,
+    training: bool = True,
+    vecnormalize_path: str | os.PathLike | None = None,
+    frame_diff: bool = False,
+):
+    """``VecNormalize(VecFrameStack(VecFrameDelta(VecMonitor(QuatSyncVecEnv))))``; the outer three are optional.
+
+    VecNormalize is outermost (SB3's convention: off-policy algorithms store its
+    ``get_original_obs()``, which must have the stacked shape).
+    ``training=False`` freezes the statistics and reports raw rewards (for evaluation envs).
+    """
+    from stable_baselines3.common.vec_env import VecFrameStack, VecMonitor, VecNormalize
+
+    from .vec_env import VecFrameDelta, make_vec_env
+
+    if frame_stack < 1:
+        raise ValueError(f"frame_stack must be >= 1, got {frame_stack}")
+    env = VecMonitor(make_vec_env(config, n_copies, seed=seed))
+    if frame_diff:
+        env = VecFrameDelta(env, config.dt)
+    if frame_stack > 1:
+        env = VecFrameStack(env, n_stack=frame_stack)
+    if vecnormalize_path is not None:
+        env = VecNormalize.load(str(vecnormalize_path), env)
+        env.training = training
+        if not training:
+            env.norm_reward = False
+    elif normalize_reward or normalize_obs:
+        env = VecNormalize(
+            env,
+            training=training,
+            norm_obs=normalize_obs,
+            norm_reward=normalize_reward and training,
+            gamma=gamma,
+            clip_obs=10.0,
+        )
+    return env
+
+
+# ----------------------------------------------------------------------------------------------
+# loading a trained policy for batched evaluation
+
+
+class LoadedPolicy:
+    """A trained SB3 policy from a run folder, acting on raw simulator observations (B, N, obs_dim).
+
+    Applies the run's frame stack and observation normalisation (frozen VecNormalize statistics)
+    exactly as ``VecFrameStack`` + ``VecNormalize`` do (zeros before the first frame), and carries
+    the LSTM state of a recurrent policy. Deterministic actions (the Gaussian mean, clipped to [-1, 1]).
+    """
+
+    def __init__(self, run_dir: str | os.PathLike, which: str = "best", n_envs: int = 1, device: str = "cpu"):
+        self.run_dir = Path(run_dir)
+        meta = read_config_json(self.run_dir)
+        self.meta = meta
+        self.algo = meta["algo"]
+        args = meta["args"]
+        self.frame_stack = int(args.get("frame_stack", 1))
+        self.recurrent = bool(args.get("recurrent", False))
+        self.frame_diff = bool(args.get("frame_diff", False))
+        self.config = SyncConfig.from_dict(meta["sync_config"])
+        self.n_agents = self.config.n_agents
+        self.n_envs = n_envs
+        model_path, vn_path = self._pick(which)
+        self.model_path = model_path
+        cls = self._algo_class()
+        self.model = cls.load(str(model_path), device=device)
+        self.obs_rms = None
+        self.clip_obs = 10.0
+        self.epsilon = 1e-8
+        if vn_path is not None:
+            import pickle
+
+            with open(vn_path, "rb") as fh:
+                vn = pickle.load(fh)
+            if vn.norm_obs:
+                self.obs_rms = vn.obs_rms
+                self.clip_obs = vn.clip_obs
+                self.epsilon = vn.epsilon
+        self.reset()
+
+    def _algo_class(self):
+        if self.algo == "ppo" and self.recurrent:
+            from sb3_contrib import RecurrentPPO
+
+            return RecurrentPPO
+        if self.algo == "ppo":
+            from stable_baselines3 import PPO
+
+            return PPO
+        if self.algo == "sac":
+            from stable_baselines3 import SAC
+
+            return SAC
+        raise ValueError(f"unknown algo {self.algo!r} in {self.run_dir}/config.json")
+
+    def _pick(self, which: str) -> tuple[Path, Path | None]:
+        d = self.run_dir
+        cands = {
+            "best": (d / "best_model.zip", d / "best_vecnormalize.pkl"),
+            "final": (d / "final_model.zip", d / "vecnormalize.pkl"),
+        }
+        order = [which] + [k for k in ("best", "final") if k != which]
+        if which not in cands:
+            raise ValueError(f"which must be 'best' or 'final', got {which!r}")
+        for k in order:
+            m, v = cands[k]
+            if m.is_file():
+                return m, (v if v.is_file() else None)
+        m, v, _ = latest_checkpoint(d)
+        return m, v
+
+    def reset(self, env_indices: NDArray | None = None) -> None:
+        """Start new episodes (all copies by default): clears the frame stack and LSTM state."""
+        n = self.n_envs * self.n_agents
+        frame = self.model.observation_space.shape[0] // self.frame_stack  # one (delta-augmented) frame
+        obs_dim = frame // 2 if self.frame_diff else frame
+        if env_indices is None or not hasattr(self, "_stack"):
+            self._stack = np.zeros((n, frame * self.frame_stack), dtype=np.float32)
+            self._prev = np.zeros((n, obs_dim), dtype=np.float32)
+            self._starts = np.ones(n, dtype=bool)
+            self._lstm = None
+        else:
+            slots = (np.asarray(env_indices)[:, None] * self.n_agents + np.arange(self.n_agents)).ravel()
+            self._stack[slots] = 0.0
+            self._starts[slots] = True
+        self.obs_dim = obs_dim
+
+    def _normalize(self, obs: NDArray) -> NDArray:
+        if self.obs_rms is None:
+            return obs
+        out = np.clip(
+            (obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + self.epsilon), -self.clip_obs, self.clip_obs
+        )
+        return out.astype(np.float32)
+
+    def act_batch(self, obs: NDArray) -> NDArray:
+        """(B, N, obs_dim) raw observations -> (B, N, 3) actions in [-1, 1]."""
+        B, N, d = obs.shape
+        if B != self.n_envs or N != self.n_agents or d != self.obs_dim:
+            raise ValueError(f"obs must have shape ({self.n_envs}, {self.n_agents}, {self.obs_dim}), got {obs.shape}")
+        flat = obs.reshape(B * N, d).astype(np.float32)
+        if self.frame_diff:
+            prev = np.where(self._starts[:, None], flat, self._prev)
+            self._prev = flat
+            flat = np.concatenate((flat, (flat - prev) / np.float32(self.config.dt)), axis=-1).astype(np.float32)
+        if self.frame_stack > 1:
+            f = flat.shape[-1]
+            self._stack[:, :-f] = self._stack[:, f:]
+            self._stack[:, -f:] = flat
+            flat = self._stack
+        x = self._normalize(flat)
+        if self.recurrent:
+            act, self._lstm = self.model.predict(x, state=self._lstm, episode_start=self._starts, deterministic=True)
+        else:
+            act, _ = self.model.predict(x, deterministic=True)
+        self._starts[:] = False
+        return np.clip(act, -1.0, 1.0).reshape(B, N, 3)
+
+
+def ensure_runs_root(path: str | os.PathLike) -> Path:
+    p = Path(path)
+    p.mkdir(parents=True, exist_ok=True)
+    return p

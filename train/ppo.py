@@ -1,0 +1,222 @@
+"""PPO (or RecurrentPPO with ``--recurrent``) with one shared policy over every agent of every copy.
+
+``python -m train.ppo --help``. Writes a run folder (see :mod:`train.common`). Timesteps count
+agent-steps (one per slot per control period), as SB3 counts them over the ``n_copies * N`` slots.
+
+Memory: the observation is velocity-free (measurements only), so a memoryless policy cannot
+see the body rate. ``--frame-stack k`` stacks the last k observations (the policy can difference
+them), ``--recurrent`` uses an LSTM policy (sb3-contrib RecurrentPPO, roughly 10x slower per step).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from . import common
+
+ALGO = "ppo"
+
+
+@dataclass
+class Args:
+    scenario: str = field(default="default", metadata={"help": "scenario name (quatsync_env.scenarios)"})
+    override: list[str] = field(
+        default_factory=list, metadata={"help": "SyncConfig overrides key=value (JSON values), e.g. max_steps=1000"}
+    )
+    eval_override: list[str] = field(
+        default_factory=list, metadata={"help": "extra overrides for the evaluation env only"}
+    )
+    total_timesteps: int = field(default=2_000_000, metadata={"help": "agent-steps (slots x control periods)"})
+    n_copies: int = field(default=16, metadata={"help": "environment copies; slots = n_copies x N agents"})
+    seed: int = field(default=1, metadata={"help": "seed of SB3, torch and the environments"})
+    frame_stack: int = field(default=4, metadata={"help": "observations stacked (1 = memoryless)"})
+    frame_diff: bool = field(
+        default=False, metadata={"help": "append (o_t - o_{t-1}) / dt to each frame (a linear map of a 2-stack)"}
+    )
+    recurrent: bool = field(default=False, metadata={"help": "RecurrentPPO with an LSTM policy (sb3-contrib)"})
+    normalize_reward: bool = field(default=True, metadata={"help": "VecNormalize the rewards"})
+    normalize_obs: bool = field(default=False, metadata={"help": "VecNormalize the observations"})
+    n_steps: int = field(default=64, metadata={"help": "rollout length per slot"})
+    batch_size: int = field(default=1024, metadata={"help": "minibatch size"})
+    n_epochs: int = field(default=5, metadata={"help": "PPO epochs per rollout"})
+    learning_rate: float = field(default=3e-4, metadata={"help": "Adam learning rate"})
+    gamma: float = field(default=0.99, metadata={"help": "discount per control period"})
+    gae_lambda: float = field(default=0.95, metadata={"help": "GAE lambda"})
+    clip_range: float = field(default=0.2, metadata={"help": "PPO clip range"})
+    ent_coef: float = field(default=0.0, metadata={"help": "entropy bonus"})
+    log_std_init: float = field(default=-1.0, metadata={"help": "initial log std of the Gaussian policy"})
+    net_arch: list[str] = field(default_factory=lambda: ["128", "128"], metadata={"help": "hidden layer sizes"})
+    eval_freq: int = field(default=200_000, metadata={"help": "evaluate every this many agent-steps (0 = never)"})
+    eval_copies: int = field(default=4, metadata={"help": "copies of the evaluation env (one episode per slot)"})
+    checkpoint_freq: int = field(default=500_000, metadata={"help": "checkpoint every this many agent-steps"})
+    run_dir: str | None = field(default=None, metadata={"help": "explicit run folder (must not exist)"})
+    runs_root: str = field(default="runs", metadata={"help": "parent of auto-named run folders"})
+    resume: str | None = field(default=None, metadata={"help": "run folder to continue from its latest checkpoint"})
+    torch_threads: int = field(default=1, metadata={"help": "torch.set_num_threads (1 is fastest at these sizes)"})
+    progress_bar: bool = field(default=True, metadata={"help": "tqdm/rich progress bar"})
+    verbose: int = field(default=0, metadata={"help": "SB3 verbosity"})
+
+
+def _prepare(args, algo: str):
+    """Config, run folder, train and eval envs (shared by PPO and SAC)."""
+    resumed_from = None
+    if args.resume is not None:
+        meta = common.read_config_json(args.resume)
+        if meta["algo"] != algo:
+            raise ValueError(f"--resume {args.resume!r} is a {meta['algo']} run, not {algo}")
+        # the resumed run keeps the original settings; only the budget and bookkeeping change
+        keep = {"total_timesteps", "run_dir", "runs_root", "resume", "progress_bar", "verbose", "torch_threads"}
+        known = {f.name for f in dataclasses.fields(args)}
+        args = dataclasses.replace(args, **{k: v for k, v in meta["args"].items() if k in known and k not in keep})
+        from quatsync_env.config import SyncConfig
+
+        config = SyncConfig.from_dict(meta["sync_config"])
+        ckpt, vn, n_done = common.latest_checkpoint(args.resume)
+        resumed_from = {"run_dir": str(args.resume), "checkpoint": str(ckpt), "timesteps": n_done}
+    else:
+        config = common.make_config(args.scenario, args.override)
+        ckpt = vn = None
+    eval_config = config.replace(**common.parse_overrides(args.eval_override)) if args.eval_override else config
+    run_dir = common.new_run_dir(
+        args.runs_root,
+        algo + ("_lstm" if getattr(args, "recurrent", False) else ""),
+        args.scenario,
+        args.seed,
+        args.run_dir,
+    )
+    common.write_config_json(
+        run_dir, algo, args, config, eval_sync_config=eval_config.to_dict(), resumed_from=resumed_from
+    )
+    common.set_torch_threads(args.torch_threads)
+    gamma = getattr(args, "gamma", 0.99)
+    env = common.build_env(
+        config,
+        args.n_copies,
+        args.seed,
+        args.frame_stack,
+        args.normalize_reward,
+        args.normalize_obs,
+        gamma,
+        vecnormalize_path=vn,
+        frame_diff=args.frame_diff,
+    )
+    eval_env = common.build_env(
+        eval_config,
+        args.eval_copies,
+        args.seed + 1_000_003,
+        args.frame_stack,
+        args.normalize_reward,
+        args.normalize_obs,
+        gamma,
+        training=False,
+        frame_diff=args.frame_diff,
+    )
+    return args, config, eval_config, run_dir, env, eval_env, ckpt, resumed_from
+
+
+def _callbacks(args, run_dir: Path, env, eval_env, n_agents: int):
+    from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
+
+    class SaveVecNormalizeOnBest(BaseCallback):
+        def _on_step(self) -> bool:
+            vn = self.model.get_vec_normalize_env()
+            if vn is not None:
+                vn.save(str(run_dir / "best_vecnormalize.pkl"))
+            return True
+
+    n_slots = env.num_envs
+    cbs = [
+        CheckpointCallback(
+            save_freq=max(args.checkpoint_freq // n_slots, 1),
+            save_path=str(run_dir / "checkpoints"),
+            name_prefix="ckpt",
+            save_vecnormalize=True,
+        )
+    ]
+    if args.eval_freq > 0:
+        cbs.append(
+            EvalCallback(
+                eval_env,
+                n_eval_episodes=eval_env.num_envs,
+                eval_freq=max(args.eval_freq // n_slots, 1),
+                log_path=str(run_dir / "eval"),
+                best_model_save_path=str(run_dir),
+                deterministic=True,
+                callback_on_new_best=SaveVecNormalizeOnBest(),
+                verbose=0,
+            )
+        )
+    return cbs
+
+
+def _finish(model, run_dir: Path, args, t0: float, steps_before: int, algo: str = ALGO) -> Path:
+    model.save(str(run_dir / "final_model.zip"))
+    vn = model.get_vec_normalize_env()
+    if vn is not None:
+        vn.save(str(run_dir / "vecnormalize.pkl"))
+    wall = time.time() - t0
+    done = model.num_timesteps - steps_before
+    with open(run_dir / "timing.txt", "x") as fh:
+        fh.write(f"wall_s {wall:.1f}\nagent_steps {done}\nagent_steps_per_s {done / max(wall, 1e-9):.0f}\n")
+    print(f"[{algo}] run folder: {run_dir} ({done} agent-steps in {wall:.0f} s)")
+    return run_dir
+
+
+def train(args: Args) -> Path:
+    t0 = time.time()
+    args, config, _eval_config, run_dir, env, eval_env, ckpt, _resumed = _prepare(args, ALGO)
+    if args.recurrent:
+        from sb3_contrib import RecurrentPPO as Algo
+
+        policy = "MlpLstmPolicy"
+    else:
+        from stable_baselines3 import PPO as Algo
+
+        policy = "MlpPolicy"
+    net = [int(x) for x in args.net_arch]
+    if ckpt is not None:
+        model = Algo.load(str(ckpt), env=env, device="cpu", tensorboard_log=str(run_dir / "tb"))
+        steps_before = model.num_timesteps
+        remaining = max(args.total_timesteps - steps_before, 0)
+        reset = False
+    else:
+        model = Algo(
+            policy,
+            env,
+            n_steps=args.n_steps,
+            batch_size=args.batch_size,
+            n_epochs=args.n_epochs,
+            learning_rate=args.learning_rate,
+            gamma=args.gamma,
+            gae_lambda=args.gae_lambda,
+            clip_range=args.clip_range,
+            ent_coef=args.ent_coef,
+            policy_kwargs={"net_arch": net, "log_std_init": args.log_std_init},
+            tensorboard_log=str(run_dir / "tb"),
+            seed=args.seed,
+            device="cpu",
+            verbose=args.verbose,
+        )
+        steps_before, remaining, reset = 0, args.total_timesteps, True
+    cbs = _callbacks(args, run_dir, env, eval_env, config.n_agents)
+    model.learn(
+        total_timesteps=remaining,
+        callback=cbs,
+        progress_bar=args.progress_bar,
+        reset_num_timesteps=reset,
+        tb_log_name=ALGO,
+    )
+    return _finish(model, run_dir, args, t0, steps_before)
+
+
+def main(argv: list[str] | None = None) -> Path:
+    args = common.parse_args(Args, argv, __doc__.splitlines()[0])
+    return train(args)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,102 @@
+"""SAC with one shared policy over every agent of every copy. ``python -m train.sac --help``.
+
+Off-policy: every control period adds ``n_copies * N`` transitions to the replay buffer; with
+``train_freq=1`` and ``gradient_steps`` updates per period. Same run folder as :mod:`train.ppo`.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from . import common
+from .ppo import _callbacks, _finish, _prepare
+
+
+@dataclass
+class Args:
+    scenario: str = field(default="default", metadata={"help": "scenario name (quatsync_env.scenarios)"})
+    override: list[str] = field(default_factory=list, metadata={"help": "SyncConfig overrides key=value (JSON)"})
+    eval_override: list[str] = field(
+        default_factory=list, metadata={"help": "extra overrides for the evaluation env only"}
+    )
+    total_timesteps: int = field(default=500_000, metadata={"help": "agent-steps (slots x control periods)"})
+    n_copies: int = field(default=4, metadata={"help": "environment copies; slots = n_copies x N agents"})
+    seed: int = field(default=1, metadata={"help": "seed of SB3, torch and the environments"})
+    frame_stack: int = field(default=4, metadata={"help": "observations stacked (1 = memoryless)"})
+    frame_diff: bool = field(
+        default=False, metadata={"help": "append (o_t - o_{t-1}) / dt to each frame (a linear map of a 2-stack)"}
+    )
+    normalize_reward: bool = field(default=True, metadata={"help": "VecNormalize the rewards"})
+    normalize_obs: bool = field(default=False, metadata={"help": "VecNormalize the observations"})
+    buffer_size: int = field(default=300_000, metadata={"help": "replay buffer size (transitions)"})
+    learning_starts: int = field(default=10_000, metadata={"help": "transitions before learning starts"})
+    batch_size: int = field(default=512, metadata={"help": "minibatch size"})
+    gradient_steps: int = field(default=2, metadata={"help": "gradient steps per control period"})
+    learning_rate: float = field(default=3e-4, metadata={"help": "Adam learning rate"})
+    gamma: float = field(default=0.99, metadata={"help": "discount per control period"})
+    tau: float = field(default=0.005, metadata={"help": "target network soft-update rate"})
+    net_arch: list[str] = field(default_factory=lambda: ["128", "128"], metadata={"help": "hidden layer sizes"})
+    eval_freq: int = field(default=100_000, metadata={"help": "evaluate every this many agent-steps (0 = never)"})
+    eval_copies: int = field(default=4, metadata={"help": "copies of the evaluation env (one episode per slot)"})
+    checkpoint_freq: int = field(default=200_000, metadata={"help": "checkpoint every this many agent-steps"})
+    run_dir: str | None = field(default=None, metadata={"help": "explicit run folder (must not exist)"})
+    runs_root: str = field(default="runs", metadata={"help": "parent of auto-named run folders"})
+    resume: str | None = field(default=None, metadata={"help": "run folder to continue from its latest checkpoint"})
+    torch_threads: int = field(default=1, metadata={"help": "torch.set_num_threads"})
+    progress_bar: bool = field(default=True, metadata={"help": "tqdm/rich progress bar"})
+    verbose: int = field(default=0, metadata={"help": "SB3 verbosity"})
+
+
+ALGO = "sac"
+
+
+def train(args: Args) -> Path:
+    from stable_baselines3 import SAC
+
+    t0 = time.time()
+    args, config, _eval_config, run_dir, env, eval_env, ckpt, _resumed = _prepare(args, ALGO)
+    if ckpt is not None:
+        # the replay buffer is not checkpointed (size); SAC refills it after resuming
+        model = SAC.load(str(ckpt), env=env, device="cpu", tensorboard_log=str(run_dir / "tb"))
+        steps_before = model.num_timesteps
+        remaining, reset = max(args.total_timesteps - steps_before, 0), False
+    else:
+        model = SAC(
+            "MlpPolicy",
+            env,
+            buffer_size=args.buffer_size,
+            learning_starts=args.learning_starts,
+            batch_size=args.batch_size,
+            gradient_steps=args.gradient_steps,
+            train_freq=1,
+            learning_rate=args.learning_rate,
+            gamma=args.gamma,
+            tau=args.tau,
+            policy_kwargs={"net_arch": [int(x) for x in args.net_arch]},
+            tensorboard_log=str(run_dir / "tb"),
+            seed=args.seed,
+            device="cpu",
+            verbose=args.verbose,
+        )
+        steps_before, remaining, reset = 0, args.total_timesteps, True
+    cbs = _callbacks(args, run_dir, env, eval_env, config.n_agents)
+    model.learn(
+        total_timesteps=remaining,
+        callback=cbs,
+        progress_bar=args.progress_bar,
+        reset_num_timesteps=reset,
+        tb_log_name=ALGO,
+    )
+    return _finish(model, run_dir, args, t0, steps_before, algo=ALGO)
+
+
+def main(argv: list[str] | None = None) -> Path:
+    args = common.parse_args(Args, argv, __doc__.splitlines()[0])
+    return train(args)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
