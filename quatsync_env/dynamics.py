@@ -8,10 +8,17 @@ advanced by ``substeps`` classical RK4 steps, each followed by a projection of `
 sphere. The projection changes the solution by O(h^5) per step, so the scheme stays fourth order
 (measured in ``tests/test_dynamics.py``) and ``|Q| = 1`` holds to rounding at every step.
 
-Measured accuracy (tests/test_dynamics.py), dt = 0.01 s, one substep, paper inertia:
-constant-torque trajectory over 10 s against ``solve_ivp`` (DOP853, rtol 1e-12): max quaternion
-error below 1e-10; torque-free motion over 10 s at |w| ~ 1 rad/s: relative drift of kinetic
-energy and inertial angular momentum below 1e-9.
+Measured accuracy (``pytest -s tests/test_dynamics.py`` prints these), dt = 0.01 s, one substep:
+
+- constant torque, 10 s, two bodies (paper J and a non-diagonal J), |w| between 0.8 and 1.9 rad/s,
+  against ``solve_ivp`` (DOP853, rtol 1e-12, atol 1e-14; its own error ~1.6e-12): max error over the
+  trajectory 2.7e-10 in ``Q`` and 4.5e-10 rad/s in ``omega`` (1.7e-11 and 2.8e-11 with 2 substeps);
+- torque-free motion, 10 s, |w| = 1 rad/s: relative drift of the inertial angular momentum
+  ``R J w`` 2.6e-11 and of the kinetic energy 6.6e-13 with the paper's J; up to 3.9e-10 and 1.9e-11
+  for non-diagonal J with principal moments 5x apart;
+- observed order of convergence 4.04 and 4.01 (global error at t = 2 s, |w| ~ 3 rad/s, h = 0.04,
+  0.02, 0.01 s: 5.1e-6, 3.1e-7, 1.9e-8);
+- ``| |Q| - 1 | < 1e-12`` after 10^5 steps (1000 s) at rates up to 5 rad/s (measured 2.2e-16).
 
 All functions are batched over any leading shape; ``inertia`` (N, 3, 3) broadcasts against
 ``omega`` (..., N, 3).
