@@ -42,7 +42,10 @@ def _as_float_array(name: str, value: Any) -> NDArray:
 
 
 def check_quaternions(name: str, value: Any, shape: tuple[int, ...], tol: float = 1e-6) -> NDArray:
-    """Validate quaternions of a given shape (last axis 4) and return them renormalised."""
+    """Validate quaternions of a given shape (last axis 4) and return them renormalised.
+
+    Entries must have norm 1 within ``tol``; those off by more than rounding are divided by their norm.
+    """
     arr = _as_float_array(name, value)
     if arr.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
@@ -54,7 +57,9 @@ def check_quaternions(name: str, value: Any, shape: tuple[int, ...], tol: float 
             f"{name} must hold unit quaternions [q, eta] (scalar last); entry {tuple(int(i) for i in idx)} "
             f"has norm {np.atleast_1d(norms)[tuple(idx)]:.6g}"
         )
-    return arr / norms[..., None]
+    # entries already unit to rounding are kept bit for bit, so explicit initial conditions are exact
+    keep = np.abs(norms - 1.0) <= 4.0 * np.finfo(np.float64).eps
+    return np.where(keep[..., None], arr, arr / norms[..., None])
 
 
 def check_omega(name: str, value: Any, n_agents: int) -> NDArray:
