@@ -248,8 +248,12 @@ class SyncConfig:
             set_(self, "quat_d", _readonly(check_quaternions("quat_d", self.quat_d, (4,))))
         if self.aux_quat0 is not None:
             set_(self, "aux_quat0", _readonly(check_quaternions("aux_quat0", self.aux_quat0, (n, 4))))
-        if self.controller_gains is not None and not isinstance(self.controller_gains, Mapping):
-            raise ValueError(f"controller_gains must be a mapping or None, got {self.controller_gains!r}")
+        if self.controller_gains is not None:
+            if not isinstance(self.controller_gains, Mapping):
+                raise ValueError(f"controller_gains must be a mapping or None, got {self.controller_gains!r}")
+            # a copy, so that editing the caller's dict later does not change this frozen config
+            # (a MappingProxyType would be read-only but cannot be pickled, and configs must be)
+            set_(self, "controller_gains", dict(self.controller_gains))
 
     # ------------------------------------------------------------------------------------
     @property

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
+import pickle
 
 import gymnasium
 import numpy as np
@@ -179,3 +181,13 @@ def test_to_dict_from_dict_round_trip_through_json(name):
         else:
             assert a == b, f.name
     assert c2.graph_obj.n_edges == c.graph_obj.n_edges
+
+
+@pytest.mark.parametrize("name", sorted(_configs_for_round_trip()))
+def test_configs_pickle_and_deepcopy(name):
+    """Configs travel to subprocesses (SubprocVecEnv, multiprocessing): pickle must round-trip."""
+    c = _configs_for_round_trip()[name]
+    c2 = pickle.loads(pickle.dumps(c))
+    assert json.dumps(c2.to_dict()) == json.dumps(c.to_dict())
+    assert c2.graph_obj.edges.tolist() == c.graph_obj.edges.tolist()
+    assert json.dumps(copy.deepcopy(c).to_dict()) == json.dumps(c.to_dict())
