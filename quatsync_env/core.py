@@ -20,13 +20,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from . import so3
+from . import _fast, so3
 from .config import SyncConfig, check_omega, check_quaternions
 from .dynamics import integrate, kinetic_energy
 from .measurements import add_noise, body_vectors
 from .rewards import angles_to_reference, edge_angles, edge_terms, leader_term
 
 RESET_OPTION_KEYS = ("quat", "omega", "quat_d")
+BACKENDS = ("auto", "numba", "numpy")
 
 
 @dataclass(frozen=True)
@@ -93,6 +94,14 @@ class ObsLayout:
         return out
 
 
+def _writable_c(a: NDArray) -> NDArray:
+    """``a`` itself if it is a writable C-contiguous float64 array, else such a copy (one kernel signature)."""
+    f = a.flags
+    if a.dtype == np.float64 and f.c_contiguous and f.writeable:
+        return a
+    return np.array(a, dtype=np.float64, order="C")
+
+
 def agent_name(i: int) -> str:
     return f"agent_{i}"
 
@@ -103,9 +112,13 @@ class Simulator:
     Args:
         config: the scenario.
         n_envs: number B of independent environment copies.
+        backend: how :meth:`step` computes: ``"numba"`` (the fused compiled kernel of
+            :mod:`quatsync_env._fast`), ``"numpy"`` (the plain reference path built from
+            ``dynamics.integrate``, ``rewards`` and ``_observe``) or ``"auto"`` (numba when importable).
+            Both give the same results to rounding (``tests/test_fast_path.py``: 1e-12).
     """
 
-    def __init__(self, config: SyncConfig, n_envs: int = 1) -> None:
+    def __init__(self, config: SyncConfig, n_envs: int = 1, backend: str = "auto") -> None:
         if not isinstance(config, SyncConfig):
             raise TypeError(f"config must be a SyncConfig, got {type(config).__name__}")
         if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
@@ -135,6 +148,24 @@ class Simulator:
         self.obs = np.zeros((B, N, self.obs_dim))
         self._rngs: list[np.random.Generator] | None = None
         self._has_reset = np.zeros(B, dtype=bool)
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if backend == "numba" and not _fast.AVAILABLE:
+            raise ValueError("backend='numba' needs the numba package, which is not importable")
+        if backend == "auto":
+            backend = "numba" if _fast.AVAILABLE else "numpy"
+        self.backend = backend
+        # constant inputs of the fused kernel, packed once
+        self._fast_params = _fast.params_vector(config)
+        # (writable C-contiguous copies, so that the kernel compiles for one signature only)
+        self._fast_edges = np.array(self.graph.edges, dtype=np.int64).reshape(-1, 2)
+        self._fast_nbr = np.array(self.graph.neighbor_index, dtype=np.int64)
+        self._fast_mask = np.array(self._nbr_mask, dtype=np.float64)
+        self._fast_weights = np.array(config.reward_vector_weights, dtype=np.float64)
+        self._fast_ref = np.array(config.ref_vectors, dtype=np.float64)
+        self._fast_inertia = np.array(self.inertia, dtype=np.float64)
+        self._fast_inertia_inv = np.array(self.inertia_inv, dtype=np.float64)
+        self._fast_leader_flag = np.array(self._leader_flag, dtype=np.float64)
 
     # ----------------------------------------------------------------------------------------
     # seeding and reset
@@ -272,6 +303,8 @@ class Simulator:
             missing = np.flatnonzero(~self._has_reset)
             raise RuntimeError(f"step() called before reset() (environment copies {missing.tolist()})")
         action = self.check_action(action)
+        if self.backend == "numba":
+            return self._step_fast(action)
         clipped_mask = np.abs(action) > 1.0
         if clipped_mask.any():
             action = np.clip(action, -1.0, 1.0)
@@ -287,6 +320,57 @@ class Simulator:
         info["clipped"] = clipped_mask.sum(axis=-1)
         truncated = self.steps >= self.horizon
         return self.obs, reward, truncated, info
+
+    def _step_fast(self, action: NDArray) -> tuple[NDArray, NDArray, NDArray, dict[str, NDArray]]:
+        """:meth:`step` through the fused kernel; same outputs, same info keys in the same order."""
+        cfg = self.config
+        B, N, m = self.n_envs, self.n_agents, cfg.n_vectors
+        quat, omega = np.empty_like(self.quat), np.empty_like(self.omega)
+        bvec = np.empty((B, N, m, 3))
+        obs = np.empty((B, N, self.obs_dim))
+        agent_out = np.empty((_fast.N_AGENT_OUT, B, N))
+        copy_out = np.zeros((_fast.N_COPY_OUT, B))
+        clipped = np.empty((B, N), dtype=np.int64)
+        _fast.step_kernel(
+            _writable_c(self.quat),
+            _writable_c(self.omega),
+            _writable_c(action),
+            self._fast_inertia,
+            self._fast_inertia_inv,
+            self._fast_params,
+            self._fast_edges,
+            self._fast_nbr,
+            self._fast_mask,
+            self._fast_leader_flag,
+            self._fast_ref,
+            self._fast_weights,
+            _writable_c(self.quat_d),
+            quat,
+            omega,
+            bvec,
+            obs,
+            agent_out,
+            copy_out,
+            clipped,
+        )
+        self.quat, self.omega = quat, omega
+        self.steps += 1
+        if cfg.measurement_noise_std > 0.0:
+            obs = self._observe(None, bvec)  # noise drawn from each copy's generator, as the plain path does
+        self.obs = obs
+        info: dict[str, NDArray] = {}
+        if cfg.leader_follower:
+            info["leader_angle_deg"] = copy_out[_fast.C_LEADER_ANGLE]
+            info["max_angle_to_ref_deg"] = copy_out[_fast.C_MAX_REF]
+        info["reward_attitude"] = agent_out[_fast.A_ATT]
+        info["reward_leader"] = agent_out[_fast.A_LEAD]
+        info["reward_kinetic"] = agent_out[_fast.A_KIN]
+        info["reward_effort"] = agent_out[_fast.A_EFF]
+        info["max_edge_angle_deg"] = copy_out[_fast.C_MAX_EDGE]
+        info["max_omega"] = copy_out[_fast.C_MAX_OMEGA]
+        info["clipped"] = clipped
+        truncated = self.steps >= self.horizon
+        return obs, agent_out[_fast.A_REWARD], truncated, info
 
     def check_action(self, action: Any) -> NDArray:
         """Validate a (B, N, 3) action array: shape, numeric, finite (naming the bad agent)."""

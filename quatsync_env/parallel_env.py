@@ -79,6 +79,24 @@ def per_agent_info(info: dict[str, NDArray], b: int, i: int) -> dict[str, Any]:
     return out
 
 
+def per_agent_infos(info: dict[str, NDArray], b: int) -> list[dict[str, Any]]:
+    """``[per_agent_info(info, b, i) for i in range(N)]``, converting each array once (the step's hot path)."""
+    keys = list(info)
+    columns = []
+    n = None
+    for v in info.values():
+        if v.ndim == 2:
+            row = v[b]
+            n = row.shape[0]
+            columns.append(row.tolist() if v.dtype.kind in "iuf" else [float(x) for x in row.tolist()])
+        else:
+            columns.append(float(v[b]))
+    if n is None:
+        raise ValueError("info holds no per-agent (B, N) array")
+    columns = [c if isinstance(c, list) else [c] * n for c in columns]
+    return [dict(zip(keys, vals, strict=True)) for vals in zip(*columns, strict=True)]
+
+
 class QuatSyncParallelEnv(ParallelEnv):
     __doc__ = __doc__
 
@@ -127,10 +145,11 @@ class QuatSyncParallelEnv(ParallelEnv):
         obs, reward, truncated, info = self.sim.step(action)
         trunc = bool(truncated[0])
         observations = self._obs_dict(obs)
-        rewards = {a: float(reward[0, i]) for a, i in self._index.items()}
-        terminations = {a: False for a in self.agents}
-        truncations = {a: trunc for a in self.agents}
-        infos = {a: per_agent_info(info, 0, i) for a, i in self._index.items()}
+        # possible_agents is in index order, so zip replaces the per-agent indexing of _index
+        rewards = dict(zip(self.possible_agents, reward[0].tolist(), strict=True))
+        terminations = dict.fromkeys(self.agents, False)
+        truncations = dict.fromkeys(self.agents, trunc)
+        infos = dict(zip(self.possible_agents, per_agent_infos(info, 0), strict=True))
         if trunc:
             self.agents = []
         return observations, rewards, terminations, truncations, infos
@@ -144,6 +163,15 @@ class QuatSyncParallelEnv(ParallelEnv):
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ValueError(f"actions missing for agent(s) {missing}")
+        if len(actions) == len(self.possible_agents):
+            # fast path: one conversion for all agents; anything unusual falls through to the
+            # per-agent loop below, which validates each action and names the bad one
+            try:
+                arr = np.array([actions[a] for a in self.possible_agents], dtype=np.float64)
+            except (TypeError, ValueError):
+                arr = None
+            if arr is not None and arr.shape == (self.config.n_agents, 3) and np.isfinite(arr).all():
+                return arr[None]
         out = np.zeros((1, self.config.n_agents, 3))
         for a, act in actions.items():
             try:
@@ -158,8 +186,7 @@ class QuatSyncParallelEnv(ParallelEnv):
         return out
 
     def _obs_dict(self, obs: NDArray) -> dict[str, NDArray]:
-        o = obs[0].astype(np.float32)
-        return {a: o[i] for a, i in self._index.items()}
+        return dict(zip(self.possible_agents, obs[0].astype(np.float32), strict=True))
 
     def state(self) -> NDArray:
         """The true global state ``[quat (N x 4, scalar last), omega (N x 3)]``, float64."""

@@ -1,0 +1,458 @@
+"""Throughput of every front end against a peer, in one run: ``python -m quatsync_env.benchmark``.
+
+Measures, each as the best of ``--repeats`` timed windows of about ``--budget`` seconds (the best,
+not the mean, because the machine is shared and interference only ever slows a window down):
+
+- the PettingZoo ``parallel_env`` with N = 10 (dict API): env-steps/s;
+- the Gymnasium env ``QuatSync-v0``: steps/s;
+- the batched core ``Simulator`` at B = 1, 64, 1024 copies x N = 10: agent-steps/s, and at
+  N = 100 and N = 1000 (``graph="random_tree"``): cost per agent-step [ns]; each also through the
+  plain-numpy reference path (``backend="numpy"``) for comparison;
+- the SB3 VecEnv adapter (``train.vec_env.make_vec_env``) at 64 copies and its overhead over the bare core;
+- the batched velocity-free controller (``baselines.VelocityFreeController.act_batch``): cost per agent-step;
+- the peer, PettingZoo's MPE2 ``simple_spread_v4`` with N = 10 and continuous actions: env-steps/s
+  and agent-steps/s (``max_cycles`` is set high so its resets, slow in MPE2, hardly count);
+- the ratios of ours to the peer and the peak memory at B = 4096, N = 10 (tracemalloc, which
+  tracks numpy's array allocations, over construction, reset and steps);
+- the numba kernel's compile time (fresh cache) and load time (warm cache), in subprocesses.
+
+Random actions are drawn before timing (a pool cycled through, antithetic so that it has zero mean
+and never spins the bodies up); copies are reset when they truncate, as a training loop would.
+A component whose module is missing (adapter, controller, peer) is reported as ``n/a``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+import tracemalloc
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from .config import SyncConfig
+from .core import Simulator
+
+TARGETS = {
+    "parallel_env_vs_peer": 20.0,  # ParallelEnv env-steps/s over MPE2's env-steps/s, at least
+    "core_b1024_vs_peer": 1000.0,  # core agent-steps/s at B=1024, N=10 over MPE2's agent-steps/s, at least
+    "adapter_overhead": 0.20,  # 1 - adapter/core agent-steps/s at 64 copies, at most
+    "flatness_n1000_vs_n10": 2.0,  # ns per agent-step at N=1000 over N=10, "roughly flat": at most
+    "memory_b4096_mb": 200.0,  # peak MB at B=4096, N=10, at most
+}
+
+
+def window_rate(step: Callable[[int], None], budget: float, start: int = 0, min_iters: int = 3) -> tuple[float, int]:
+    """Calls per second of ``step(k)``, k = start, start + 1, ..., over a window of ~``budget`` s;
+    returns (rate, next k)."""
+    n = 0
+    k = start
+    t0 = time.perf_counter()
+    t = t0
+    while n < min_iters or t - t0 < budget:
+        step(k)
+        k += 1
+        n += 1
+        if n % 8 == 0 or n <= min_iters:
+            t = time.perf_counter()
+    return n / (time.perf_counter() - t0), k
+
+
+def best_rates(steps: dict[str, Callable[[int], None]], budget: float, repeats: int) -> dict[str, float]:
+    """Best calls/s of each ``steps[name]`` over ``repeats`` rounds; each round times every entry
+    once in turn, so that a burst of load from other processes hits all of them alike."""
+    for step in steps.values():
+        step(0)  # warm-up: numba cache load, first allocations
+    best = dict.fromkeys(steps, 0.0)
+    nxt = dict.fromkeys(steps, 1)
+    for _ in range(repeats):
+        for name, step in steps.items():
+            rate, nxt[name] = window_rate(step, budget, nxt[name])
+            best[name] = max(best[name], rate)
+    return best
+
+
+def best_rate(step: Callable[[int], None], budget: float, repeats: int) -> float:
+    """:func:`best_rates` of a single entry."""
+    return best_rates({"x": step}, budget, repeats)["x"]
+
+
+def _antithetic(rng: np.random.Generator, shape: tuple[int, ...], pool: int) -> np.ndarray:
+    half = rng.uniform(-1.0, 1.0, (pool // 2,) + shape)
+    return np.concatenate((half, -half))
+
+
+# ------------------------------------------------------------------------------------------------
+# Each make_* builds one front end and returns ``step(k)`` (one call = one env step of every copy),
+# or None when the component is not importable.
+Step = Callable[[int], None]
+
+
+def make_parallel_env(backend: str = "auto") -> Step:
+    """``quatsync_env.parallel_env()`` (N = 10, dict API); ``backend`` selects the core's path."""
+    from . import parallel_env
+
+    env = parallel_env()
+    if backend != "auto":
+        env.sim.backend = backend
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    pool = _antithetic(rng, (env.config.n_agents, 3), 64).astype(np.float32)
+    acts = [dict(zip(env.possible_agents, p, strict=True)) for p in pool]
+
+    def step(k: int) -> None:
+        env.step(acts[k % len(acts)])
+        if not env.agents:
+            env.reset()
+
+    return step
+
+
+def make_gym_env() -> Step:
+    """``gymnasium.make("QuatSync-v0")`` (N = 10, centralised), unwrapped of the checker wrappers
+    ``make`` adds (they validate every step and are not part of the env)."""
+    import gymnasium
+
+    env = gymnasium.make("QuatSync-v0").unwrapped
+    env.reset(seed=0)
+    rng = np.random.default_rng(1)
+    pool = _antithetic(rng, env.action_space.shape, 64).astype(np.float32)
+
+    def step(k: int) -> None:
+        _, _, term, trunc, _ = env.step(pool[k % len(pool)])
+        if term or trunc:
+            env.reset()
+
+    return step
+
+
+def make_core(n_envs: int, config: SyncConfig, backend: str = "auto") -> Step:
+    """``Simulator(config, n_envs).step``, resetting copies that truncate."""
+    sim = Simulator(config, n_envs=n_envs, backend=backend)
+    sim.reset(seed=0)
+    rng = np.random.default_rng(2)
+    pool = _antithetic(rng, (n_envs, config.n_agents, 3), 8 if n_envs * config.n_agents > 5000 else 64)
+
+    def step(k: int) -> None:
+        _, _, trunc, _ = sim.step(pool[k % len(pool)])
+        if trunc.any():
+            sim.reset(env_indices=np.flatnonzero(trunc))
+
+    return step
+
+
+def make_adapter(n_copies: int, config: SyncConfig) -> Step | None:
+    """The SB3 VecEnv adapter (``step_async`` + ``step_wait``, auto-reset inside)."""
+    try:
+        from train.vec_env import make_vec_env
+    except ImportError:
+        return None
+    venv = make_vec_env(config, n_copies, seed=0)
+    venv.reset()
+    rng = np.random.default_rng(3)
+    pool = _antithetic(rng, (venv.num_envs, 3), 64).astype(np.float32)
+
+    def step(k: int) -> None:
+        venv.step_async(pool[k % len(pool)])
+        venv.step_wait()
+
+    return step
+
+
+def make_controller(n_envs: int) -> Step | None:
+    """``VelocityFreeController(...).act_batch`` on the paper's leaderless scenario."""
+    try:
+        from baselines import VelocityFreeController
+    except ImportError:
+        return None
+    import warnings
+
+    from .scenarios import paper_leaderless
+
+    cfg = paper_leaderless()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the paper's gains give repeated eigenvalues (FACTS.md)
+        ctrl = VelocityFreeController(cfg, n_envs=n_envs)
+    sim = Simulator(cfg.replace(init_quat=None, init_omega=None), n_envs=n_envs)
+    obs = sim.reset(seed=0)  # realistic observations; the controller's cost does not depend on them
+
+    def step(k: int) -> None:
+        ctrl.act_batch(obs)
+
+    return step
+
+
+def make_peer(n_agents: int = 10) -> Step | None:
+    """MPE2 ``simple_spread_v4`` (continuous actions, parallel API)."""
+    try:
+        from mpe2 import simple_spread_v4
+    except ImportError:
+        return None
+    env = simple_spread_v4.parallel_env(N=n_agents, continuous_actions=True, max_cycles=100_000)
+    env.reset(seed=0)
+    for a in env.possible_agents:
+        env.action_space(a).seed(0)
+    acts = [{a: env.action_space(a).sample() for a in env.possible_agents} for _ in range(64)]
+
+    def step(k: int) -> None:
+        env.step(acts[k % len(acts)])
+        if not env.agents:
+            env.reset()
+
+    return step
+
+
+def peak_memory_mb(n_envs: int = 4096, n_steps: int = 5) -> float:
+    """Peak traced allocation [MB] (tracemalloc sees numpy's data buffers) of building a
+    ``Simulator(SyncConfig(), n_envs)``, resetting it and stepping it ``n_steps`` times."""
+    cfg = SyncConfig()
+    action = np.zeros((n_envs, cfg.n_agents, 3))
+    tracemalloc.start()
+    try:
+        sim = Simulator(cfg, n_envs=n_envs)
+        sim.reset(seed=0)
+        for _ in range(n_steps):
+            sim.step(action)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    return peak / 2**20
+
+
+_COMPILE_SNIPPET = """
+import time, numpy as np
+t0 = time.perf_counter()
+from quatsync_env.core import Simulator
+from quatsync_env.config import SyncConfig
+sim = Simulator(SyncConfig(), n_envs=2, backend="numba")
+sim.reset(seed=0)
+t1 = time.perf_counter()
+sim.step(np.zeros((2, 10, 3)))
+print(time.perf_counter() - t1)
+"""
+
+
+def compile_times() -> tuple[float | None, float | None]:
+    """(first step with an empty numba cache, first step with a warm cache) [s], in subprocesses."""
+    from . import _fast
+
+    if not _fast.AVAILABLE:
+        return None, None
+    out = []
+    with tempfile.TemporaryDirectory() as d:
+        env = dict(os.environ, NUMBA_CACHE_DIR=d)
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+        for _ in range(2):
+            r = subprocess.run(
+                [sys.executable, "-c", _COMPILE_SNIPPET], env=env, capture_output=True, text=True, check=True
+            )
+            out.append(float(r.stdout.strip().splitlines()[-1]))
+    return out[0], out[1]
+
+
+# ------------------------------------------------------------------------------------------------
+def machine() -> dict[str, Any]:
+    cpu = platform.processor() or "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        import numba
+
+        numba_version = numba.__version__
+    except ImportError:
+        numba_version = None
+    return {
+        "cpu": cpu,
+        "nproc": os.cpu_count(),
+        "loadavg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "numba": numba_version,
+    }
+
+
+CORE_CASES = ((1, 10), (64, 10), (1024, 10), (1, 100), (100, 100), (1, 1000), (10, 1000))
+CONTROLLER_BATCHES = (1, 64, 1024)
+
+
+def run(budget: float = 0.3, repeats: int = 3, with_compile: bool = True, with_plain: bool = True) -> dict[str, Any]:
+    """Run every measurement; returns a JSON-serialisable dict (see :func:`to_markdown`)."""
+    t_start = time.perf_counter()
+    res: dict[str, Any] = {"machine": machine(), "budget_s": budget, "repeats": repeats}
+    base = SyncConfig()
+    steps: dict[str, Step | None] = {}
+    per_call: dict[str, int] = {}  # agent-steps per call
+
+    def add(name: str, step: Step | None, agents: int) -> None:
+        steps[name] = step
+        per_call[name] = agents
+
+    add("peer", make_peer(10), 10)
+    add("parallel_env", make_parallel_env(), 10)
+    if with_plain:
+        add("parallel_env_numpy", make_parallel_env("numpy"), 10)
+    add("gym_env", make_gym_env(), 10)
+    configs = {}
+    for n_envs, n_agents in CORE_CASES:
+        cfg = base if n_agents == 10 else SyncConfig(n_agents=n_agents, graph="random_tree", graph_seed=0)
+        configs[(n_envs, n_agents)] = cfg
+        add(f"core_B{n_envs}_N{n_agents}", make_core(n_envs, cfg), n_envs * n_agents)
+        if with_plain:
+            add(f"core_B{n_envs}_N{n_agents}_numpy", make_core(n_envs, cfg, "numpy"), n_envs * n_agents)
+    add("adapter_B64", make_adapter(64, base), 64 * 10)
+    for b in CONTROLLER_BATCHES:
+        add(f"controller_B{b}", make_controller(b), b * 10)
+    rates = best_rates({k: v for k, v in steps.items() if v is not None}, budget, repeats)
+    agent_rate = {k: (rates[k] * per_call[k] if k in rates else None) for k in steps}
+
+    res["peer_env_steps_per_s"] = rates.get("peer")
+    res["parallel_env_steps_per_s"] = rates["parallel_env"]
+    res["parallel_env_steps_per_s_numpy"] = rates.get("parallel_env_numpy")
+    res["gym_env_steps_per_s"] = rates["gym_env"]
+    core: dict[str, dict[str, Any]] = {}
+    for (n_envs, n_agents), cfg in configs.items():
+        key = f"B{n_envs}_N{n_agents}"
+        core[key] = {
+            "B": n_envs,
+            "N": n_agents,
+            "max_degree": cfg.graph_obj.max_degree,
+            "obs_dim": Simulator(cfg, 1).obs_dim,
+            "agent_steps_per_s": agent_rate[f"core_{key}"],
+            "agent_steps_per_s_numpy": agent_rate.get(f"core_{key}_numpy"),
+        }
+    res["core"] = core
+    res["adapter_b64_agent_steps_per_s"] = agent_rate["adapter_B64"]
+    res["controller_agent_steps_per_s"] = {f"B{b}": agent_rate[f"controller_B{b}"] for b in CONTROLLER_BATCHES}
+    steps.clear()  # free the front ends before measuring memory
+    res["memory_b4096_mb_tracemalloc"] = peak_memory_mb(4096)
+    if with_compile:
+        res["numba_compile_s"], res["numba_cache_load_s"] = compile_times()
+    res["ratios"] = ratios(res)
+    res["wall_s"] = time.perf_counter() - t_start
+    return res
+
+
+def ratios(res: dict[str, Any]) -> dict[str, float | None]:
+    peer = res.get("peer_env_steps_per_s")
+    core = res["core"]
+    out: dict[str, float | None] = {}
+    out["parallel_env_vs_peer"] = res["parallel_env_steps_per_s"] / peer if peer else None
+    out["gym_env_vs_peer"] = res["gym_env_steps_per_s"] / peer if peer else None
+    out["core_b1024_vs_peer"] = core["B1024_N10"]["agent_steps_per_s"] / (10 * peer) if peer else None
+    ad = res.get("adapter_b64_agent_steps_per_s")
+    out["adapter_overhead"] = 1.0 - ad / core["B64_N10"]["agent_steps_per_s"] if ad else None
+    ns = {k: 1e9 / v["agent_steps_per_s"] for k, v in core.items()}
+    out["flatness_n1000_vs_n10"] = ns["B10_N1000"] / ns["B1024_N10"]
+    out["flatness_n100_vs_n10"] = ns["B100_N100"] / ns["B1024_N10"]
+    out["memory_b4096_mb"] = res["memory_b4096_mb_tracemalloc"]
+    return out
+
+
+def _fmt(x: float | None, spec: str = ",.0f") -> str:
+    return "n/a" if x is None else format(x, spec)
+
+
+def to_markdown(res: dict[str, Any]) -> str:
+    """The result as Markdown tables: throughput, ratios against the targets, machine."""
+    peer = res.get("peer_env_steps_per_s")
+    m = res["machine"]
+    lines = [
+        f"Machine: {m['cpu']}, nproc = {m['nproc']}, load average {_fmt(m['loadavg_1min'], '.2f')} at start; "
+        f"Python {m['python']}, numpy {m['numpy']}, numba {m['numba'] or 'n/a'}. "
+        f"Best of {res['repeats']} windows of {res['budget_s']} s each.",
+        "",
+        "| what | B x N | steps/s | agent-steps/s | ns per agent-step | plain numpy path |",
+        "|---|---|---|---|---|---|",
+    ]
+
+    def row(name: str, bn: str, steps: float | None, n_agents: int, plain: float | None = None) -> None:
+        agent = None if steps is None else steps * n_agents
+        ns = None if agent is None else 1e9 / agent
+        p = "" if plain is None else f"{_fmt(plain * n_agents)} agent-steps/s"
+        lines.append(f"| {name} | {bn} | {_fmt(steps)} | {_fmt(agent)} | {_fmt(ns, ',.1f')} | {p} |")
+
+    row("MPE2 simple_spread_v4 (peer)", "1 x 10", peer, 10)
+    row(
+        "quatsync parallel_env (dict API)",
+        "1 x 10",
+        res["parallel_env_steps_per_s"],
+        10,
+        res.get("parallel_env_steps_per_s_numpy"),
+    )
+    row("quatsync Gymnasium env", "1 x 10", res["gym_env_steps_per_s"], 10)
+    for r in res["core"].values():
+        steps = r["agent_steps_per_s"] / (r["B"] * r["N"])
+        plain = r.get("agent_steps_per_s_numpy")
+        row(
+            f"core Simulator (max degree {r['max_degree']}, obs_dim {r['obs_dim']})",
+            f"{r['B']} x {r['N']}",
+            steps * r["B"],
+            r["N"],
+            None if plain is None else plain / r["N"],
+        )
+    ad = res.get("adapter_b64_agent_steps_per_s")
+    row("SB3 VecEnv adapter", "64 x 10", None if ad is None else ad / 10, 10)
+    for k, v in res["controller_agent_steps_per_s"].items():
+        b = int(k[1:])
+        row("VelocityFreeController.act_batch", f"{b} x 10", None if v is None else v / 10, 10)
+    r = res["ratios"]
+    lines += [
+        "",
+        "| ratio (same run) | value | target |",
+        "|---|---|---|",
+        f"| parallel_env env-steps/s / MPE2 env-steps/s | {_fmt(r['parallel_env_vs_peer'], '.1f')} | >= 20 |",
+        f"| Gymnasium env steps/s / MPE2 env-steps/s | {_fmt(r['gym_env_vs_peer'], '.1f')} | |",
+        f"| core B=1024 agent-steps/s / MPE2 agent-steps/s | {_fmt(r['core_b1024_vs_peer'], ',.0f')} | >= 1000 |",
+        f"| adapter overhead over the bare core, 64 x 10 | "
+        f"{'n/a' if r['adapter_overhead'] is None else format(100 * r['adapter_overhead'], '.1f') + ' %'} | <= 20 % |",
+        f"| ns per agent-step, N=100 (B=100) / N=10 (B=1024) | {r['flatness_n100_vs_n10']:.2f} | ~1 |",
+        f"| ns per agent-step, N=1000 (B=10) / N=10 (B=1024) | {r['flatness_n1000_vs_n10']:.2f} | ~1 |",
+        f"| peak memory B=4096 x N=10 (tracemalloc, MB) | {r['memory_b4096_mb']:.1f} | < 200 |",
+    ]
+    if res.get("numba_compile_s") is not None:
+        lines.append(
+            f"| numba kernel: compile (empty cache) / load (warm cache), s | "
+            f"{res['numba_compile_s']:.2f} / {res['numba_cache_load_s']:.2f} | |"
+        )
+    lines.append(f"\nWall time of the benchmark: {res['wall_s']:.0f} s.")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--budget", type=float, default=0.3, help="seconds per timed window (default 0.3)")
+    ap.add_argument("--repeats", type=int, default=3, help="timed windows per measurement, best kept (default 3)")
+    ap.add_argument("--no-compile", action="store_true", help="skip the numba compile-time subprocesses")
+    ap.add_argument("--no-plain", action="store_true", help="skip the plain-numpy comparison rows")
+    ap.add_argument("--out", help="write the result as JSON (path.json) and Markdown (same stem, .md)")
+    args = ap.parse_args(argv)
+    if args.budget <= 0 or args.repeats < 1:
+        raise ValueError(f"--budget must be > 0 and --repeats >= 1, got {args.budget}, {args.repeats}")
+    res = run(args.budget, args.repeats, with_compile=not args.no_compile, with_plain=not args.no_plain)
+    md = to_markdown(res)
+    print(md)
+    if args.out:
+        stem = args.out[:-5] if args.out.endswith(".json") else args.out
+        with open(stem + ".json", "w") as f:
+            json.dump(res, f, indent=2)
+        with open(stem + ".md", "w") as f:
+            f.write(md + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
