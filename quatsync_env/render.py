@@ -22,9 +22,7 @@ def _layout(n: int) -> NDArray:
 
 class Renderer:
     def __init__(self, config: SyncConfig, size_px: tuple[int, int] = (480, 480)):
-        import matplotlib
-
-        matplotlib.use("Agg", force=False)
+        # A Figure with its own Agg canvas: no pyplot, so the user's global backend is left alone
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
 
