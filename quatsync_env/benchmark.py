@@ -289,7 +289,7 @@ CORE_CASES = ((1, 10), (64, 10), (1024, 10), (1, 100), (100, 100), (1, 1000), (1
 CONTROLLER_BATCHES = (1, 64, 1024)
 
 
-def run(budget: float = 0.3, repeats: int = 3, with_compile: bool = True, with_plain: bool = True) -> dict[str, Any]:
+def run(budget: float = 0.25, repeats: int = 5, with_compile: bool = True, with_plain: bool = True) -> dict[str, Any]:
     """Run every measurement; returns a JSON-serialisable dict (see :func:`to_markdown`)."""
     t_start = time.perf_counter()
     res: dict[str, Any] = {"machine": machine(), "budget_s": budget, "repeats": repeats}
@@ -434,8 +434,8 @@ def to_markdown(res: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--budget", type=float, default=0.3, help="seconds per timed window (default 0.3)")
-    ap.add_argument("--repeats", type=int, default=3, help="timed windows per measurement, best kept (default 3)")
+    ap.add_argument("--budget", type=float, default=0.25, help="seconds per timed window (default 0.25)")
+    ap.add_argument("--repeats", type=int, default=5, help="timed windows per measurement, best kept (default 5)")
     ap.add_argument("--no-compile", action="store_true", help="skip the numba compile-time subprocesses")
     ap.add_argument("--no-plain", action="store_true", help="skip the plain-numpy comparison rows")
     ap.add_argument("--out", help="write the result as JSON (path.json) and Markdown (same stem, .md)")
