@@ -135,6 +135,15 @@ class Simulator:
         self._src, self._dst = self.graph.src.copy(), self.graph.dst.copy()
         # (M, N) edge-to-agent share: each edge's term split evenly between its two ends
         self._edge_share = 0.5 * np.abs(self.graph.incidence_matrix()).T
+        # (N, D) index of the edge behind each neighbour slot, M (a zero column) for an empty slot
+        edge_id = {frozenset((int(u), int(v))): k for k, (u, v) in enumerate(self.graph.edges)}
+        self._slot_edge = np.array(
+            [
+                [edge_id[frozenset((i, int(j)))] if j >= 0 else self.graph.n_edges for j in row]
+                for i, row in enumerate(self.graph.neighbor_index)
+            ],
+            dtype=np.int64,
+        ).reshape(self.graph.n_agents, self.graph.max_degree)
         self._nbr_index = np.where(self.graph.neighbor_index >= 0, self.graph.neighbor_index, 0)
         self._nbr_mask = self.graph.neighbor_mask
         self._leader_flag = np.zeros(self.n_agents)
@@ -161,6 +170,7 @@ class Simulator:
         self._fast_edges = np.array(self.graph.edges, dtype=np.int64).reshape(-1, 2)
         self._fast_nbr = np.array(self.graph.neighbor_index, dtype=np.int64)
         self._fast_mask = np.array(self._nbr_mask, dtype=np.float64)
+        self._fast_slot_edge = _fast.slot_edges(self.graph)
         self._fast_weights = np.array(config.reward_vector_weights, dtype=np.float64)
         self._fast_ref = np.array(config.ref_vectors, dtype=np.float64)
         self._fast_inertia = np.array(self.inertia, dtype=np.float64)
@@ -341,6 +351,7 @@ class Simulator:
             self._fast_edges,
             self._fast_nbr,
             self._fast_mask,
+            self._fast_slot_edge,
             self._fast_leader_flag,
             self._fast_ref,
             self._fast_weights,
@@ -428,7 +439,17 @@ class Simulator:
         cfg = self.config
         c = cfg.reward_vector_weights
         e_edges = edge_terms(b, self._src, self._dst, c)  # (B, M)
-        att = e_edges @ self._edge_share  # (B, N)
+        # each edge's term split evenly between its two ends, added slot by slot in neighbour order:
+        # only elementwise adds, so copy b of a batch stays bit-identical to a single environment
+        # seeded seed + b (a BLAS matmul e_edges @ share, or np.sum over the edge axis, sums in an
+        # order that depends on the batch size)
+        half = np.concatenate((0.5 * e_edges, np.zeros((e_edges.shape[0], 1))), axis=-1)  # (B, M + 1)
+        att = np.zeros((e_edges.shape[0], self.n_agents))  # (B, N)
+        for s_ in range(self._slot_edge.shape[1]):
+            att = att + half[:, self._slot_edge[:, s_]]
+        bad = ~np.isfinite(e_edges).all(axis=-1)
+        if bad.any():  # a diverged copy: like the dense product (0 * inf = NaN), NaN for every agent
+            att[bad] = e_edges[bad] @ self._edge_share
         lead = np.zeros_like(att)
         info: dict[str, NDArray] = {}
         if cfg.leader_follower:

@@ -15,6 +15,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import quatsync_env as qs
+from quatsync_env import _fast
 
 PAPER_J = np.diag([0.021, 0.018, 0.032])
 
@@ -68,6 +69,16 @@ def no_warnings(allow: tuple[str, ...] = ()) -> Iterator[list[warnings.WarningMe
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+# Simulator.step has a plain numpy path (the reference) and a fused numba kernel (the default when
+# numba imports); tests of the step's outputs run on both.
+BACKENDS = ["numpy"] + (["numba"] if _fast.AVAILABLE else [])
+
+
+@pytest.fixture(params=BACKENDS)
+def backend(request) -> str:
+    return request.param
 
 
 @pytest.fixture(params=sorted(ENV_CASES), ids=sorted(ENV_CASES))
