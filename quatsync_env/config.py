@@ -31,6 +31,11 @@ def _readonly(a: NDArray) -> NDArray:
     return a
 
 
+def _is_real(v: Any) -> bool:
+    """A real scalar, but not a bool (``dt=True`` would otherwise pass as 1.0)."""
+    return isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
 def _as_float_array(name: str, value: Any) -> NDArray:
     try:
         arr = np.array(value, dtype=np.float64)
@@ -164,7 +169,7 @@ class SyncConfig:
             raise ValueError(f"init_attitude must be one of {INIT_ATTITUDES}, got {self.init_attitude!r}")
         for name in ("dt", "max_torque", "omega_obs_bound"):
             v = getattr(self, name)
-            if not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(v) or v <= 0:
+            if not _is_real(v) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name} must be a positive finite number, got {v!r}")
         for name in (
             "measurement_noise_std",
@@ -176,7 +181,7 @@ class SyncConfig:
             "init_max_angle_deg",
         ):
             v = getattr(self, name)
-            if not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(v) or v < 0:
+            if not _is_real(v) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"{name} must be a non-negative finite number, got {v!r}")
         if self.max_steps is not None and (
             isinstance(self.max_steps, bool) or not isinstance(self.max_steps, (int, np.integer)) or self.max_steps < 1

@@ -46,6 +46,8 @@ def test_frozen_and_read_only():
         (dict(dt=float("nan")), "dt must be a positive finite number, got nan"),
         (dict(dt=float("inf")), "dt must be a positive finite number"),
         (dict(dt="0.01"), "dt must be a positive finite number"),
+        (dict(dt=True), "dt must be a positive finite number, got True"),
+        (dict(w_kinetic=False), "w_kinetic must be a non-negative finite number, got False"),
         (dict(max_torque=0.0), "max_torque must be a positive"),
         (dict(n_agents=0), "n_agents must be >= 1, got 0"),
         (dict(n_agents=2.5), "n_agents must be an integer"),
