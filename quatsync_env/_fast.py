@@ -64,6 +64,17 @@ def params_vector(config) -> np.ndarray:
     return p
 
 
+def slot_edges(graph) -> np.ndarray:
+    """(N, D) int64: the index of the edge behind each neighbour slot of each agent, -1 for an empty slot."""
+    edge_id = {frozenset((int(u), int(v))): k for k, (u, v) in enumerate(graph.edges)}
+    out = np.full(graph.neighbor_index.shape, -1, dtype=np.int64)
+    for i, row in enumerate(graph.neighbor_index):
+        for s, j in enumerate(row):
+            if j >= 0:
+                out[i, s] = edge_id[frozenset((i, int(j)))]
+    return out
+
+
 @njit(cache=True, inline="always")
 def _deriv(q0, q1, q2, q3, w0, w1, w2, t0, t1, t2, J, Ji):
     """Right-hand side of eqs. (1)-(2) for one body: (dQ/dt, dw/dt)."""
@@ -132,6 +143,7 @@ def step_kernel(
     edges,
     nbr_index,
     nbr_mask,
+    slot_edge,
     leader_flag,
     ref_vectors,
     weights,
@@ -151,7 +163,8 @@ def step_kernel(
         action (B, N, 3): normalised torques; entries outside [-1, 1] are clipped and counted.
         inertia, inertia_inv (N, 3, 3): ``J_i`` [kg m^2] and its inverse.
         params (12,): see :func:`params_vector`.
-        edges (M, 2) int64: ``(src, dst)``; nbr_index (N, D) int64 (-1 padded); nbr_mask (N, D).
+        edges (M, 2) int64: ``(src, dst)``; nbr_index (N, D) int64 (-1 padded); nbr_mask (N, D);
+        slot_edge (N, D) int64: the edge behind each neighbour slot (-1 padded), see :func:`slot_edges`.
         leader_flag (N,); ref_vectors (m, 3) the ``a_l``; weights (m,) the ``c_l``; quat_d (B, 4).
     Outputs:
         quat_out (B, N, 4), omega_out (B, N, 3): state after the step; bvec (B, N, m, 3): exact
@@ -295,8 +308,6 @@ def step_kernel(
                 for c in range(3):
                     obs[b, i, off_om + c] = min(max(omega_out[b, i, c], -bound), bound)
         # --- attitude terms: each edge's sum_l c_l |b_src - b_dst|^2 split evenly between its ends
-        for i in range(N):
-            att[i] = 0.0
         finite = True
         y_best, x_best = 0.0, 1.0
         for e in range(M):
@@ -307,8 +318,6 @@ def step_kernel(
                 d1 = bvec[b, u, l_, 1] - bvec[b, v, l_, 1]
                 d2 = bvec[b, u, l_, 2] - bvec[b, v, l_, 2]
                 term += (d0 * d0 + d1 * d1 + d2 * d2) * weights[l_]
-            att[u] += 0.5 * term
-            att[v] += 0.5 * term
             eterm[e] = term
             if not math.isfinite(term):
                 finite = False
@@ -323,6 +332,13 @@ def step_kernel(
                 quat_out[b, v, 3],
             )
             y_best, x_best = _max_angle_update(y_best, x_best, y, x, e == 0)
+        # each agent adds half of its edges' terms slot by slot, in neighbour order, as the plain path
+        for i in range(N):
+            acc = 0.0
+            for k in range(D):
+                if slot_edge[i, k] >= 0:
+                    acc += 0.5 * eterm[slot_edge[i, k]]
+            att[i] = acc
         if not finite:
             # the plain path's dense product (B, M) @ (M, N) gives 0 * inf = NaN to agents away
             # from a non-finite edge term; reproduce it rather than hide the divergence
