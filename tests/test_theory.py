@@ -57,10 +57,12 @@ def test_lyapunov_non_increasing_along_sampled_trajectories(mode):
 
 @pytest.mark.slow
 def test_monte_carlo_small_all_synchronise():
-    mc = verify_theory.monte_carlo(n_per_mode=8, group_size=8, horizon=300.0, max_rate=0.5, seed=1, log=lambda s: None)
+    mc = verify_theory.monte_carlo(
+        n_per_mode=8, group_size=4, horizon=300.0, max_rate=0.5, seed=1, log=lambda s: None, sizes=(10, 5)
+    )
     recs = mc["records"]
     assert len(recs) == 16 and {r["mode"] for r in recs} == {"leaderless", "leader_follower"}
-    assert all(3 <= r["n_agents"] <= 10 for r in recs)
+    assert {r["n_agents"] for r in recs} == {10, 5}
     # uniform attitudes: far from synchronised at the start
     assert np.median([r["initial_max_edge_angle_deg"] for r in recs]) > 60.0
     for r in recs:

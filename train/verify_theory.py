@@ -202,16 +202,24 @@ def edges_arr(edges: Any) -> np.ndarray:
 
 
 def monte_carlo(
-    n_per_mode: int, group_size: int, horizon: float, max_rate: float, seed: int = 0, modes=MODES, log=print
+    n_per_mode: int,
+    group_size: int,
+    horizon: float,
+    max_rate: float,
+    seed: int = 0,
+    modes=MODES,
+    log=print,
+    sizes: tuple[int, ...] = tuple(range(3, 11)),
 ) -> dict[str, Any]:
-    """``n_per_mode`` initial conditions per mode in groups of ``group_size`` per random tree (3..10 agents)."""
+    """``n_per_mode`` initial conditions per mode in groups of ``group_size``, one random tree per group;
+    the groups' numbers of agents cycle through ``sizes`` (default 3..10)."""
     rng = np.random.default_rng(seed)
     records: list[dict[str, Any]] = []
     for mode in modes:
         left, g = n_per_mode, 0
         while left > 0:
             b = min(group_size, left)
-            n = int(rng.integers(3, 11))
+            n = int(sizes[g % len(sizes)])  # every tree size in turn; the tree itself is random
             t0 = time.time()
             recs = monte_carlo_group(
                 mode, n, int(rng.integers(1 << 30)), b, int(rng.integers(1 << 30)), horizon, max_rate
@@ -238,6 +246,10 @@ def monte_carlo(
             },
             "saturation_count": int(sum(r["saturation_count"] for r in rs)),
             "n_agents_range": [min(r["n_agents"] for r in rs), max(r["n_agents"] for r in rs)],
+            "median_time_to_1deg_by_n_agents_s": {
+                str(n): float(np.median([r["time_to_1deg_s"] for r in rs if r["n_agents"] == n and r["synchronised"]]))
+                for n in sorted({r["n_agents"] for r in rs if r["synchronised"]})
+            },
         }
     return {"summary": summary, "records": records}
 
@@ -450,6 +462,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 f"{_fmt(tt['min'], '.1f'):>12} / {_fmt(tt['median'], '.1f')} / {_fmt(tt['p90'], '.1f')} / "
                 f"{_fmt(tt['max'], '.1f')}"
             )
+            by_n = ", ".join(f"{n}: {v:.0f}" for n, v in s["median_time_to_1deg_by_n_agents_s"].items())
+            print(f"    median t(1 deg) [s] by number of agents: {by_n}")
         results["b"] = mc
         figs["b"] = mc
 
@@ -566,13 +580,14 @@ def _plots(run_dir: Path, figs: dict[str, Any]) -> None:
     if "c" in figs and figs["c"]:
         fig, ax = plt.subplots(figsize=(7, 4.5))
         for pr in figs["c"]:
-            line = ax.semilogy(pr["_t"], pr["_dist"], lw=1.2, label=f"{pr['mode']}, {pr['case']}")[0]
-            t = pr["_t"][pr["_t"] < 12]
-            ax.semilogy(t, pr["eps"] * np.exp(pr["lambda_max"] * t), ls=":", color=line.get_color(), lw=1)
+            line = ax.semilogy(pr["_t"], pr["_dist"], lw=2.0, label=f"{pr['mode']}, {pr['case']}")[0]
+            t = pr["_t"][pr["_t"] < np.log(1.0 / pr["eps"]) / pr["lambda_max"]]
+            ax.semilogy(t, pr["eps"] * np.exp(pr["lambda_max"] * t), ls=(0, (2, 3)), color="k", lw=0.9)
+            del line
         ax.set_ylim(1e-7, 1e2)
         ax.set_xlabel("t [s]")
         ax.set_ylabel("distance from the equilibrium (chart norm)")
-        ax.set_title("Leaving undesired equilibria (dotted: eps exp(lambda_max t))")
+        ax.set_title("Leaving undesired equilibria (dashes: eps exp(lambda_max t))", fontsize=11)
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
         fig.tight_layout()
@@ -600,10 +615,12 @@ def _plots(run_dir: Path, figs: dict[str, Any]) -> None:
         plt.close(fig)
     if "b" in figs:
         fig, ax = plt.subplots(figsize=(7, 4.5))
+        all_t = [r["time_to_1deg_s"] for r in figs["b"]["records"] if r["synchronised"]]
+        bins = np.linspace(0.0, max(all_t) if all_t else 1.0, 41)
         for mode in MODES:
             tt = [r["time_to_1deg_s"] for r in figs["b"]["records"] if r["mode"] == mode and r["synchronised"]]
             if tt:
-                ax.hist(tt, bins=30, alpha=0.6, label=f"{mode} ({len(tt)} runs)")
+                ax.hist(tt, bins=bins, alpha=0.6, label=f"{mode} ({len(tt)} runs)")
         ax.set_xlabel("time to 1 deg [s]")
         ax.set_ylabel("count")
         ax.set_title("Monte Carlo: random trees (3-10 agents), uniform attitudes and P(0)")
