@@ -1,7 +1,10 @@
 """Throughput of every front end against a peer, in one run: ``python -m quatsync_env.benchmark``.
 
-Measures, each as the best of ``--repeats`` timed windows of about ``--budget`` seconds (the best,
-not the mean, because the machine is shared and interference only ever slows a window down):
+Measures, each as the best of ``--repeats`` timed windows of about ``--budget`` seconds, the
+windows of all entries interleaved round by round, rates per CPU second of this process by default
+(``--clock wall`` for wall time). The machine is shared: CPU time leaves out the time the process
+waits while others run, and the best window leaves out the rest of the interference; ratios
+against the peer come from the same run. Entries:
 
 - the PettingZoo ``parallel_env`` with N = 10 (dict API): env-steps/s;
 - the Gymnasium env ``QuatSync-v0``: steps/s;
@@ -49,11 +52,14 @@ TARGETS = {
 }
 
 
-def window_rate(step: Callable[[int], None], budget: float, start: int = 0, min_iters: int = 3) -> tuple[float, int]:
-    """Calls per second of ``step(k)``, k = start, start + 1, ..., over a window of ~``budget`` s;
-    returns (rate, next k)."""
+def window_rate(
+    step: Callable[[int], None], budget: float, start: int = 0, min_iters: int = 3
+) -> tuple[float, float, int]:
+    """Calls per second of ``step(k)``, k = start, start + 1, ..., over a window of ~``budget`` s of
+    wall time; returns (calls per CPU second of this process, calls per wall second, next k)."""
     n = 0
     k = start
+    c0 = time.process_time()
     t0 = time.perf_counter()
     t = t0
     while n < min_iters or t - t0 < budget:
@@ -62,26 +68,37 @@ def window_rate(step: Callable[[int], None], budget: float, start: int = 0, min_
         n += 1
         if n % 8 == 0 or n <= min_iters:
             t = time.perf_counter()
-    return n / (time.perf_counter() - t0), k
+    wall = time.perf_counter() - t0
+    cpu = max(time.process_time() - c0, 1e-9)
+    return n / cpu, n / wall, k
 
 
-def best_rates(steps: dict[str, Callable[[int], None]], budget: float, repeats: int) -> dict[str, float]:
+def best_rates(
+    steps: dict[str, Callable[[int], None]], budget: float, repeats: int, clock: str = "cpu"
+) -> dict[str, float]:
     """Best calls/s of each ``steps[name]`` over ``repeats`` rounds; each round times every entry
-    once in turn, so that a burst of load from other processes hits all of them alike."""
+    once in turn, so that a burst of load from other processes hits all of them alike.
+
+    ``clock="cpu"`` counts the process's CPU time (``time.process_time``: time spent descheduled
+    while other processes run does not count, which makes the numbers far steadier on a shared
+    machine; every front end measured here runs on one thread); ``"wall"`` counts wall time.
+    """
+    if clock not in ("cpu", "wall"):
+        raise ValueError(f"clock must be 'cpu' or 'wall', got {clock!r}")
     for step in steps.values():
         step(0)  # warm-up: numba cache load, first allocations
     best = dict.fromkeys(steps, 0.0)
     nxt = dict.fromkeys(steps, 1)
     for _ in range(repeats):
         for name, step in steps.items():
-            rate, nxt[name] = window_rate(step, budget, nxt[name])
-            best[name] = max(best[name], rate)
+            cpu_rate, wall_rate, nxt[name] = window_rate(step, budget, nxt[name])
+            best[name] = max(best[name], cpu_rate if clock == "cpu" else wall_rate)
     return best
 
 
-def best_rate(step: Callable[[int], None], budget: float, repeats: int) -> float:
+def best_rate(step: Callable[[int], None], budget: float, repeats: int, clock: str = "cpu") -> float:
     """:func:`best_rates` of a single entry."""
-    return best_rates({"x": step}, budget, repeats)["x"]
+    return best_rates({"x": step}, budget, repeats, clock)["x"]
 
 
 def _antithetic(rng: np.random.Generator, shape: tuple[int, ...], pool: int) -> np.ndarray:
@@ -289,10 +306,12 @@ CORE_CASES = ((1, 10), (64, 10), (1024, 10), (1, 100), (100, 100), (1, 1000), (1
 CONTROLLER_BATCHES = (1, 64, 1024)
 
 
-def run(budget: float = 0.25, repeats: int = 5, with_compile: bool = True, with_plain: bool = True) -> dict[str, Any]:
+def run(
+    budget: float = 0.25, repeats: int = 5, with_compile: bool = True, with_plain: bool = True, clock: str = "cpu"
+) -> dict[str, Any]:
     """Run every measurement; returns a JSON-serialisable dict (see :func:`to_markdown`)."""
     t_start = time.perf_counter()
-    res: dict[str, Any] = {"machine": machine(), "budget_s": budget, "repeats": repeats}
+    res: dict[str, Any] = {"machine": machine(), "budget_s": budget, "repeats": repeats, "clock": clock}
     base = SyncConfig()
     steps: dict[str, Step | None] = {}
     per_call: dict[str, int] = {}  # agent-steps per call
@@ -316,7 +335,7 @@ def run(budget: float = 0.25, repeats: int = 5, with_compile: bool = True, with_
     add("adapter_B64", make_adapter(64, base), 64 * 10)
     for b in CONTROLLER_BATCHES:
         add(f"controller_B{b}", make_controller(b), b * 10)
-    rates = best_rates({k: v for k, v in steps.items() if v is not None}, budget, repeats)
+    rates = best_rates({k: v for k, v in steps.items() if v is not None}, budget, repeats, clock)
     agent_rate = {k: (rates[k] * per_call[k] if k in rates else None) for k in steps}
 
     res["peer_env_steps_per_s"] = rates.get("peer")
@@ -358,6 +377,12 @@ def ratios(res: dict[str, Any]) -> dict[str, float | None]:
     ns = {k: 1e9 / v["agent_steps_per_s"] for k, v in core.items()}
     out["flatness_n1000_vs_n10"] = ns["B10_N1000"] / ns["B1024_N10"]
     out["flatness_n100_vs_n10"] = ns["B100_N100"] / ns["B1024_N10"]
+    # the observation grows with the graph's max degree D (random trees: D = 4 at N = 100, 6 at
+    # N = 1000, against 3 for the paper tree), and at these batch sizes writing it dominates
+    dim = {k: v["obs_dim"] for k, v in core.items()}
+    out["flatness_per_obs_entry_n1000_vs_n10"] = (ns["B10_N1000"] / dim["B10_N1000"]) / (
+        ns["B1024_N10"] / dim["B1024_N10"]
+    )
     out["memory_b4096_mb"] = res["memory_b4096_mb_tracemalloc"]
     return out
 
@@ -373,7 +398,8 @@ def to_markdown(res: dict[str, Any]) -> str:
     lines = [
         f"Machine: {m['cpu']}, nproc = {m['nproc']}, load average {_fmt(m['loadavg_1min'], '.2f')} at start; "
         f"Python {m['python']}, numpy {m['numpy']}, numba {m['numba'] or 'n/a'}. "
-        f"Best of {res['repeats']} windows of {res['budget_s']} s each.",
+        f"Best of {res['repeats']} windows of {res['budget_s']} s each, interleaved; rates per "
+        + ("CPU second of the process (time.process_time)." if res.get("clock") == "cpu" else "wall second."),
         "",
         "| what | B x N | steps/s | agent-steps/s | ns per agent-step | plain numpy path |",
         "|---|---|---|---|---|---|",
@@ -421,6 +447,8 @@ def to_markdown(res: dict[str, Any]) -> str:
         f"{'n/a' if r['adapter_overhead'] is None else format(100 * r['adapter_overhead'], '.1f') + ' %'} | <= 20 % |",
         f"| ns per agent-step, N=100 (B=100) / N=10 (B=1024) | {r['flatness_n100_vs_n10']:.2f} | ~1 |",
         f"| ns per agent-step, N=1000 (B=10) / N=10 (B=1024) | {r['flatness_n1000_vs_n10']:.2f} | ~1 |",
+        f"| the same per observation entry (obs_dim {res['core']['B10_N1000']['obs_dim']} vs "
+        f"{res['core']['B1024_N10']['obs_dim']}) | {r['flatness_per_obs_entry_n1000_vs_n10']:.2f} | |",
         f"| peak memory B=4096 x N=10 (tracemalloc, MB) | {r['memory_b4096_mb']:.1f} | < 200 |",
     ]
     if res.get("numba_compile_s") is not None:
@@ -436,13 +464,18 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--budget", type=float, default=0.25, help="seconds per timed window (default 0.25)")
     ap.add_argument("--repeats", type=int, default=5, help="timed windows per measurement, best kept (default 5)")
+    ap.add_argument(
+        "--clock", choices=("cpu", "wall"), default="cpu", help="time base of the rates (default: process CPU time)"
+    )
     ap.add_argument("--no-compile", action="store_true", help="skip the numba compile-time subprocesses")
     ap.add_argument("--no-plain", action="store_true", help="skip the plain-numpy comparison rows")
     ap.add_argument("--out", help="write the result as JSON (path.json) and Markdown (same stem, .md)")
     args = ap.parse_args(argv)
     if args.budget <= 0 or args.repeats < 1:
         raise ValueError(f"--budget must be > 0 and --repeats >= 1, got {args.budget}, {args.repeats}")
-    res = run(args.budget, args.repeats, with_compile=not args.no_compile, with_plain=not args.no_plain)
+    res = run(
+        args.budget, args.repeats, with_compile=not args.no_compile, with_plain=not args.no_plain, clock=args.clock
+    )
     md = to_markdown(res)
     print(md)
     if args.out:
