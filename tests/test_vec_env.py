@@ -219,3 +219,18 @@ def test_frame_delta_wrapper():
     assert term.shape == (2 * d,)
     np.testing.assert_allclose(term[d:], (term[:d] - prev[0]) / cfg.dt, rtol=1e-6)
     np.testing.assert_array_equal(obs[:, d:], 0.0)  # a new episode starts with a zero difference
+
+
+def test_action_scale_limits_torque_authority():
+    cfg = small_config()
+    env = make_vec_env(cfg, n_copies=1, seed=2, action_scale=0.5)
+    ref = Simulator(cfg, n_envs=1)
+    ref.reset(seed=2)
+    env.reset()
+    act = np.tile(np.array([1.5, -0.4, 0.2], dtype=np.float32), (N_AGENTS, 1))
+    obs, rew, _, _ = env.step(act)
+    ref_obs, ref_rew, _, _ = ref.step(0.5 * np.clip(act, -1, 1)[None])
+    np.testing.assert_array_equal(obs, ref_obs[0].astype(np.float32))
+    np.testing.assert_array_equal(rew, ref_rew[0].astype(np.float32))
+    with pytest.raises(ValueError, match="action_scale"):
+        make_vec_env(cfg, 1, action_scale=0.0)

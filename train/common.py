@@ -207,6 +207,7 @@ def build_env(
     training: bool = True,
     vecnormalize_path: str | os.PathLike | None = None,
     frame_diff: bool = False,
+    action_scale: float = 1.0,
 ):
     """``VecNormalize(VecFrameStack(VecFrameDelta(VecMonitor(QuatSyncVecEnv))))``; the outer three are optional.
 
@@ -220,7 +221,7 @@ def build_env(
 
     if frame_stack < 1:
         raise ValueError(f"frame_stack must be >= 1, got {frame_stack}")
-    env = VecMonitor(make_vec_env(config, n_copies, seed=seed))
+    env = VecMonitor(make_vec_env(config, n_copies, seed=seed, action_scale=action_scale))
     if frame_diff:
         env = VecFrameDelta(env, config.dt)
     if frame_stack > 1:
@@ -263,6 +264,7 @@ class LoadedPolicy:
         self.frame_stack = int(args.get("frame_stack", 1))
         self.recurrent = bool(args.get("recurrent", False))
         self.frame_diff = bool(args.get("frame_diff", False))
+        self.action_scale = float(args.get("action_scale", 1.0))
         self.config = SyncConfig.from_dict(meta["sync_config"])
         self.n_agents = self.config.n_agents
         self.n_envs = n_envs
@@ -360,7 +362,7 @@ class LoadedPolicy:
         else:
             act, _ = self.model.predict(x, deterministic=True)
         self._starts[:] = False
-        return np.clip(act, -1.0, 1.0).reshape(B, N, 3)
+        return self.action_scale * np.clip(act, -1.0, 1.0).reshape(B, N, 3)
 
 
 def ensure_runs_root(path: str | os.PathLike) -> Path:

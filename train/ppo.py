@@ -33,12 +33,17 @@ class Args:
     total_timesteps: int = field(default=2_000_000, metadata={"help": "agent-steps (slots x control periods)"})
     n_copies: int = field(default=16, metadata={"help": "environment copies; slots = n_copies x N agents"})
     seed: int = field(default=1, metadata={"help": "seed of SB3, torch and the environments"})
-    frame_stack: int = field(default=4, metadata={"help": "observations stacked (1 = memoryless)"})
+    frame_stack: int = field(default=1, metadata={"help": "observations stacked (1 = no stack)"})
     frame_diff: bool = field(
-        default=False, metadata={"help": "append (o_t - o_{t-1}) / dt to each frame (a linear map of a 2-stack)"}
+        default=True, metadata={"help": "append (o_t - o_{t-1}) / dt to each frame (a linear map of a 2-stack)"}
     )
     recurrent: bool = field(default=False, metadata={"help": "RecurrentPPO with an LSTM policy (sb3-contrib)"})
-    normalize_reward: bool = field(default=True, metadata={"help": "VecNormalize the rewards"})
+    action_scale: float = field(
+        default=1.0, metadata={"help": "torque authority: torque = max_torque * action_scale * action"}
+    )
+    normalize_reward: bool = field(
+        default=False, metadata={"help": "VecNormalize the rewards (made PPO diverge here: see README)"}
+    )
     normalize_obs: bool = field(default=False, metadata={"help": "VecNormalize the observations"})
     n_steps: int = field(default=64, metadata={"help": "rollout length per slot"})
     batch_size: int = field(default=1024, metadata={"help": "minibatch size"})
@@ -48,7 +53,7 @@ class Args:
     gae_lambda: float = field(default=0.95, metadata={"help": "GAE lambda"})
     clip_range: float = field(default=0.2, metadata={"help": "PPO clip range"})
     ent_coef: float = field(default=0.0, metadata={"help": "entropy bonus"})
-    log_std_init: float = field(default=-1.0, metadata={"help": "initial log std of the Gaussian policy"})
+    log_std_init: float = field(default=-1.5, metadata={"help": "initial log std of the Gaussian policy"})
     net_arch: list[str] = field(default_factory=lambda: ["128", "128"], metadata={"help": "hidden layer sizes"})
     eval_freq: int = field(default=200_000, metadata={"help": "evaluate every this many agent-steps (0 = never)"})
     eval_copies: int = field(default=4, metadata={"help": "copies of the evaluation env (one episode per slot)"})
@@ -56,6 +61,7 @@ class Args:
     run_dir: str | None = field(default=None, metadata={"help": "explicit run folder (must not exist)"})
     runs_root: str = field(default="runs", metadata={"help": "parent of auto-named run folders"})
     resume: str | None = field(default=None, metadata={"help": "run folder to continue from its latest checkpoint"})
+    max_minutes: float = field(default=0.0, metadata={"help": "stop training after this wall time (0 = no limit)"})
     torch_threads: int = field(default=1, metadata={"help": "torch.set_num_threads (1 is fastest at these sizes)"})
     progress_bar: bool = field(default=True, metadata={"help": "tqdm/rich progress bar"})
     verbose: int = field(default=0, metadata={"help": "SB3 verbosity"})
@@ -69,7 +75,16 @@ def _prepare(args, algo: str):
         if meta["algo"] != algo:
             raise ValueError(f"--resume {args.resume!r} is a {meta['algo']} run, not {algo}")
         # the resumed run keeps the original settings; only the budget and bookkeeping change
-        keep = {"total_timesteps", "run_dir", "runs_root", "resume", "progress_bar", "verbose", "torch_threads"}
+        keep = {
+            "total_timesteps",
+            "run_dir",
+            "runs_root",
+            "resume",
+            "progress_bar",
+            "verbose",
+            "torch_threads",
+            "max_minutes",
+        }
         known = {f.name for f in dataclasses.fields(args)}
         args = dataclasses.replace(args, **{k: v for k, v in meta["args"].items() if k in known and k not in keep})
         from quatsync_env.config import SyncConfig
@@ -103,6 +118,7 @@ def _prepare(args, algo: str):
         gamma,
         vecnormalize_path=vn,
         frame_diff=args.frame_diff,
+        action_scale=args.action_scale,
     )
     eval_env = common.build_env(
         eval_config,
@@ -114,6 +130,7 @@ def _prepare(args, algo: str):
         gamma,
         training=False,
         frame_diff=args.frame_diff,
+        action_scale=args.action_scale,
     )
     return args, config, eval_config, run_dir, env, eval_env, ckpt, resumed_from
 
@@ -128,6 +145,14 @@ def _callbacks(args, run_dir: Path, env, eval_env, n_agents: int):
                 vn.save(str(run_dir / "best_vecnormalize.pkl"))
             return True
 
+    class StopOnWallTime(BaseCallback):
+        def __init__(self, seconds: float):
+            super().__init__()
+            self.deadline = time.time() + seconds
+
+        def _on_step(self) -> bool:
+            return time.time() < self.deadline
+
     n_slots = env.num_envs
     cbs = [
         CheckpointCallback(
@@ -137,6 +162,8 @@ def _callbacks(args, run_dir: Path, env, eval_env, n_agents: int):
             save_vecnormalize=True,
         )
     ]
+    if getattr(args, "max_minutes", 0.0) > 0:
+        cbs.append(StopOnWallTime(60.0 * args.max_minutes))
     if args.eval_freq > 0:
         cbs.append(
             EvalCallback(

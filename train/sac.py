@@ -25,11 +25,16 @@ class Args:
     total_timesteps: int = field(default=500_000, metadata={"help": "agent-steps (slots x control periods)"})
     n_copies: int = field(default=4, metadata={"help": "environment copies; slots = n_copies x N agents"})
     seed: int = field(default=1, metadata={"help": "seed of SB3, torch and the environments"})
-    frame_stack: int = field(default=4, metadata={"help": "observations stacked (1 = memoryless)"})
+    frame_stack: int = field(default=1, metadata={"help": "observations stacked (1 = no stack)"})
     frame_diff: bool = field(
-        default=False, metadata={"help": "append (o_t - o_{t-1}) / dt to each frame (a linear map of a 2-stack)"}
+        default=True, metadata={"help": "append (o_t - o_{t-1}) / dt to each frame (a linear map of a 2-stack)"}
     )
-    normalize_reward: bool = field(default=True, metadata={"help": "VecNormalize the rewards"})
+    action_scale: float = field(
+        default=1.0, metadata={"help": "torque authority: torque = max_torque * action_scale * action"}
+    )
+    normalize_reward: bool = field(
+        default=False, metadata={"help": "VecNormalize the rewards (made PPO diverge here: see README)"}
+    )
     normalize_obs: bool = field(default=False, metadata={"help": "VecNormalize the observations"})
     buffer_size: int = field(default=300_000, metadata={"help": "replay buffer size (transitions)"})
     learning_starts: int = field(default=10_000, metadata={"help": "transitions before learning starts"})
@@ -45,6 +50,7 @@ class Args:
     run_dir: str | None = field(default=None, metadata={"help": "explicit run folder (must not exist)"})
     runs_root: str = field(default="runs", metadata={"help": "parent of auto-named run folders"})
     resume: str | None = field(default=None, metadata={"help": "run folder to continue from its latest checkpoint"})
+    max_minutes: float = field(default=0.0, metadata={"help": "stop training after this wall time (0 = no limit)"})
     torch_threads: int = field(default=1, metadata={"help": "torch.set_num_threads"})
     progress_bar: bool = field(default=True, metadata={"help": "tqdm/rich progress bar"})
     verbose: int = field(default=0, metadata={"help": "SB3 verbosity"})

@@ -44,12 +44,19 @@ class QuatSyncVecEnv(VecEnv):
         n_copies: number B of independent environment copies (episodes run in lock step).
         seed: if given, the first ``reset()`` seeds copy ``b`` with ``seed + b``.
         render_mode: None or ``"rgb_array"`` (``get_images()`` returns one image per copy).
+        action_scale: the slot action in [-1, 1] is multiplied by this before the simulator
+            (torque = ``max_torque * action_scale * action``): a learner's torque authority.
     """
 
     metadata = {"render_modes": ["rgb_array"]}
 
     def __init__(
-        self, config: SyncConfig, n_copies: int, seed: int | None = None, render_mode: str | None = None
+        self,
+        config: SyncConfig,
+        n_copies: int,
+        seed: int | None = None,
+        render_mode: str | None = None,
+        action_scale: float = 1.0,
     ) -> None:
         if not isinstance(config, SyncConfig):
             raise TypeError(f"config must be a SyncConfig, got {type(config).__name__}")
@@ -57,6 +64,9 @@ class QuatSyncVecEnv(VecEnv):
             raise ValueError(f"n_copies must be a positive integer, got {n_copies!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if not (isinstance(action_scale, (int, float, np.floating)) and 0 < action_scale <= 1):
+            raise ValueError(f"action_scale must be in (0, 1], got {action_scale!r}")
+        self.action_scale = float(action_scale)
         self.config = config
         self.sim = Simulator(config, n_envs=int(n_copies))
         self.n_copies = int(n_copies)
@@ -102,6 +112,8 @@ class QuatSyncVecEnv(VecEnv):
             raise RuntimeError("step_wait() called without step_async()")
         B, N = self.n_copies, self.n_agents
         action = self._actions.reshape(B, N, 3)
+        if self.action_scale != 1.0:
+            action = self.action_scale * np.clip(action, -1.0, 1.0)
         self._actions = None
         obs, reward, truncated, _info = self.sim.step(action)
         rewards = reward.reshape(-1).astype(np.float32)
@@ -181,9 +193,15 @@ class QuatSyncVecEnv(VecEnv):
         return [False for _ in self._indices(indices)]
 
 
-def make_vec_env(config: SyncConfig, n_copies: int, seed: int | None = None, render_mode: str | None = None):
+def make_vec_env(
+    config: SyncConfig,
+    n_copies: int,
+    seed: int | None = None,
+    render_mode: str | None = None,
+    action_scale: float = 1.0,
+):
     """The parameter-sharing SB3 VecEnv: ``n_copies * config.n_agents`` slots, slot = copy * N + agent."""
-    return QuatSyncVecEnv(config, n_copies, seed=seed, render_mode=render_mode)
+    return QuatSyncVecEnv(config, n_copies, seed=seed, render_mode=render_mode, action_scale=action_scale)
 
 
 class VecFrameDelta(VecEnvWrapper):
