@@ -13,7 +13,7 @@ import gymnasium
 
 from . import graph, scenarios, so3
 from .config import SyncConfig, apply_overrides
-from .core import ObsLayout, Simulator
+from .core import ObsLayout, ResetNeededError, Simulator
 from .gym_env import QuatSyncEnv
 from .parallel_env import QuatSyncParallelEnv
 
@@ -21,6 +21,7 @@ __all__ = [
     "SyncConfig",
     "apply_overrides",
     "Simulator",
+    "ResetNeededError",
     "ObsLayout",
     "QuatSyncParallelEnv",
     "QuatSyncEnv",

@@ -102,6 +102,14 @@ def _writable_c(a: NDArray) -> NDArray:
     return np.array(a, dtype=np.float64, order="C")
 
 
+class ResetNeededError(RuntimeError, ValueError):
+    """``step()`` before ``reset()`` (or after the episode ended).
+
+    A ``RuntimeError`` as in Gymnasium's wrappers, and a ``ValueError`` like every other bad input here,
+    so either ``except`` clause catches it.
+    """
+
+
 def agent_name(i: int) -> str:
     return f"agent_{i}"
 
@@ -311,7 +319,7 @@ class Simulator:
         """
         if not self._has_reset.all():
             missing = np.flatnonzero(~self._has_reset)
-            raise RuntimeError(f"step() called before reset() (environment copies {missing.tolist()})")
+            raise ResetNeededError(f"step() called before reset() (environment copies {missing.tolist()})")
         action = self.check_action(action)
         if self.backend == "numba":
             return self._step_fast(action)

@@ -26,7 +26,7 @@ import gymnasium
 import numpy as np
 
 from .config import SyncConfig, apply_overrides
-from .core import Simulator
+from .core import ResetNeededError, Simulator
 from .parallel_env import observation_space_for
 
 
@@ -57,7 +57,7 @@ class QuatSyncEnv(gymnasium.Env):
 
     def step(self, action):
         if not self._has_reset:
-            raise RuntimeError("step() called before reset()")
+            raise ResetNeededError("step() called before reset()")
         try:
             a = np.asarray(action, dtype=np.float64)
         except (TypeError, ValueError):

@@ -56,7 +56,7 @@ from numpy.typing import NDArray
 from pettingzoo import ParallelEnv
 
 from .config import SyncConfig, apply_overrides
-from .core import Simulator, agent_name
+from .core import ResetNeededError, Simulator, agent_name
 
 
 def observation_space_for(sim: Simulator) -> gymnasium.spaces.Box:
@@ -138,9 +138,9 @@ class QuatSyncParallelEnv(ParallelEnv):
 
     def step(self, actions: dict[str, Any]):
         if not self._has_reset:
-            raise RuntimeError("step() called before reset()")
+            raise ResetNeededError("step() called before reset()")
         if not self.agents:
-            raise RuntimeError("step() called after the episode ended; call reset()")
+            raise ResetNeededError("step() called after the episode ended; call reset()")
         action = self._action_array(actions)
         obs, reward, truncated, info = self.sim.step(action)
         trunc = bool(truncated[0])

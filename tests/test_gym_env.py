@@ -84,7 +84,7 @@ def test_gym_env_determinism_and_fresh_arrays():
 
 def test_gym_env_bad_input():
     env = qs.QuatSyncEnv(n_agents=3, graph="path")
-    with pytest.raises(RuntimeError, match=r"step\(\) called before reset\(\)"):
+    with pytest.raises(ValueError, match=r"step\(\) called before reset\(\)"):
         env.step(np.zeros(9))
     env.reset(seed=0)
     with pytest.raises(ValueError, match=r"action must have shape \(9,\), got \(3, 3\)"):

@@ -331,7 +331,7 @@ def test_near_initial_attitudes_stay_within_the_angle(max_deg):
 
 def test_bad_actions_raise_naming_the_agent():
     env = make_parallel(n_agents=3, graph="path")
-    with pytest.raises(RuntimeError, match=r"step\(\) called before reset\(\)"):
+    with pytest.raises(ValueError, match=r"step\(\) called before reset\(\)"):
         env.step({a: np.zeros(3) for a in env.possible_agents})
     env.reset(seed=0)
     ok = {a: np.zeros(3) for a in env.agents}
