@@ -252,8 +252,8 @@ def plot_learning_curves(curves: list[dict[str, Any]], path: Path) -> None:
         ts, m, s = np.array(c["timesteps"]), np.array(c["mean"]), np.array(c["std"])
         ax.plot(ts, m, "o-", color=col, label=c["run"])
         ax.fill_between(ts, m - s, m + s, color=col, alpha=0.2)
-        ax.axhline(c["levels"][BASELINE], color=col, ls="--", lw=1, label=f"{BASELINE} ({c['run'][:12]}...)")
-        ax.axhline(c["levels"][ZERO], color=col, ls=":", lw=1, label=f"{ZERO}")
+        ax.axhline(c["levels"][BASELINE], color=col, ls="--", lw=1, label=f"{BASELINE}, on this run's eval scenario")
+        ax.axhline(c["levels"][ZERO], color=col, ls=":", lw=1, label=f"{ZERO}, on this run's eval scenario")
     if not curves:
         ax.text(0.5, 0.5, "no evaluations in the given run folders", ha="center", transform=ax.transAxes)
     ax.set_xlabel("agent-steps")
