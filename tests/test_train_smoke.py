@@ -241,3 +241,20 @@ def test_compare_end_to_end(ppo_run, sac_run, tmp_path):
     assert "| policy |" in (out / "results.md").read_text()
     with pytest.raises(FileExistsError):
         compare.main(["--override", "n_agents=4", "max_steps=30", "--episodes", "2", "--out-dir", str(out)])
+
+
+def test_compare_refuses_a_model_with_another_observation_layout(ppo_run, tmp_path):
+    with pytest.raises(ValueError, match="observations of size"):
+        compare.main(
+            [
+                "--episodes",
+                "1",
+                "--override",
+                "max_steps=5",
+                "--models",
+                str(ppo_run),
+                "--out-dir",
+                str(tmp_path / "res"),
+            ]
+        )
+    assert not (tmp_path / "res").exists()

@@ -255,7 +255,14 @@ class LoadedPolicy:
     the LSTM state of a recurrent policy. Deterministic actions (the Gaussian mean, clipped to [-1, 1]).
     """
 
-    def __init__(self, run_dir: str | os.PathLike, which: str = "best", n_envs: int = 1, device: str = "cpu"):
+    def __init__(
+        self,
+        run_dir: str | os.PathLike,
+        which: str = "best",
+        n_envs: int = 1,
+        device: str = "cpu",
+        n_agents: int | None = None,
+    ):
         self.run_dir = Path(run_dir)
         meta = read_config_json(self.run_dir)
         self.meta = meta
@@ -266,7 +273,8 @@ class LoadedPolicy:
         self.frame_diff = bool(args.get("frame_diff", False))
         self.action_scale = float(args.get("action_scale", 1.0))
         self.config = SyncConfig.from_dict(meta["sync_config"])
-        self.n_agents = self.config.n_agents
+        # one shared per-agent policy: it can drive another network size with the same observation layout
+        self.n_agents = self.config.n_agents if n_agents is None else int(n_agents)
         self.n_envs = n_envs
         model_path, vn_path = self._pick(which)
         self.model_path = model_path

@@ -197,11 +197,17 @@ def evaluate_all(args: Args, config: SyncConfig) -> tuple[dict[str, dict[str, ND
             policies[RATE] = (RateFeedbackController(rate_cfg, n_envs=args.episodes), rate_cfg)
         notes[RATE] = "observes omega_i (include_angular_velocity=True copy, same initial conditions)"
     for path in args.models:
-        pol = LoadedPolicy(path, which=args.which, n_envs=args.episodes)
+        pol = LoadedPolicy(path, which=args.which, n_envs=args.episodes, n_agents=config.n_agents)
         if pol.config.include_angular_velocity != config.include_angular_velocity:
             raise ValueError(
                 f"model {path!r} was trained with include_angular_velocity={pol.config.include_angular_velocity}, "
                 f"the comparison scenario has {config.include_angular_velocity}"
+            )
+        sim_dim = Simulator(config, 1).obs_dim
+        if pol.obs_dim != sim_dim:
+            raise ValueError(
+                f"model {path!r} takes per-agent observations of size {pol.obs_dim}, the comparison scenario "
+                f"gives {sim_dim} (different max degree or number of reference vectors)"
             )
         name = f"{Path(path).name} [{pol.model_path.stem}]"
         policies[name] = (pol, config)
@@ -234,6 +240,8 @@ def learning_curves(run_dirs: list[str], n_episodes: int) -> list[dict[str, Any]
                 "timesteps": data["timesteps"].tolist(),
                 "mean": data["results"].mean(axis=1).tolist(),
                 "std": data["results"].std(axis=1).tolist(),
+                "min": data["results"].min(axis=1).tolist(),
+                "max": data["results"].max(axis=1).tolist(),
                 "levels": levels,
             }
         )
@@ -249,9 +257,9 @@ def plot_learning_curves(curves: list[dict[str, Any]], path: Path) -> None:
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for k, c in enumerate(curves):
         col = f"C{k}"
-        ts, m, s = np.array(c["timesteps"]), np.array(c["mean"]), np.array(c["std"])
-        ax.plot(ts, m, "o-", color=col, label=c["run"])
-        ax.fill_between(ts, m - s, m + s, color=col, alpha=0.2)
+        ts, m = np.array(c["timesteps"]), np.array(c["mean"])
+        ax.plot(ts, m, "o-", color=col, label=f"{c['run']} (mean; band: min-max over agents x episodes)")
+        ax.fill_between(ts, c["min"], c["max"], color=col, alpha=0.2)
         ax.axhline(c["levels"][BASELINE], color=col, ls="--", lw=1, label=f"{BASELINE}, on this run's eval scenario")
         ax.axhline(c["levels"][ZERO], color=col, ls=":", lw=1, label=f"{ZERO}, on this run's eval scenario")
     if not curves:
@@ -277,7 +285,7 @@ def plot_trajectories(results: dict[str, dict[str, NDArray]], path: Path) -> Non
         ax.semilogy(res["t"], np.maximum(res["max_edge_deg"][0], 1e-4), color=f"C{k}", label=name)
     ax.axhline(1.0, color="0.5", ls=":", lw=1)
     ax.set_xlabel("time [s]")
-    ax.set_ylabel("max edge angle [deg]")
+    ax.set_ylabel("max edge angle [deg] (floored at 1e-4)")
     ax.set_title("Episode 0 (same initial condition for every policy)")
     ax.legend(fontsize=7)
     fig.tight_layout()
@@ -324,8 +332,10 @@ def main(argv: list[str] | None = None) -> Path:
     if args.episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {args.episodes}")
     config = common.make_config(args.scenario, args.override)
-    out = common.new_results_dir(args.out_root, args.out_dir)
+    if args.out_dir is not None and Path(args.out_dir).exists():
+        raise FileExistsError(f"results folder {args.out_dir!r} already exists; refusing to overwrite it")
     results, notes = evaluate_all(args, config)
+    out = common.new_results_dir(args.out_root, args.out_dir)
     rows = summarize(results)
     curves = learning_curves(args.models, args.curve_episodes) if args.models else []
     write_outputs(out, args, config, rows, notes, curves)
