@@ -42,7 +42,7 @@ class Args:
         default=1.0, metadata={"help": "torque authority: torque = max_torque * action_scale * action"}
     )
     normalize_reward: bool = field(
-        default=False, metadata={"help": "VecNormalize the rewards (made PPO diverge here: see README)"}
+        default=False, metadata={"help": "VecNormalize the rewards (not decisive in our ablation: see README)"}
     )
     normalize_obs: bool = field(default=False, metadata={"help": "VecNormalize the observations"})
     n_steps: int = field(default=64, metadata={"help": "rollout length per slot"})

@@ -33,7 +33,7 @@ class Args:
         default=1.0, metadata={"help": "torque authority: torque = max_torque * action_scale * action"}
     )
     normalize_reward: bool = field(
-        default=False, metadata={"help": "VecNormalize the rewards (made PPO diverge here: see README)"}
+        default=False, metadata={"help": "VecNormalize the rewards (not decisive in our ablation: see README)"}
     )
     normalize_obs: bool = field(default=False, metadata={"help": "VecNormalize the observations"})
     buffer_size: int = field(default=300_000, metadata={"help": "replay buffer size (transitions)"})
