@@ -211,7 +211,10 @@ def evaluate_all(args: Args, config: SyncConfig) -> tuple[dict[str, dict[str, ND
             )
         name = f"{Path(path).name} [{pol.model_path.stem}]"
         policies[name] = (pol, config)
-        notes[name] = f"{pol.algo}, frame_stack={pol.frame_stack}, recurrent={pol.recurrent}, model {pol.model_path}"
+        notes[name] = (
+            f"{pol.algo}, frame_diff={pol.frame_diff}, frame_stack={pol.frame_stack}, recurrent={pol.recurrent}, "
+            f"action_scale={pol.action_scale}, model {pol.model_path}"
+        )
     results = {}
     for name, (pol, cfg) in policies.items():
         t0 = time.time()
@@ -302,7 +305,10 @@ def write_outputs(out: Path, args: Args, config: SyncConfig, rows, notes, curves
             f"initial conditions seeded {args.seed} (copy b: {args.seed} + b), identical for every policy.\n\n"
         )
         fh.write(table + "\n\n")
-        fh.write("score = (R - R_zero) / (R_baseline - R_zero) on mean returns.\n\n")
+        fh.write(
+            "score = (R - R_zero) / (R_baseline - R_zero) on mean returns. Zero torque's return is far below the "
+            "others', so scores of good policies crowd near 1: compare their returns and times to 1 deg too.\n\n"
+        )
         for k, v in notes.items():
             fh.write(f"- {k}: {v}\n")
     with open(out / "results.csv", "x", newline="") as fh:

@@ -4,8 +4,10 @@
 agent-steps (one per slot per control period), as SB3 counts them over the ``n_copies * N`` slots.
 
 Memory: the observation is velocity-free (measurements only), so a memoryless policy cannot
-see the body rate. ``--frame-stack k`` stacks the last k observations (the policy can difference
-them), ``--recurrent`` uses an LSTM policy (sb3-contrib RecurrentPPO, roughly 10x slower per step).
+see the body rate. ``--frame-diff`` (the default) appends ``(o_t - o_{t-1}) / dt``, a linear map of
+a 2-frame stack; ``--frame-stack k`` stacks the last k (augmented) observations; ``--recurrent``
+uses an LSTM policy (sb3-contrib RecurrentPPO, about 15x slower per agent-step here). The README
+gives the measurements behind the defaults.
 """
 
 from __future__ import annotations
