@@ -18,7 +18,7 @@ from . import compare, ppo
 
 
 def main(argv: list[str] | None = None) -> tuple[Path, Path]:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     p.add_argument("--minutes", type=float, default=4.0, help="training wall-time budget [min]")
     p.add_argument("--total-timesteps", type=int, default=5_000_000, help="agent-step cap of the training")
     p.add_argument("--episodes", type=int, default=20, help="comparison episodes")
