@@ -50,7 +50,7 @@ class Args:
     n_steps: int = field(default=64, metadata={"help": "rollout length per slot"})
     batch_size: int = field(default=1024, metadata={"help": "minibatch size"})
     n_epochs: int = field(default=5, metadata={"help": "PPO epochs per rollout"})
-    learning_rate: float = field(default=3e-4, metadata={"help": "Adam learning rate"})
+    learning_rate: float = field(default=1e-4, metadata={"help": "Adam learning rate (3e-4 degraded after 3 M steps)"})
     gamma: float = field(default=0.99, metadata={"help": "discount per control period"})
     gae_lambda: float = field(default=0.95, metadata={"help": "GAE lambda"})
     clip_range: float = field(default=0.2, metadata={"help": "PPO clip range"})
