@@ -234,3 +234,20 @@ def test_action_scale_limits_torque_authority():
     np.testing.assert_array_equal(rew, ref_rew[0].astype(np.float32))
     with pytest.raises(ValueError, match="action_scale"):
         make_vec_env(cfg, 1, action_scale=0.0)
+
+
+def test_infos_written_by_a_consumer_do_not_leak_into_later_steps():
+    venv = make_vec_env(default_training(n_agents=3, max_steps=5), n_copies=2, seed=0)
+    venv.reset()
+    zero = np.zeros((venv.num_envs, 3), dtype=np.float32)
+    _, _, _, infos = venv.step(zero)
+    assert infos == [{}] * venv.num_envs
+    infos[1]["user_key"] = 1.0  # e.g. a callback annotating infos in place
+    _, _, _, infos2 = venv.step(zero)
+    assert all(info == {} for info in infos2)
+    assert infos[1] == {"user_key": 1.0}  # the consumer's dict is left alone
+    for _ in range(3):
+        _, _, dones, infos3 = venv.step(zero)
+    assert dones.all() and all(info["TimeLimit.truncated"] for info in infos3)
+    _, _, _, infos4 = venv.step(zero)
+    assert all(info == {} for info in infos4)

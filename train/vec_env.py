@@ -79,6 +79,7 @@ class QuatSyncVecEnv(VecEnv):
         self._base_seed: int | None = None if seed is None else int(seed)
         self._actions: NDArray | None = None
         self._renderers: dict[int, Any] = {}
+        self._empty_infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
 
     # ------------------------------------------------------------------------------------
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
@@ -118,7 +119,11 @@ class QuatSyncVecEnv(VecEnv):
         obs, reward, truncated, _info = self.sim.step(action)
         rewards = reward.reshape(-1).astype(np.float32)
         dones = np.repeat(truncated, N)
-        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        # Building num_envs fresh dicts every step was most of the adapter's overhead over the bare core;
+        # hand out shared empty dicts instead and rebuild them if anyone wrote into one (any() is cheap).
+        if any(self._empty_infos):
+            self._empty_infos = [{} for _ in range(self.num_envs)]
+        infos: list[dict[str, Any]] = list(self._empty_infos)
         if truncated.any():
             done_copies = np.flatnonzero(truncated)
             terminal = obs[done_copies].astype(np.float32)  # (b', N, d), a copy: reset overwrites sim.obs
