@@ -109,15 +109,19 @@ def _now() -> str:
     return _dt.datetime.now(_dt.UTC).strftime("%Y%m%d-%H%M%S")
 
 
-def new_run_dir(root: str | os.PathLike, algo: str, scenario: str, seed: int, explicit: str | None = None) -> Path:
-    """Create and return a fresh run folder; never reuses an existing one."""
+def fresh_dir(root: str | os.PathLike, stem: str, explicit: str | os.PathLike | None = None, what: str = "run") -> Path:
+    """Create and return a new folder, never reusing an existing one.
+
+    ``explicit`` must not exist (``FileExistsError`` otherwise); without it the folder is
+    ``<root>/<stem>__<UTC time>``, suffixed ``_2``, ``_3``... when that name is taken.
+    """
     if explicit is not None:
         path = Path(explicit)
         if path.exists():
-            raise FileExistsError(f"run folder {str(path)!r} already exists; refusing to overwrite it")
+            raise FileExistsError(f"{what} folder {str(path)!r} already exists; refusing to overwrite it")
         path.mkdir(parents=True)
         return path
-    base = Path(root) / f"{algo}__{scenario}__{seed}__{_now()}"
+    base = Path(root) / f"{stem}__{_now()}"
     path, k = base, 1
     while True:
         try:
@@ -126,25 +130,16 @@ def new_run_dir(root: str | os.PathLike, algo: str, scenario: str, seed: int, ex
         except FileExistsError:
             k += 1
             path = base.with_name(f"{base.name}_{k}")
+
+
+def new_run_dir(root: str | os.PathLike, algo: str, scenario: str, seed: int, explicit: str | None = None) -> Path:
+    """A fresh training run folder ``<root>/<algo>__<scenario>__<seed>__<time>``; never reuses one."""
+    return fresh_dir(root, f"{algo}__{scenario}__{seed}", explicit, what="run")
 
 
 def new_results_dir(root: str | os.PathLike, explicit: str | None = None) -> Path:
-    """A fresh results folder (never overwrites): ``explicit`` must not exist."""
-    if explicit is not None:
-        path = Path(explicit)
-        if path.exists():
-            raise FileExistsError(f"results folder {str(path)!r} already exists; refusing to overwrite it")
-        path.mkdir(parents=True)
-        return path
-    base = Path(root) / f"compare__{_now()}"
-    path, k = base, 1
-    while True:
-        try:
-            path.mkdir(parents=True, exist_ok=False)
-            return path
-        except FileExistsError:
-            k += 1
-            path = base.with_name(f"{base.name}_{k}")
+    """A fresh results folder ``<root>/compare__<time>`` (never overwrites): ``explicit`` must not exist."""
+    return fresh_dir(root, "compare", explicit, what="results")
 
 
 def write_config_json(run_dir: Path, algo: str, args: Any, config: SyncConfig, **extra: Any) -> None:

@@ -18,7 +18,6 @@ and ``Q_d = identity``. Usage: ``python -m train.reproduce_paper [--duration 40]
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
 import json
 import os
 import warnings
@@ -31,20 +30,12 @@ from baselines import RepeatedEigenvalueWarning, VelocityFreeController
 from quatsync_env import Simulator, SyncConfig, parallel_env, so3
 from quatsync_env.rewards import angles_to_reference, edge_angles
 from quatsync_env.scenarios import make_scenario
+from train.common import fresh_dir
 
 
 def make_run_dir(out: str | os.PathLike, name: str) -> Path:
-    """A new folder ``<out>/<name>__<YYYYmmdd-HHMMSS>`` (suffix ``_2``, ``_3``... if taken); never reuses one."""
-    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    base = Path(out) / f"{name}__{stamp}"
-    path, k = base, 1
-    while True:
-        try:
-            path.mkdir(parents=True, exist_ok=False)
-            return path
-        except FileExistsError:
-            k += 1
-            path = base.with_name(f"{base.name}_{k}")
+    """A new folder ``<out>/<name>__<UTC time>`` (suffix ``_2``, ``_3``... if taken); never reuses one."""
+    return fresh_dir(out, name)
 
 
 def settle_time(t: np.ndarray, err: np.ndarray, threshold: float) -> float | None:
