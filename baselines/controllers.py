@@ -93,7 +93,7 @@ class ObservationPolicy:
         self.config = config
         self.n_envs = int(n_envs)
         self.n_agents = config.n_agents
-        self.layout = ObsLayout(config.n_vectors, config.graph_obj.max_degree, config.include_angular_velocity)
+        self.layout = ObsLayout.from_config(config)
         self.obs_dim = self.layout.dim
         self.agent_names = [agent_name(i) for i in range(self.n_agents)]
         self._index = {a: i for i, a in enumerate(self.agent_names)}

@@ -38,6 +38,11 @@ class ObsLayout:
     max_degree: int
     include_angular_velocity: bool
 
+    @classmethod
+    def from_config(cls, config: SyncConfig) -> ObsLayout:
+        """The layout every agent's observation has under ``config``."""
+        return cls(config.n_vectors, config.graph_obj.max_degree, config.include_angular_velocity)
+
     @property
     def own(self) -> slice:
         return slice(0, 3 * self.n_vectors)
@@ -135,7 +140,7 @@ class Simulator:
         self.n_envs = int(n_envs)
         self.graph = config.graph_obj
         self.n_agents = config.n_agents
-        self.layout = ObsLayout(config.n_vectors, self.graph.max_degree, config.include_angular_velocity)
+        self.layout = ObsLayout.from_config(config)
         self.obs_dim = self.layout.dim
         self.horizon = config.horizon
         self.inertia = np.ascontiguousarray(config.inertia)

@@ -105,7 +105,7 @@ def _reference_per_agent(cfg: SyncConfig, gains: Gains, obs_row: np.ndarray, p: 
 
     Returns (torque (3,), P at t + dt (4,)).
     """
-    lay = qe.ObsLayout(cfg.n_vectors, cfg.graph_obj.max_degree, cfg.include_angular_velocity)
+    lay = qe.ObsLayout.from_config(cfg)
     m = cfg.n_vectors
     own = obs_row[lay.own].reshape(m, 3)
     slots = obs_row[lay.neighbors].reshape(-1, m, 3)
