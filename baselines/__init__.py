@@ -3,6 +3,8 @@
 - :class:`VelocityFreeController`: the paper's velocity-free laws, eqs. (13), (16), (17) (leaderless)
   and (30) (leader-follower), decentralised, from measurements only.
 - :class:`RateFeedbackController`: a reference **with rate gyros** (needs ``include_angular_velocity``).
+- :class:`DifferentiatedRateController`: "velocity-free by differentiation": rate feedback with the body
+  rate estimated from the frame difference of the agent's own measurements (raw or low-pass filtered).
 - :class:`ZeroTorquePolicy`: the floor.
 - :class:`Gains`: the controller gains with the paper's Section VII values and their validation.
 - :mod:`baselines.theory`: the continuous-time closed loop, the Lyapunov functions eqs. (22)/(35),
@@ -16,14 +18,17 @@ from .controllers import (
     ZeroTorquePolicy,
     velocity_free_law,
 )
+from .differentiated import DifferentiatedRateController, omega_from_vector_rates
 from .gains import Gains, RepeatedEigenvalueWarning
 
 __all__ = [
+    "DifferentiatedRateController",
     "Gains",
     "ObservationPolicy",
     "RateFeedbackController",
     "RepeatedEigenvalueWarning",
     "VelocityFreeController",
     "ZeroTorquePolicy",
+    "omega_from_vector_rates",
     "velocity_free_law",
 ]

@@ -249,11 +249,62 @@ class VelocityFreeController(ObservationPolicy):
         return torque
 
 
+def rate_feedback_gains(
+    config: SyncConfig,
+    k_q: float | None = None,
+    k_w: float = 0.03,
+    c: Any = None,
+    k_1: float | None = None,
+    c_d: Any = None,
+) -> tuple[Gains, float]:
+    """Validated gains of the rate-feedback law: ``(Gains, k_w)``; None takes the scenario's (or the
+    paper's) velocity-free gains, and the paper's leader-follower ``k_1, c_d`` when the scenario has none."""
+    base = Gains.for_config(config)
+    if config.leader_follower and base.k_1 is None:
+        base = Gains.paper("leader_follower")
+    lf = config.leader_follower
+    gains = Gains(
+        k_q=base.k_q if k_q is None else k_q,
+        k_p=1.0,  # unused: no auxiliary system
+        c_rho=base.c_rho if c is None else c,
+        c_gamma=base.c_rho if c is None else c,
+        k_1=(base.k_1 if k_1 is None else k_1) if lf else None,
+        c_d=(base.c_d if c_d is None else c_d) if lf else None,
+    )
+    gains.validate(config.ref_vectors, config.mode)
+    if isinstance(k_w, bool) or not isinstance(k_w, (int, float, np.integer, np.floating)) or not k_w > 0:
+        raise ValueError(f"k_w must be a positive number, got {k_w!r}")
+    return gains, float(k_w)
+
+
+def rate_feedback_law(parts: dict[str, NDArray], gains: Gains, k_w: float, omega: NDArray) -> NDArray:
+    """``tau_i = k_q sum_j sum_l c_l (b_j^l x b_i^l) - k_w omega_i`` (+ the eq. (30) leader term
+    ``k_1 sum_l c_d_l (b_d^l x b_i^l)`` when ``gains.k_1`` is set); torque [N m], shape (..., 3).
+
+    Args:
+        parts: decoded observations (:meth:`quatsync_env.core.ObsLayout.decode`).
+        gains: edge (``k_q``, ``c_rho``) and leader (``k_1``, ``c_d``) gains.
+        k_w: rate-damping gain [N m s/rad].
+        omega: the body rate used for damping [rad/s], (..., 3): measured or estimated.
+    """
+    edge = np.einsum(
+        "...d,l,...dli->...i",
+        parts["mask"],
+        np.asarray(gains.c_rho),
+        so3.cross(parts["neighbors"], parts["own"][..., None, :, :]),
+    )
+    torque = gains.k_q * edge - k_w * omega
+    if gains.k_1 is not None:
+        lead = _weighted_cross_sum(parts["reference"], parts["own"], np.asarray(gains.c_d))
+        torque = torque + (gains.k_1 * parts["leader_flag"])[..., None] * lead
+    return torque
+
+
 class RateFeedbackController(ObservationPolicy):
     """Reference **with rate gyros** (not velocity-free): what one would do if ``omega_i`` were measured.
 
     ``tau_i = k_q sum_j sum_l c_l (b_j^l x b_i^l) - k_w omega_i`` (+ ``k_1 sum_l c_d_l (b_d^l x b_i^l)`` for
-    the leader in leader-follower mode, the same reference term as eq. 30). Needs
+    the leader in leader-follower mode, the same reference term as eq. 30), :func:`rate_feedback_law`. Needs
     ``config.include_angular_velocity=True`` (the observed rate), else ``ValueError``.
 
     Args:
@@ -287,33 +338,7 @@ class RateFeedbackController(ObservationPolicy):
                 "RateFeedbackController measures omega_i: it needs include_angular_velocity=True, got False"
             )
         super().__init__(config, n_envs)
-        base = Gains.for_config(config)
-        if config.leader_follower and base.k_1 is None:
-            base = Gains.paper("leader_follower")
-        lf = config.leader_follower
-        self.gains = Gains(
-            k_q=base.k_q if k_q is None else k_q,
-            k_p=1.0,  # unused: no auxiliary system
-            c_rho=base.c_rho if c is None else c,
-            c_gamma=base.c_rho if c is None else c,
-            k_1=(base.k_1 if k_1 is None else k_1) if lf else None,
-            c_d=(base.c_d if c_d is None else c_d) if lf else None,
-        )
-        self.gains.validate(config.ref_vectors, config.mode)
-        if isinstance(k_w, bool) or not isinstance(k_w, (int, float, np.integer, np.floating)) or not k_w > 0:
-            raise ValueError(f"k_w must be a positive number, got {k_w!r}")
-        self.k_w = float(k_w)
+        self.gains, self.k_w = rate_feedback_gains(config, k_q=k_q, k_w=k_w, c=c, k_1=k_1, c_d=c_d)
 
     def _torque(self, parts: dict[str, NDArray], agents: NDArray) -> NDArray:
-        g = self.gains
-        edge = np.einsum(
-            "...d,l,...dli->...i",
-            parts["mask"],
-            np.asarray(g.c_rho),
-            so3.cross(parts["neighbors"], parts["own"][..., None, :, :]),
-        )
-        torque = g.k_q * edge - self.k_w * parts["omega"]
-        if g.k_1 is not None:
-            lead = _weighted_cross_sum(parts["reference"], parts["own"], np.asarray(g.c_d))
-            torque = torque + (g.k_1 * parts["leader_flag"])[..., None] * lead
-        return torque
+        return rate_feedback_law(parts, self.gains, self.k_w, parts["omega"])

@@ -133,6 +133,12 @@ class SyncConfig:
     """Weight of the control effort ``|tau|^2`` [N^2 m^2]."""
     shared_reward: bool = False
     """Give every agent the team mean instead of its own reward."""
+    w_precision: float = 0.0
+    """Weight of the optional precision term ``-log10(1 + e_i / precision_eps)`` (0 = off, the paper's
+    quadratic reward alone); ``e_i`` is agent i's weighted attitude cost (its edge and leader terms). It pays
+    the same for every decade of synchronisation error, where the quadratic terms barely pay below a degree."""
+    precision_eps: float = 1e-9
+    """Cost at which the precision term saturates (1e-9 is an edge angle of about 1e-3 deg)."""
 
     # --- initial conditions ---------------------------------------------------------------
     init_attitude: str = "uniform"
@@ -167,7 +173,7 @@ class SyncConfig:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         if self.init_attitude not in INIT_ATTITUDES:
             raise ValueError(f"init_attitude must be one of {INIT_ATTITUDES}, got {self.init_attitude!r}")
-        for name in ("dt", "max_torque", "omega_obs_bound"):
+        for name in ("dt", "max_torque", "omega_obs_bound", "precision_eps"):
             v = getattr(self, name)
             if not _is_real(v) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name} must be a positive finite number, got {v!r}")
@@ -177,6 +183,7 @@ class SyncConfig:
             "w_leader",
             "w_kinetic",
             "w_effort",
+            "w_precision",
             "init_max_rate",
             "init_max_angle_deg",
         ):

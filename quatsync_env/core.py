@@ -24,7 +24,7 @@ from . import _fast, so3
 from .config import SyncConfig, check_omega, check_quaternions
 from .dynamics import integrate, kinetic_energy
 from .measurements import add_noise, body_vectors
-from .rewards import angles_to_reference, edge_angles, edge_terms, leader_term
+from .rewards import angles_to_reference, edge_angles, edge_terms, leader_term, precision_term
 
 RESET_OPTION_KEYS = ("quat", "omega", "quat_d")
 BACKENDS = ("auto", "numba", "numpy")
@@ -318,7 +318,8 @@ class Simulator:
         Returns:
             ``obs`` (B, N, obs_dim), ``reward`` (B, N), ``truncated`` (B,) bool and ``info``: a dict
             of arrays, per agent (B, N): ``reward_attitude``, ``reward_leader``, ``reward_kinetic``,
-            ``reward_effort`` (they sum to the reward), ``clipped``; per copy (B,):
+            ``reward_effort`` (they sum to the reward), ``reward_precision`` when ``w_precision > 0`` (then
+            added to the reward too), ``clipped``; per copy (B,):
             ``max_edge_angle_deg``, ``max_omega`` [rad/s] and, in leader-follower mode,
             ``leader_angle_deg`` and ``max_angle_to_ref_deg``.
         """
@@ -326,8 +327,23 @@ class Simulator:
             missing = np.flatnonzero(~self._has_reset)
             raise ResetNeededError(f"step() called before reset() (environment copies {missing.tolist()})")
         action = self.check_action(action)
-        if self.backend == "numba":
-            return self._step_fast(action)
+        out = self._step_fast(action) if self.backend == "numba" else self._step_plain(action)
+        if self.config.w_precision > 0.0:
+            self._add_precision(out[1], out[3])
+        return out
+
+    def _add_precision(self, reward: NDArray, info: dict[str, NDArray]) -> None:
+        """The optional precision stage (``w_precision > 0``, :func:`~quatsync_env.rewards.precision_term`):
+        adds ``info["reward_precision"]`` (B, N) to ``info`` and to ``reward`` in place (the team mean of it
+        with ``shared_reward``)."""
+        cfg = self.config
+        cost = (info["reward_attitude"] + info["reward_leader"]) / -cfg.dt
+        prec = cfg.dt * cfg.w_precision * precision_term(np.maximum(cost, 0.0), cfg.precision_eps)
+        info["reward_precision"] = prec
+        reward += prec.mean(axis=-1, keepdims=True) if cfg.shared_reward else prec
+
+    def _step_plain(self, action: NDArray) -> tuple[NDArray, NDArray, NDArray, dict[str, NDArray]]:
+        """:meth:`step` through the plain numpy stages (the reference path)."""
         clipped_mask = np.abs(action) > 1.0
         if clipped_mask.any():
             action = np.clip(action, -1.0, 1.0)

@@ -13,6 +13,13 @@ Per agent i, with weights from the config:
     reward_i = -cost_i * dt
 
 so perfect synchronisation at rest scores 0 and the agents' rewards sum to the team's.
+
+Optional precision term (``w_precision > 0``; off by default), a training aid, not the paper's cost:
+
+    reward_i += -dt * w_precision * log10(1 + e_i / eps),   e_i = w_attitude * 1/2 sum_k e_k + w_leader [i = 0] e_d
+
+It pays ``dt * w_precision`` per step for each decade of ``e_i`` above ``eps`` (about two per decade of
+angle), so a policy is paid as much for going from 0.1 deg to 0.01 deg as from 10 deg to 1 deg.
 """
 
 from __future__ import annotations
@@ -43,3 +50,13 @@ def edge_angles(quat: NDArray, src: NDArray, dst: NDArray) -> NDArray:
 def angles_to_reference(quat: NDArray, quat_d: NDArray) -> NDArray:
     """Angle [rad] of ``Q_d (x) Q_i^-1`` per agent. quat (..., N, 4), quat_d (..., 4) -> (..., N)."""
     return angle(quat_mul(quat_d[..., None, :], quat_inv(quat)))
+
+
+def precision_term(attitude_cost: NDArray, eps: float) -> NDArray:
+    """``-log10(1 + e / eps)``, the per-step precision term (before ``dt * w_precision``).
+
+    Args:
+        attitude_cost: the weighted attitude cost ``e_i >= 0`` per agent (edge and leader terms), (..., N).
+        eps: the cost at which the term saturates (> 0).
+    """
+    return -np.log10(1.0 + attitude_cost / eps)

@@ -1,108 +1,77 @@
-"""train.compare: the normalised score, the metrics, identical initial conditions across policies."""
+"""train.compare: rows, ranking, identical initial conditions across policies, scenario choice."""
 
 from __future__ import annotations
 
-import warnings
+import json
 
 import numpy as np
 import pytest
 
-from baselines import RateFeedbackController, VelocityFreeController, ZeroTorquePolicy
-from quatsync_env.scenarios import default_training, paper_leader_follower
+from quatsync_env.scenarios import paper_leader_follower
 from train import compare
+from train import evaluate as ev
 
 
-def _cfg(**kw):
-    return default_training(n_agents=4, max_steps=60, **kw)
+def _args(**kw):
+    base = dict(episodes=3, reps=50, plots=False)
+    base.update(kw)
+    return compare.Args(**base)
 
 
-def _quiet(factory):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return factory()
+def test_scenario_rows_score_rank_and_labels():
+    from quatsync_env.scenarios import default_training
+
+    cfg = default_training(n_agents=4, max_steps=60)
+    rows, series = compare.evaluate_scenario(cfg, {}, {}, _args())
+    by = {r["policy"]: r for r in rows}
+    assert set(by) == {compare.BASELINE, compare.DIFF_RAW, compare.DIFF_LP, compare.RATE, compare.ZERO}
+    assert by[compare.BASELINE]["score"] == 1.0 and by[compare.ZERO]["score"] == 0.0
+    assert by[compare.ZERO]["mean_effort"] == 0.0 and by[compare.ZERO]["mean_saturation"] == 0.0
+    assert [r["rank"] for r in rows] == [1, 2, 3, 4, 5]
+    assert rows == ev.rank(list(rows))  # already in ranking order
+    assert series[compare.BASELINE]["error_deg"].shape == (3, 61)
+    table = compare.markdown_table(rows)
+    assert len(table.splitlines()) == 2 + 5 and "| rank | policy |" in table
 
 
-def test_score_is_exactly_one_for_baseline_and_zero_for_zero_torque():
-    cfg = _cfg()
-    res = {
-        compare.BASELINE: compare.rollout(_quiet(lambda: VelocityFreeController(cfg, n_envs=3)), cfg, 3, seed=8),
-        compare.ZERO: compare.rollout(ZeroTorquePolicy(cfg, n_envs=3), cfg, 3, seed=8),
-    }
-    rows = {r["policy"]: r for r in compare.summarize(res)}
-    assert rows[compare.BASELINE]["score"] == 1.0
-    assert rows[compare.ZERO]["score"] == 0.0
-    assert rows[compare.ZERO]["effort"] == 0.0 and rows[compare.ZERO]["saturation"] == 0.0
-    # a policy halfway between in return scores 0.5
-    half = {k: v.copy() for k, v in res[compare.BASELINE].items()}
-    half["return"] = 0.5 * (res[compare.BASELINE]["return"] + res[compare.ZERO]["return"])
-    rows = {r["policy"]: r for r in compare.summarize({**res, "half": half})}
-    assert rows["half"]["score"] == pytest.approx(0.5, abs=1e-12)
-    with pytest.raises(ValueError, match="baseline"):
-        compare.summarize({compare.ZERO: res[compare.ZERO]})
-
-
-def test_rollout_metrics_against_a_manual_loop():
-    cfg = _cfg(max_torque=0.5)
-
-    class Const:
-        def reset(self):
-            pass
-
-        def act_batch(self, obs):
-            a = np.zeros(obs.shape[:2] + (3,))
-            a[..., 0] = 2.0  # saturates (clipped by the simulator)
-            a[..., 1] = 0.5
-            return a
-
-    out = compare.rollout(Const(), cfg, 2, seed=3)
-    # effort: (1/N) sum_i int |tau|^2 dt with tau = 0.5 * clip(a) = (0.5, 0.25, 0)
-    assert out["effort"] == pytest.approx(np.full(2, cfg.horizon * cfg.dt * (0.25 + 0.0625)))
-    assert out["saturation"] == pytest.approx(np.full(2, 1.0 / 3.0))
-    from quatsync_env.core import Simulator
-
-    sim = Simulator(cfg, n_envs=2)
-    obs = sim.reset(seed=3)
-    ret = np.zeros(2)
-    for _ in range(cfg.horizon):
-        obs, r, _, info = sim.step(Const().act_batch(obs))
-        ret += r.mean(axis=-1)
-    np.testing.assert_allclose(out["return"], ret)
-    np.testing.assert_allclose(out["final_max_edge_deg"], info["max_edge_angle_deg"])
-
-
-def test_settling_time():
-    t = np.array([0.1, 0.2, 0.3, 0.4])
-    series = np.array(
-        [
-            [5.0, 0.5, 2.0, 0.5],  # last above at index 2 -> settles at t[3]
-            [0.5, 0.5, 0.5, 0.5],  # never above -> t[0]
-            [0.5, 0.5, 0.5, 3.0],  # above at the end -> never
-        ]
-    )
-    np.testing.assert_array_equal(compare.settling_time(series, t, 1.0), [0.4, 0.1, np.inf])
-
-
-def test_rate_reference_sees_the_same_initial_conditions():
+def test_every_policy_sees_the_same_initial_conditions():
     cfg = paper_leader_follower(n_agents=4, max_steps=3, init_quat=None, init_omega=None, quat_d=None)
-    rate_cfg = cfg.replace(include_angular_velocity=True)
-    from quatsync_env.core import Simulator
-
-    a, b = Simulator(cfg, 3), Simulator(rate_cfg, 3)
-    a.reset(seed=21)
-    b.reset(seed=21)
-    np.testing.assert_array_equal(a.quat, b.quat)
-    np.testing.assert_array_equal(a.omega, b.omega)
-    np.testing.assert_array_equal(a.quat_d, b.quat_d)
-    out = compare.rollout(_quiet(lambda: RateFeedbackController(rate_cfg, n_envs=3)), rate_cfg, 3, seed=21)
-    assert "final_max_angle_to_ref_deg" in out and out["max_edge_deg"].shape == (3, 3)
+    _, series = compare.evaluate_scenario(cfg, {}, {}, _args())
+    first = {name: s["error_deg"][:, 0] for name, s in series.items()}
+    ref = first[compare.BASELINE]
+    for name, e0 in first.items():
+        np.testing.assert_array_equal(e0, ref, err_msg=name)  # the rate reference's copy included
 
 
-def test_markdown_table_has_one_line_per_policy():
-    cfg = _cfg()
-    res = {
-        compare.BASELINE: compare.rollout(_quiet(lambda: VelocityFreeController(cfg, n_envs=2)), cfg, 2, seed=1),
-        compare.ZERO: compare.rollout(ZeroTorquePolicy(cfg, n_envs=2), cfg, 2, seed=1),
-    }
-    table = compare.markdown_table(compare.summarize(res))
-    lines = table.splitlines()
-    assert len(lines) == 4 and lines[2].startswith(f"| {compare.BASELINE} |") and "| 1.000 |" in lines[2]
+def test_evaluation_config_drops_training_only_keys():
+    meta = {"args": {"scenario": "default", "override": ["max_steps=1000", "w_precision=1", "n_agents=5"]}}
+    assert compare.evaluation_config(meta) == ("default", ["n_agents=5"])
+
+
+def test_recipe_key_pools_seeds_only():
+    a = {"algo": "ppo", "args": {"seed": 1, "run_dir": "x", "gamma": 0.99}}
+    b = {"algo": "ppo", "args": {"seed": 2, "run_dir": "y", "gamma": 0.99}}
+    c = {"algo": "ppo", "args": {"seed": 1, "run_dir": "z", "gamma": 0.995}}
+    assert compare.recipe_key(a) == compare.recipe_key(b) != compare.recipe_key(c)
+    assert compare.recipe_label(c) == "ppo (gamma=0.995)"
+
+
+def test_comparison_seed_must_not_overlap_training_streams():
+    meta = {"args": {"seed": 1, "n_copies": 16, "eval_copies": 4}}
+    compare.check_held_out(meta, ev.EVAL_SEED, 100, "run")
+    with pytest.raises(ValueError, match="overlaps the generator seeds"):
+        compare.check_held_out(meta, 10, 100, "run")
+    with pytest.raises(ValueError, match="overlaps"):
+        compare.check_held_out(meta, 1_000_003 + 1, 1, "run")  # the run's periodic evaluation streams
+
+
+def test_end_to_end_without_models(tmp_path):
+    out = compare.main(
+        ["--override", "n_agents=3", "max_steps=20", "--episodes", "2", "--reps", "20", "--out-dir", str(tmp_path / "r")]
+    )
+    for name in ("results.md", "results.csv", "results.json", "trajectories.png", "success.png"):
+        assert (out / name).stat().st_size > 0, name
+    tables = json.loads((out / "results.json").read_text())["tables"]
+    assert list(tables) == ["default n_agents=3 max_steps=20"]
+    with pytest.raises(FileExistsError):
+        compare.main(["--episodes", "2", "--out-dir", str(out)])

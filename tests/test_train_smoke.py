@@ -213,40 +213,107 @@ def test_recurrent_ppo_tiny(tmp_path):
     np.testing.assert_array_equal(pol.act_batch(obs), a1)  # reset restores the initial LSTM state
 
 
-def test_compare_end_to_end(ppo_run, sac_run, tmp_path):
+@pytest.fixture(scope="module")
+def es_run(tmp_path_factory):
+    """The synchronising recipe's options: error scaling and the precision reward term."""
+    root = tmp_path_factory.mktemp("runs_es")
+    return ppo.main(
+        [
+            "--override",
+            "n_agents=4",
+            "max_steps=30",
+            "w_precision=1",
+            *TINY_PPO,
+            "--total-timesteps",
+            "768",
+            "--error-scaling",
+            "--error-gain",
+            "0.3",
+            "--log-std-init",
+            "-2",
+            "--gamma",
+            "0.995",
+            "--seed",
+            "3",
+            "--run-dir",
+            str(root / "es_run"),
+        ]
+    )
+
+
+def test_error_scaled_model_reloads_and_applies_the_same_torques(es_run):
+    """LoadedPolicy's error-scaled features and actions == VecErrorScaling's, step by step."""
+    meta = common.read_config_json(es_run)
+    assert meta["args"]["error_scaling"] and meta["sync_config"]["w_precision"] == 1.0
+    cfg = common.SyncConfig.from_dict(meta["sync_config"])
+    es = common.error_scaling_of(meta["args"])
+    assert es.gain == 0.3
+    env = common.build_env(cfg, 2, 99, 1, False, False, 0.99, training=False, frame_diff=True, error_scaling=es)
+    model = PPO.load(str(es_run / "final_model.zip"), device="cpu")
+    pol = common.LoadedPolicy(es_run, which="final", n_envs=2)
+    base = env.unwrapped
+    obs = env.reset()
+    pol.reset()
+    from train.features import scaled_action
+
+    for _ in range(cfg.horizon + 3):  # crosses an episode boundary
+        a_net, _ = model.predict(obs, deterministic=True)
+        applied = scaled_action(a_net, env._scale, es)  # what VecErrorScaling hands to the simulator
+        a = pol.act_batch(base.sim.obs)
+        np.testing.assert_allclose(a.reshape(-1, 3), applied, atol=1e-6)
+        obs, rew, done, infos = env.step(a_net)
+        if done[0]:
+            pol.reset()
+    assert np.all(np.abs(obs) <= 1.0)
+
+
+def test_compare_end_to_end(ppo_run, sac_run, es_run, tmp_path):
     out = compare.main(
         [
+            "--scenario",
+            "default",
             "--override",
             "n_agents=4",
             "max_steps=30",
             "--episodes",
             "2",
-            "--curve-episodes",
-            "1",
+            "--reps",
+            "20",
             "--models",
             str(ppo_run),
             str(sac_run),
+            str(es_run),
             "--out-dir",
             str(tmp_path / "res"),
         ]
     )
-    for name in ("results.md", "results.csv", "results.json", "learning_curves.png", "trajectories.png"):
+    for name in ("results.md", "results.csv", "results.json", "learning_curves.png", "trajectories.png", "success.png"):
         assert (out / name).stat().st_size > 0, name
-    rows = {r["policy"]: r for r in json.loads((out / "results.json").read_text())["rows"]}
-    assert len(rows) == 5
+    data = json.loads((out / "results.json").read_text())
+    (rows,) = data["tables"].values()
+    rows = {r["policy"]: r for r in rows}
+    assert len(rows) == 8  # 5 analytic + 3 models
     assert rows[compare.BASELINE]["score"] == 1.0 and rows[compare.ZERO]["score"] == 0.0
     assert all(r["episodes"] == 2 for r in rows.values())
-    curves = json.loads((out / "results.json").read_text())["learning_curves"]
-    assert [c["timesteps"] for c in curves] == [[384, 768], [200, 400]]
-    assert "| policy |" in (out / "results.md").read_text()
-    with pytest.raises(FileExistsError):
-        compare.main(["--override", "n_agents=4", "max_steps=30", "--episodes", "2", "--out-dir", str(out)])
+    assert any("error_scaling" in name for name in rows)
+    assert [c["timesteps"] for c in data["learning_curves"]] == [[384, 768], [200, 400], [384, 768]]
+    assert "| rank | policy |" in (out / "results.md").read_text()
+
+
+def test_compare_defaults_to_each_models_training_scenario(ppo_run, es_run):
+    configs, per_scenario, labels = compare.plan(compare.Args(models=[str(ppo_run), str(es_run)]))
+    # both trained on default n_agents=4 (max_steps and w_precision are training-only): one scenario, 40 s
+    (title,) = configs
+    assert title == "default n_agents=4" and configs[title].n_agents == 4 and configs[title].max_steps is None
+    assert configs[title].w_precision == 0.0 and len(per_scenario[title]) == 2
 
 
 def test_compare_refuses_a_model_with_another_observation_layout(ppo_run, tmp_path):
-    with pytest.raises(ValueError, match="observations of size"):
+    with pytest.raises(ValueError, match="compare it on its own scenario"):
         compare.main(
             [
+                "--scenario",
+                "default",
                 "--episodes",
                 "1",
                 "--override",

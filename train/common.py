@@ -184,11 +184,38 @@ def latest_checkpoint(run_dir: str | os.PathLike) -> tuple[Path, Path | None, in
 # env stacks
 
 
+def error_scaling_of(args: dict[str, Any]):
+    """The :class:`train.features.ErrorScaling` a run's args ask for (``error_scaling``), or None."""
+    if not args.get("error_scaling", False):
+        return None
+    from .features import ErrorScaling
+
+    return ErrorScaling(
+        gain=args.get("error_gain", 0.2),
+        rate_time=args.get("error_rate_time", 1.0),
+        level_low=args.get("error_level_low", -2.0),
+    )
+
+
 def set_torch_threads(n: int) -> None:
+    """``torch.set_num_threads(n)`` (n > 0) and flush subnormal floats to zero (:func:`flush_subnormals`)."""
     import torch
 
     if n > 0:
         torch.set_num_threads(n)
+    flush_subnormals()
+
+
+def flush_subnormals() -> None:
+    """Make torch flush subnormal floats to zero on the CPU.
+
+    Near synchronisation a policy's inputs and hidden activations can reach float32 subnormals (below
+    1.2e-38), where the CPU's slow path makes a ``linear``/``tanh`` call cost milliseconds. Rounding
+    them to zero changes no action measurably (1e-39 contributes nothing next to O(1) features).
+    """
+    import torch
+
+    torch.set_flush_denormal(True)
 
 
 def build_env(
@@ -203,8 +230,10 @@ def build_env(
     vecnormalize_path: str | os.PathLike | None = None,
     frame_diff: bool = False,
     action_scale: float = 1.0,
+    error_scaling: Any = None,
 ):
-    """``VecNormalize(VecFrameStack(VecFrameDelta(VecMonitor(QuatSyncVecEnv))))``; the outer three are optional.
+    """``VecNormalize(VecFrameStack(VecErrorScaling(VecFrameDelta(VecMonitor(QuatSyncVecEnv)))))``; all but the
+    innermost two are optional (``error_scaling``: a :class:`train.features.ErrorScaling`, needs ``frame_diff``).
 
     VecNormalize is outermost (SB3's convention: off-policy algorithms store its
     ``get_original_obs()``, which must have the stacked shape).
@@ -212,13 +241,17 @@ def build_env(
     """
     from stable_baselines3.common.vec_env import VecFrameStack, VecMonitor, VecNormalize
 
-    from .vec_env import VecFrameDelta, make_vec_env
+    from .vec_env import VecErrorScaling, VecFrameDelta, make_vec_env
 
     if frame_stack < 1:
         raise ValueError(f"frame_stack must be >= 1, got {frame_stack}")
+    if error_scaling is not None and not frame_diff:
+        raise ValueError("error scaling needs the frame difference (frame_diff=True)")
     env = VecMonitor(make_vec_env(config, n_copies, seed=seed, action_scale=action_scale))
     if frame_diff:
         env = VecFrameDelta(env, config.dt)
+    if error_scaling is not None:
+        env = VecErrorScaling(env, env.unwrapped.layout, error_scaling)
     if frame_stack > 1:
         env = VecFrameStack(env, n_stack=frame_stack)
     if vecnormalize_path is not None:
@@ -247,7 +280,11 @@ class LoadedPolicy:
 
     Applies the run's frame stack and observation normalisation (frozen VecNormalize statistics)
     exactly as ``VecFrameStack`` + ``VecNormalize`` do (zeros before the first frame), and carries
-    the LSTM state of a recurrent policy. Deterministic actions (the Gaussian mean, clipped to [-1, 1]).
+    the LSTM state of a recurrent policy, and the run's error scaling (:mod:`train.features`).
+    Deterministic actions (the Gaussian mean, clipped to [-1, 1]).
+
+    ``torch_threads`` (default 1) is applied with :func:`set_torch_threads`, which also flushes
+    subnormals (None leaves torch's settings alone).
     """
 
     def __init__(
@@ -257,8 +294,13 @@ class LoadedPolicy:
         n_envs: int = 1,
         device: str = "cpu",
         n_agents: int | None = None,
+        torch_threads: int | None = 1,
     ):
         self.run_dir = Path(run_dir)
+        if torch_threads is not None:
+            # one thread: a small MLP on a few hundred rows is fastest so, and on a loaded 2-core machine
+            # torch's default (one thread per core) made each linear/tanh call 10-20x slower (spinning threads)
+            set_torch_threads(int(torch_threads))
         meta = read_config_json(self.run_dir)
         self.meta = meta
         self.algo = meta["algo"]
@@ -267,13 +309,18 @@ class LoadedPolicy:
         self.recurrent = bool(args.get("recurrent", False))
         self.frame_diff = bool(args.get("frame_diff", False))
         self.action_scale = float(args.get("action_scale", 1.0))
+        self.error_scaling = error_scaling_of(args)
         self.config = SyncConfig.from_dict(meta["sync_config"])
+        from quatsync_env.core import ObsLayout
+
+        self.layout = ObsLayout.from_config(self.config)
         # one shared per-agent policy: it can drive another network size with the same observation layout
         self.n_agents = self.config.n_agents if n_agents is None else int(n_agents)
         self.n_envs = n_envs
         model_path, vn_path = self._pick(which)
         self.model_path = model_path
         cls = self._algo_class()
+        flush_subnormals()
         self.model = cls.load(str(model_path), device=device)
         self.obs_rms = None
         self.clip_obs = 10.0
@@ -325,6 +372,8 @@ class LoadedPolicy:
         n = self.n_envs * self.n_agents
         frame = self.model.observation_space.shape[0] // self.frame_stack  # one (delta-augmented) frame
         obs_dim = frame // 2 if self.frame_diff else frame
+        if self.error_scaling is not None:
+            obs_dim = self.layout.dim
         if env_indices is None or not hasattr(self, "_stack"):
             self._stack = np.zeros((n, frame * self.frame_stack), dtype=np.float32)
             self._prev = np.zeros((n, obs_dim), dtype=np.float32)
@@ -354,6 +403,11 @@ class LoadedPolicy:
             prev = np.where(self._starts[:, None], flat, self._prev)
             self._prev = flat
             flat = np.concatenate((flat, (flat - prev) / np.float32(self.config.dt)), axis=-1).astype(np.float32)
+        scale = None
+        if self.error_scaling is not None:
+            from .features import error_scaled
+
+            flat, scale = error_scaled(flat, self.layout, self.error_scaling)
         if self.frame_stack > 1:
             f = flat.shape[-1]
             self._stack[:, :-f] = self._stack[:, f:]
@@ -365,7 +419,12 @@ class LoadedPolicy:
         else:
             act, _ = self.model.predict(x, deterministic=True)
         self._starts[:] = False
-        return self.action_scale * np.clip(act, -1.0, 1.0).reshape(B, N, 3)
+        act = np.clip(act, -1.0, 1.0)
+        if scale is not None:
+            from .features import scaled_action
+
+            act = scaled_action(act, scale, self.error_scaling)
+        return self.action_scale * act.reshape(B, N, 3)
 
 
 def ensure_runs_root(path: str | os.PathLike) -> Path:

@@ -1,32 +1,31 @@
-"""Compare policies on one seeded set of initial conditions. ``python -m train.compare --help``.
+"""Compare learned and analytic policies on held-out initial conditions. ``python -m train.compare --help``.
 
-Policies: the paper's velocity-free controller (eqs. 16/30, ``baselines.VelocityFreeController``),
-zero torque, the rate-feedback reference **with rate gyros** (evaluated on an
-``include_angular_velocity=True`` copy of the scenario, same initial conditions: it sees more than
-the others, so it is labelled as a reference, not a competitor), and any saved models (run
-folders of :mod:`train.ppo` / :mod:`train.sac`, evaluated with the frame stack and VecNormalize
-statistics they were trained with).
+Policies, on every scenario compared (each row is labelled):
 
-All episodes of a policy run as B copies of one ``Simulator`` reset with the same seed, so every
-policy sees the same B initial conditions. Metrics per policy (mean and std over the episodes):
+- the paper's velocity-free law (eqs. 16/30, ``baselines.VelocityFreeController``);
+- velocity-free by differentiation, raw and low-pass (``baselines.DifferentiatedRateController``): rate
+  feedback with the rate estimated from the frame difference of the agent's own measurements;
+- learned policies: run folders of :mod:`train.ppo` / :mod:`train.sac` (``--models``). Runs that differ
+  only in their seed are one policy (its seeds pooled); each is evaluated with the wrappers it was
+  trained with (frame difference, stack, error scaling, VecNormalize statistics);
+- zero torque (the floor) and the rate-feedback reference **with rate gyros** (it measures omega, so it
+  is a reference, not a competitor).
 
-- ``return``: sum over the episode of the agents' mean reward ``-dt * cost`` (per-agent return;
-  the same quantity EvalCallback logs during training, since every slot is one agent);
-- ``score``: ``(R - R_zero) / (R_baseline - R_zero)`` on the mean returns (baseline 1, zero 0);
-- ``final_max_edge_deg``: the largest relative attitude angle over the graph's edges at the end;
-- ``time_to_1deg_s``: first time after which the max edge angle stays below 1 deg (episodes that
-  never settle are counted in ``reached_1deg``, and excluded from the mean);
-- ``effort``: ``(1/N) sum_i int |tau_i|^2 dt`` [N^2 m^2 s];
-- ``saturation``: fraction of torque components at the action bound (|a| = 1).
+Scenarios: ``--scenario`` (one or more names, with ``--override``); without it, each model's own
+training scenario (its ``--scenario`` and ``--override``, less the training-only keys ``max_steps``,
+``w_precision`` and ``precision_eps``: the comparison runs the scenario's full episodes with the
+paper's quadratic reward); with neither, ``default``.
 
-Writes ``results.md``, ``results.csv``, ``results.json``, ``learning_curves.png`` and
-``trajectories.png`` to a new results folder (never overwrites).
+The evaluation (metrics, settling convention, ranking, intervals, held-out seeds) is
+:mod:`train.evaluate`. Writes ``results.md``, ``results.csv``, ``results.json``, ``trajectories.png``,
+``success.png`` and ``learning_curves.png`` to a new results folder (never overwrites).
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import math
 import sys
 import time
 import warnings
@@ -38,214 +37,309 @@ import numpy as np
 from numpy.typing import NDArray
 
 from quatsync_env.config import SyncConfig
-from quatsync_env.core import Simulator
 
 from . import common
+from . import evaluate as ev
 
-BASELINE = "velocity-free baseline (paper)"
-ZERO = "zero torque"
-RATE = "rate feedback (REFERENCE, measures omega)"
+BASELINE = "velocity-free, paper (eqs. 16/30)"
+DIFF_RAW = "velocity-free by differentiation (raw)"
+DIFF_LP = "velocity-free by differentiation (low-pass)"
+ZERO = "zero torque (floor)"
+RATE = "rate feedback (REFERENCE: measures omega)"
+TRAINING_ONLY_KEYS = ("max_steps", "w_precision", "precision_eps")
+BOOKKEEPING_ARGS = {
+    "seed",
+    "run_dir",
+    "runs_root",
+    "resume",
+    "progress_bar",
+    "verbose",
+    "torch_threads",
+    "eval_freq",
+    "eval_copies",
+    "checkpoint_freq",
+}
 
 
 @dataclass
 class Args:
-    scenario: str = field(default="default", metadata={"help": "scenario name (quatsync_env.scenarios)"})
+    scenario: list[str] = field(
+        default_factory=list, metadata={"help": "scenario names (default: each model's own training scenario)"}
+    )
     override: list[str] = field(default_factory=list, metadata={"help": "SyncConfig overrides key=value (JSON)"})
     models: list[str] = field(default_factory=list, metadata={"help": "run folders of trained models"})
     which: str = field(default="best", metadata={"help": "model of each run folder: best or final"})
-    episodes: int = field(default=20, metadata={"help": "episodes (initial conditions) per policy"})
-    seed: int = field(default=12345, metadata={"help": "seed of the initial conditions (copy b: seed + b)"})
+    episodes: int = field(default=100, metadata={"help": "held-out episodes (initial conditions) per policy"})
+    seed: int = field(default=ev.EVAL_SEED, metadata={"help": "seed of the initial conditions (copy b: seed + b)"})
+    reps: int = field(default=2000, metadata={"help": "bootstrap resamples of the confidence intervals"})
     include_rate_reference: bool = field(default=True, metadata={"help": "evaluate the rate-feedback reference"})
+    include_differentiation: bool = field(default=True, metadata={"help": "evaluate the differentiated laws"})
     out_dir: str | None = field(default=None, metadata={"help": "results folder (must not exist)"})
     out_root: str = field(default="results", metadata={"help": "parent of auto-named results folders"})
-    curve_episodes: int = field(default=8, metadata={"help": "episodes for the baseline level in learning curves"})
     plots: bool = field(default=True, metadata={"help": "write the PNG plots"})
 
 
 # ----------------------------------------------------------------------------------------------
-def settling_time(series: NDArray, t: NDArray, threshold: float) -> NDArray:
-    """First sample time after which ``series`` (B, T) stays at or below ``threshold`` (``t`` (T,) are the
-    sample times): ``t[0]`` if no sample is above, ``inf`` if the last sample is still above."""
-    above = np.asarray(series) > threshold
-    T = above.shape[1]
-    any_above = above.any(axis=1)
-    last_above = np.where(any_above, T - 1 - np.argmax(above[:, ::-1], axis=1), -1)
-    out = np.where(last_above < 0, t[0], t[np.minimum(last_above + 1, T - 1)]).astype(float)
-    out[last_above >= T - 1] = np.inf
+# which scenario, which policies
+
+
+def evaluation_config(meta: dict[str, Any]) -> tuple[str, list[str]]:
+    """A run's evaluation scenario: its training ``(scenario, overrides)`` less the training-only keys."""
+    args = meta["args"]
+    keep = [o for o in args.get("override", []) if o.split("=", 1)[0].strip() not in TRAINING_ONLY_KEYS]
+    return args.get("scenario", "default"), keep
+
+
+def recipe_key(meta: dict[str, Any]) -> str:
+    """Runs with the same key differ only in their seed (and bookkeeping): one policy, seeds pooled."""
+    args = {k: v for k, v in meta["args"].items() if k not in BOOKKEEPING_ARGS}
+    return json.dumps({"algo": meta["algo"], "args": args}, sort_keys=True, default=str)
+
+
+def recipe_label(meta: dict[str, Any]) -> str:
+    """``ppo (error_scaling, w_precision=1, ...)``: the algorithm and the settings that differ from its defaults."""
+    from . import ppo, sac
+
+    algo = meta["algo"]
+    defaults = {"ppo": ppo.Args, "sac": sac.Args}.get(algo)
+    parts: list[str] = []
+    if defaults is not None:
+        d = defaults()
+        for k, v in meta["args"].items():
+            if k in BOOKKEEPING_ARGS or k in ("scenario",) or not hasattr(d, k) or getattr(d, k) == v:
+                continue
+            if k == "override":
+                parts += [o for o in v if o.split("=", 1)[0] not in ("max_steps",)]
+            elif isinstance(v, bool):
+                parts.append(k if v else f"no {k}")
+            else:
+                parts.append(f"{k}={v}")
+    return f"{algo} ({', '.join(parts)})" if parts else algo
+
+
+def check_held_out(meta: dict[str, Any], seed: int, episodes: int, path: str) -> None:
+    """Refuse a comparison whose initial-condition seeds overlap the run's training streams."""
+    a = meta["args"]
+    used = ev.training_seed_range(a.get("seed", 0), a.get("n_copies", 1), a.get("eval_copies", 0))
+    if seed < used.stop and used.start < seed + episodes:
+        raise ValueError(
+            f"--seed {seed} (+{episodes} episodes) overlaps the generator seeds {used.start}..{used.stop - 1} that "
+            f"run {path!r} trained on; use the default held-out seed {ev.EVAL_SEED}"
+        )
+
+
+def _analytic_policies(config: SyncConfig, episodes: int, args: Args) -> dict[str, tuple[Any, SyncConfig, str]]:
+    from baselines import (
+        DifferentiatedRateController,
+        RateFeedbackController,
+        VelocityFreeController,
+        ZeroTorquePolicy,
+    )
+    from baselines.differentiated import DEFAULT_FILTER_TIME
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the paper's repeated-eigenvalue warning, documented in docs/baselines.md
+        out = {BASELINE: (VelocityFreeController(config, n_envs=episodes), config, "eqs. (13), (16), (17), (30)")}
+        if args.include_differentiation:
+            out[DIFF_RAW] = (
+                DifferentiatedRateController(config, n_envs=episodes),
+                config,
+                "omega from the frame difference of own vectors, k_w 0.03",
+            )
+            out[DIFF_LP] = (
+                DifferentiatedRateController(config, filter_time=DEFAULT_FILTER_TIME, n_envs=episodes),
+                config,
+                f"the same, low-pass filtered with T = {DEFAULT_FILTER_TIME} s",
+            )
+        if args.include_rate_reference:
+            rate_cfg = config.replace(include_angular_velocity=True)
+            out[RATE] = (
+                RateFeedbackController(rate_cfg, n_envs=episodes),
+                rate_cfg,
+                "observes omega_i (include_angular_velocity=True copy, same initial conditions)",
+            )
+        out[ZERO] = (ZeroTorquePolicy(config, n_envs=episodes), config, "")
     return out
 
 
-def rollout(policy: Any, config: SyncConfig, episodes: int, seed: int) -> dict[str, NDArray]:
-    """Run ``episodes`` copies for the full horizon under ``policy.act_batch`` (B, N, d) -> (B, N, 3).
-
-    Returns per-episode arrays: ``return`` (B,), ``effort`` (B,), ``saturation`` (B,),
-    ``final_max_edge_deg`` (B,), ``time_to_1deg_s`` (B,) (inf if never), and the time series
-    ``max_edge_deg`` (B, T) and ``t`` (T,) [s].
-    """
-    sim = Simulator(config, n_envs=episodes)
-    obs = sim.reset(seed=seed)
-    policy.reset()
-    T, N, dt = config.horizon, config.n_agents, config.dt
-    ret = np.zeros(episodes)
-    effort = np.zeros(episodes)
-    sat = np.zeros(episodes)
-    edge = np.zeros((episodes, T))
-    ref = np.zeros((episodes, T)) if config.leader_follower else None
-    for k in range(T):
-        act = np.asarray(policy.act_batch(obs), dtype=np.float64)
-        sat += (np.abs(act) >= 1.0 - 1e-9).sum(axis=(1, 2))
-        tau = config.max_torque * np.clip(act, -1.0, 1.0)
-        effort += dt * (tau * tau).sum(axis=(1, 2)) / N
-        obs, r, _trunc, info = sim.step(act)
-        ret += r.mean(axis=-1)
-        edge[:, k] = info["max_edge_angle_deg"]
-        if ref is not None:
-            ref[:, k] = info["max_angle_to_ref_deg"]
-    t = dt * np.arange(1, T + 1)
-    t1 = settling_time(edge, t, 1.0)
-    out = {
-        "return": ret,
-        "effort": effort,
-        "saturation": sat / (T * N * 3),
-        "final_max_edge_deg": edge[:, -1],
-        "time_to_1deg_s": t1,
-        "max_edge_deg": edge,
-        "t": t,
-    }
-    if ref is not None:
-        out["final_max_angle_to_ref_deg"] = ref[:, -1]
-    return out
+# ----------------------------------------------------------------------------------------------
+# one scenario
 
 
-def summarize(results: dict[str, dict[str, NDArray]]) -> list[dict[str, Any]]:
-    """Per-policy rows with the normalised score ``(R - R_zero) / (R_baseline - R_zero)``."""
-    if BASELINE not in results or ZERO not in results:
-        raise ValueError("summarize needs the baseline and zero-torque results")
-    r_base = float(results[BASELINE]["return"].mean())
-    r_zero = float(results[ZERO]["return"].mean())
-    if r_base == r_zero:
-        raise ValueError(f"baseline and zero torque have the same mean return {r_base}: the score is undefined")
-    rows = []
-    for name, res in results.items():
-        r = res["return"]
-        t1 = res["time_to_1deg_s"]
-        finite = np.isfinite(t1)
-        row = {
-            "policy": name,
-            "episodes": int(r.size),
-            "return_mean": float(r.mean()),
-            "return_std": float(r.std()),
-            "score": (float(r.mean()) - r_zero) / (r_base - r_zero),
-            "final_max_edge_deg": float(res["final_max_edge_deg"].mean()),
-            "time_to_1deg_s": float(t1[finite].mean()) if finite.any() else float("inf"),
-            "reached_1deg": f"{int(finite.sum())}/{r.size}",
-            "effort": float(res["effort"].mean()),
-            "saturation": float(res["saturation"].mean()),
-        }
-        if "final_max_angle_to_ref_deg" in res:
-            row["final_max_angle_to_ref_deg"] = float(res["final_max_angle_to_ref_deg"].mean())
+def evaluate_scenario(
+    config: SyncConfig, groups: dict[str, list[str]], labels: dict[str, str], args: Args
+) -> tuple[list[dict[str, Any]], dict[str, dict[str, NDArray]]]:
+    """Rows (ranked) and per-policy pooled results of every policy on one scenario."""
+    from .common import LoadedPolicy
+
+    rows: list[dict[str, Any]] = []
+    series: dict[str, dict[str, NDArray]] = {}
+    pooled: dict[str, dict[str, NDArray]] = {}
+    notes: dict[str, str] = {}
+    for name, (pol, cfg, note) in _analytic_policies(config, args.episodes, args).items():
+        t0 = time.time()
+        res = ev.rollout(pol, cfg, args.episodes, args.seed)
+        print(f"  {name}: {args.episodes} episodes in {time.time() - t0:.1f} s", flush=True)
+        pooled[name] = ev.pool([res])
+        series[name] = res
+        notes[name] = note
+    per_seed: dict[str, list[float]] = {}
+    for key, paths in groups.items():
+        name = labels[key]
+        results = []
+        for path in paths:
+            pol = LoadedPolicy(path, which=args.which, n_envs=args.episodes, n_agents=config.n_agents)
+            _check_layout(pol, config, path)
+            t0 = time.time()
+            results.append(ev.rollout(pol, config, args.episodes, args.seed))
+            print(f"  {name} [{Path(path).name}]: {args.episodes} episodes in {time.time() - t0:.1f} s", flush=True)
+        pooled[name] = ev.pool(results)
+        series[name] = results[0]
+        per_seed[name] = [float(r["success_1deg"].mean()) for r in results]
+        notes[name] = f"{len(paths)} seed(s): " + ", ".join(Path(p).name for p in paths)
+    r_base = float(pooled[BASELINE]["return"].mean())
+    r_zero = float(pooled[ZERO]["return"].mean())
+    for name, p in pooled.items():
+        row = {"policy": name, **ev.aggregate(p, reps=args.reps)}
+        row["score"] = (row["mean_return"] - r_zero) / (r_base - r_zero) if r_base != r_zero else math.nan
+        row["seeds"] = len(per_seed.get(name, [1]))
+        if name in per_seed:
+            row["success_1deg_per_seed"] = per_seed[name]
+        row["note"] = notes.get(name, "")
         rows.append(row)
-    return rows
+    return ev.rank(rows), series
 
 
-COLUMNS = [
-    ("policy", "policy", "{}"),
-    ("return_mean", "return (mean)", "{:.3f}"),
-    ("return_std", "return (std)", "{:.3f}"),
-    ("score", "score", "{:.3f}"),
-    ("final_max_edge_deg", "final max edge [deg]", "{:.3g}"),
-    ("time_to_1deg_s", "time to 1 deg [s]", "{:.2f}"),
-    ("reached_1deg", "reached 1 deg", "{}"),
-    ("effort", "effort [N^2 m^2 s]", "{:.4g}"),
-    ("saturation", "saturation", "{:.3f}"),
+def _check_layout(pol: Any, config: SyncConfig, path: str) -> None:
+    from quatsync_env.core import ObsLayout
+
+    if pol.config.include_angular_velocity != config.include_angular_velocity:
+        raise ValueError(
+            f"model {path!r} was trained with include_angular_velocity={pol.config.include_angular_velocity}, "
+            f"the comparison scenario has {config.include_angular_velocity}"
+        )
+    if pol.layout != ObsLayout.from_config(config):
+        raise ValueError(
+            f"model {path!r} takes per-agent observations of layout {pol.layout} (training scenario "
+            f"{pol.meta['args'].get('scenario')!r} {pol.meta['args'].get('override', [])}); the comparison scenario "
+            f"has {ObsLayout.from_config(config)}: compare it on its own scenario (omit --scenario)"
+        )
+
+
+# ----------------------------------------------------------------------------------------------
+# tables and plots
+
+
+def _ci(row: dict[str, Any], key: str, fmt: str) -> str:
+    lo, hi = row[key + "_ci"]
+    return f"{fmt.format(row[key])} [{fmt.format(lo)}, {fmt.format(hi)}]"
+
+
+def _pct(row: dict[str, Any], key: str) -> str:
+    lo, hi = row[key + "_ci"]
+    return f"{100 * row[key]:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+COLUMNS: list[tuple[str, Any]] = [
+    ("rank", lambda r: str(r["rank"])),
+    ("policy", lambda r: r["policy"]),
+    ("seeds", lambda r: str(r["seeds"])),
+    ("success 1 deg [95% CI]", lambda r: _pct(r, "success_1deg")),
+    ("success 0.1 deg [95% CI]", lambda r: _pct(r, "success_0.1deg")),
+    ("median time to 1 deg [s]", lambda r: _ci(r, "median_time_to_1deg_s", "{:.1f}")),
+    ("final error IQM [deg]", lambda r: _ci(r, "iqm_final_error_deg", "{:.2g}")),
+    ("median final [deg]", lambda r: f"{r['median_final_error_deg']:.2g}"),
+    ("return", lambda r: f"{r['mean_return']:.3f}"),
+    ("score", lambda r: f"{r['score']:.3f}"),
+    ("effort", lambda r: f"{r['mean_effort']:.3g}"),
+    ("saturation", lambda r: f"{r['mean_saturation']:.3f}"),
 ]
 
 
 def markdown_table(rows: list[dict[str, Any]]) -> str:
-    cols = list(COLUMNS)
-    if any("final_max_angle_to_ref_deg" in r for r in rows):
-        cols.insert(5, ("final_max_angle_to_ref_deg", "final max angle to Q_d [deg]", "{:.3g}"))
-    lines = ["| " + " | ".join(c[1] for c in cols) + " |", "|" + "---|" * len(cols)]
+    lines = ["| " + " | ".join(c[0] for c in COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     for r in rows:
-        lines.append("| " + " | ".join(c[2].format(r.get(c[0], float("nan"))) for c in cols) + " |")
+        lines.append("| " + " | ".join(c[1](r) for c in COLUMNS) + " |")
     return "\n".join(lines)
 
 
-# ----------------------------------------------------------------------------------------------
-def _baseline_policies(config: SyncConfig, episodes: int):
-    from baselines import VelocityFreeController, ZeroTorquePolicy
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the paper's repeated-eigenvalue warning, reported elsewhere
-        return {
-            BASELINE: (VelocityFreeController(config, n_envs=episodes), config),
-            ZERO: (ZeroTorquePolicy(config, n_envs=episodes), config),
-        }
-
-
-def evaluate_all(args: Args, config: SyncConfig) -> tuple[dict[str, dict[str, NDArray]], dict[str, str]]:
-    from .common import LoadedPolicy
-
-    notes: dict[str, str] = {}
-    policies = _baseline_policies(config, args.episodes)
-    if args.include_rate_reference:
-        from baselines import RateFeedbackController
-
-        rate_cfg = config.replace(include_angular_velocity=True)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            policies[RATE] = (RateFeedbackController(rate_cfg, n_envs=args.episodes), rate_cfg)
-        notes[RATE] = "observes omega_i (include_angular_velocity=True copy, same initial conditions)"
-    for path in args.models:
-        pol = LoadedPolicy(path, which=args.which, n_envs=args.episodes, n_agents=config.n_agents)
-        if pol.config.include_angular_velocity != config.include_angular_velocity:
-            raise ValueError(
-                f"model {path!r} was trained with include_angular_velocity={pol.config.include_angular_velocity}, "
-                f"the comparison scenario has {config.include_angular_velocity}"
-            )
-        sim_dim = Simulator(config, 1).obs_dim
-        if pol.obs_dim != sim_dim:
-            raise ValueError(
-                f"model {path!r} takes per-agent observations of size {pol.obs_dim}, the comparison scenario "
-                f"gives {sim_dim} (different max degree or number of reference vectors)"
-            )
-        name = f"{Path(path).name} [{pol.model_path.stem}]"
-        policies[name] = (pol, config)
-        notes[name] = (
-            f"{pol.algo}, frame_diff={pol.frame_diff}, frame_stack={pol.frame_stack}, recurrent={pol.recurrent}, "
-            f"action_scale={pol.action_scale}, model {pol.model_path}"
-        )
-    results = {}
-    for name, (pol, cfg) in policies.items():
-        t0 = time.time()
-        results[name] = rollout(pol, cfg, args.episodes, args.seed)
-        print(f"  evaluated {name}: {args.episodes} episodes in {time.time() - t0:.1f} s", flush=True)
-    return results, notes
+CONVENTION = (
+    "Ranked by success at 1 deg, then success at 0.1 deg, then median time to 1 deg, then return. Success at a "
+    "threshold: the synchronisation error (max edge angle; leader-follower: also the max angle to Q_d) stays "
+    "strictly below it from some time to the episode's end; time to it: the first such time (inf if never; the "
+    "median is inf when half the episodes or more never settle). Intervals: 95% stratified bootstrap (rliable) over "
+    "the pooled episodes (training seeds x initial conditions). Return: the paper's quadratic reward (per-agent "
+    "episode return); score = (R - R_zero) / (R_paper - R_zero), kept as a column only: a policy that never "
+    "synchronises can score above 1."
+)
 
 
-def learning_curves(run_dirs: list[str], n_episodes: int) -> list[dict[str, Any]]:
-    """Eval curves of run folders (``eval/evaluations.npz``) and the baseline / zero-torque levels on
-    each run's evaluation scenario (per-agent episode return, the unit of the curves)."""
+def plot_trajectories(all_series: dict[str, dict[str, dict[str, NDArray]]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(all_series)
+    fig, axes = plt.subplots(1, n, figsize=(7 * n, 4.5), squeeze=False)
+    for ax, (scen, series) in zip(axes[0], all_series.items(), strict=True):
+        for k, (name, res) in enumerate(series.items()):
+            e = np.maximum(res["error_deg"], 1e-6)
+            lo, med, hi = np.percentile(e, [25, 50, 75], axis=0)
+            ax.semilogy(res["t"], med, color=f"C{k}", label=name)
+            ax.fill_between(res["t"], lo, hi, color=f"C{k}", alpha=0.15)
+        for thr in ev.THRESHOLDS_DEG:
+            ax.axhline(thr, color="0.5", ls=":", lw=1)
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("synchronisation error [deg] (floored at 1e-6)")
+        ax.set_title(f"{scen}: median and quartiles over held-out episodes")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_success(tables: dict[str, list[dict[str, Any]]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(tables)
+    fig, axes = plt.subplots(1, n, figsize=(7 * n, 4.5), squeeze=False)
+    for ax, (scen, rows) in zip(axes[0], tables.items(), strict=True):
+        y = np.arange(len(rows))
+        for j, (key, lab) in enumerate((("success_1deg", "1 deg"), ("success_0.1deg", "0.1 deg"))):
+            v = np.array([100 * r[key] for r in rows])
+            ci = np.array([[100 * r[key] - 100 * r[key + "_ci"][0], 100 * r[key + "_ci"][1] - 100 * r[key]] for r in rows])
+            ax.barh(y + 0.2 * (1 - 2 * j), v, height=0.38, xerr=ci.T, label=f"success at {lab}", color=f"C{j}")
+        ax.set_yticks(y, [r["policy"] for r in rows], fontsize=7)
+        ax.invert_yaxis()
+        ax.set_xlabel("held-out episodes that synchronise [%] (95% CI)")
+        ax.set_xlim(0, 105)
+        ax.set_title(f"{scen}: ranked best first")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def learning_curves(run_dirs: list[str]) -> list[dict[str, Any]]:
+    """Periodic evaluation curves of run folders (``eval/evaluations.npz``: the training reward, precision
+    term included when the run used one)."""
     curves = []
     for d in run_dirs:
-        meta = common.read_config_json(d)
         path = Path(d) / "eval" / "evaluations.npz"
         if not path.is_file():
             continue
         data = np.load(path)
-        cfg = SyncConfig.from_dict(meta.get("eval_sync_config") or meta["sync_config"])
-        levels = {}
-        for name, (pol, c) in _baseline_policies(cfg, n_episodes).items():
-            levels[name] = float(rollout(pol, c, n_episodes, seed=777)["return"].mean())
         curves.append(
             {
                 "run": Path(d).name,
                 "timesteps": data["timesteps"].tolist(),
                 "mean": data["results"].mean(axis=1).tolist(),
-                "std": data["results"].std(axis=1).tolist(),
                 "min": data["results"].min(axis=1).tolist(),
                 "max": data["results"].max(axis=1).tolist(),
-                "levels": levels,
             }
         )
     return curves
@@ -259,98 +353,121 @@ def plot_learning_curves(curves: list[dict[str, Any]], path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for k, c in enumerate(curves):
-        col = f"C{k}"
         ts, m = np.array(c["timesteps"]), np.array(c["mean"])
-        ax.plot(ts, m, "o-", color=col, label=f"{c['run']} (mean; band: min-max over agents x episodes)")
-        ax.fill_between(ts, c["min"], c["max"], color=col, alpha=0.2)
-        ax.axhline(c["levels"][BASELINE], color=col, ls="--", lw=1, label=f"{BASELINE}, on this run's eval scenario")
-        ax.axhline(c["levels"][ZERO], color=col, ls=":", lw=1, label=f"{ZERO}, on this run's eval scenario")
+        ax.plot(ts, m, "o-", color=f"C{k}", label=f"{c['run']} (mean; band: min-max)")
+        ax.fill_between(ts, c["min"], c["max"], color=f"C{k}", alpha=0.2)
     if not curves:
         ax.text(0.5, 0.5, "no evaluations in the given run folders", ha="center", transform=ax.transAxes)
     ax.set_xlabel("agent-steps")
-    ax.set_ylabel("per-agent episode return (eval)")
+    ax.set_ylabel("per-agent episode return of the training reward (eval)")
     ax.set_yscale("symlog", linthresh=1.0)
-    ax.set_title("Learning curves (periodic deterministic evaluation)")
-    ax.legend(fontsize=7)
+    ax.set_title("Learning curves (periodic deterministic evaluation during training)")
+    if curves:
+        ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def plot_trajectories(results: dict[str, dict[str, NDArray]], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for k, (name, res) in enumerate(results.items()):
-        ax.semilogy(res["t"], np.maximum(res["max_edge_deg"][0], 1e-4), color=f"C{k}", label=name)
-    ax.axhline(1.0, color="0.5", ls=":", lw=1)
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("max edge angle [deg] (floored at 1e-4)")
-    ax.set_title("Episode 0 (same initial condition for every policy)")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def write_outputs(out: Path, args: Args, config: SyncConfig, rows, notes, curves) -> None:
-    table = markdown_table(rows)
+def write_outputs(out: Path, args: Args, tables: dict[str, list[dict[str, Any]]], configs, curves) -> None:
     with open(out / "results.md", "x") as fh:
-        fh.write(f"# Comparison on scenario `{args.scenario}` {' '.join(args.override)}\n\n")
-        fh.write(
-            f"{args.episodes} episodes of {config.horizon} control periods ({config.horizon * config.dt:g} s), "
-            f"initial conditions seeded {args.seed} (copy b: {args.seed} + b), identical for every policy.\n\n"
-        )
-        fh.write(table + "\n\n")
-        fh.write(
-            "score = (R - R_zero) / (R_baseline - R_zero) on mean returns. Zero torque's return is far below the "
-            "others', so scores of good policies crowd near 1: compare their returns and times to 1 deg too.\n\n"
-        )
-        for k, v in notes.items():
-            fh.write(f"- {k}: {v}\n")
+        fh.write("# Comparison on held-out initial conditions\n\n")
+        fh.write(f"{args.episodes} episodes per policy and training seed, initial conditions seeded {args.seed} + b, ")
+        fh.write("identical for every policy.\n\n" + CONVENTION + "\n\n")
+        for scen, rows in tables.items():
+            cfg = configs[scen]
+            fh.write(f"## `{scen}` ({cfg.horizon} control periods of {cfg.dt:g} s, {cfg.mode})\n\n")
+            fh.write(markdown_table(rows) + "\n\n")
+            for r in rows:
+                extra = f" success at 1 deg per seed: {r['success_1deg_per_seed']}" if "success_1deg_per_seed" in r else ""
+                if r["note"] or extra:
+                    fh.write(f"- {r['policy']}: {r['note']}{extra}\n")
+            fh.write("\n")
+    flat = [{"scenario": s, **{k: v for k, v in r.items()}} for s, rows in tables.items() for r in rows]
     with open(out / "results.csv", "x", newline="") as fh:
-        keys = sorted(
-            {k for r in rows for k in r},
-            key=lambda k: [c[0] for c in COLUMNS].index(k) if k in [c[0] for c in COLUMNS] else 99,
-        )
+        keys = list(dict.fromkeys(k for r in flat for k in r))
         w = csv.DictWriter(fh, fieldnames=keys)
         w.writeheader()
-        w.writerows(rows)
+        w.writerows(flat)
     with open(out / "results.json", "x") as fh:
         json.dump(
             {
                 "args": {k: getattr(args, k) for k in args.__dataclass_fields__},
-                "sync_config": config.to_dict(),
-                "rows": rows,
-                "notes": notes,
+                "convention": CONVENTION,
+                "sync_configs": {s: c.to_dict() for s, c in configs.items()},
+                "tables": tables,
                 "learning_curves": curves,
             },
             fh,
             indent=2,
+            default=str,
         )
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+def plan(args: Args) -> tuple[dict[str, SyncConfig], dict[str, dict[str, list[str]]], dict[str, str]]:
+    """Scenarios to run, the model groups on each, and the groups' labels (validates before any rollout)."""
+    metas = {p: common.read_config_json(p) for p in args.models}
+    groups: dict[str, list[str]] = {}
+    labels: dict[str, str] = {}
+    for p, meta in metas.items():
+        check_held_out(meta, args.seed, args.episodes, p)
+        key = recipe_key(meta)
+        groups.setdefault(key, []).append(p)
+        labels[key] = recipe_label(meta)
+    configs: dict[str, SyncConfig] = {}
+    per_scenario: dict[str, dict[str, list[str]]] = {}
+    if args.scenario:
+        for name in args.scenario:
+            title = " ".join([name, *args.override])
+            configs[title] = common.make_config(name, args.override)
+            per_scenario[title] = groups
+    elif groups:
+        for key, paths in groups.items():
+            name, ov = evaluation_config(metas[paths[0]])
+            title = " ".join([name, *ov, *args.override])
+            configs[title] = common.make_config(name, ov + list(args.override))
+            per_scenario.setdefault(title, {})[key] = paths
+    else:
+        title = " ".join(["default", *args.override])
+        configs[title] = common.make_config("default", args.override)
+        per_scenario[title] = {}
+    return configs, per_scenario, labels
+
+
+def run(args: Args) -> tuple[Path, dict[str, list[dict[str, Any]]]]:
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.reps < 1:
+        raise ValueError(f"--reps must be >= 1, got {args.reps}")
+    if args.which not in ("best", "final"):
+        raise ValueError(f"--which must be 'best' or 'final', got {args.which!r}")
+    if args.out_dir is not None and Path(args.out_dir).exists():
+        raise FileExistsError(f"results folder {args.out_dir!r} already exists; refusing to overwrite it")
+    configs, per_scenario, labels = plan(args)
+    tables: dict[str, list[dict[str, Any]]] = {}
+    all_series: dict[str, dict[str, dict[str, NDArray]]] = {}
+    for title, cfg in configs.items():
+        print(f"[compare] scenario {title}: {args.episodes} held-out episodes of {cfg.horizon * cfg.dt:g} s", flush=True)
+        tables[title], all_series[title] = evaluate_scenario(cfg, per_scenario[title], labels, args)
+    out = common.new_results_dir(args.out_root, args.out_dir)
+    curves = learning_curves(args.models)
+    write_outputs(out, args, tables, configs, curves)
+    if args.plots:
+        plot_trajectories(all_series, out / "trajectories.png")
+        plot_success(tables, out / "success.png")
+        plot_learning_curves(curves, out / "learning_curves.png")
+    for title, rows in tables.items():
+        print(f"\n## {title}\n" + markdown_table(rows))
+    print(f"\nresults written to {out}/ (results.md, results.csv, results.json, trajectories.png, success.png, ...)")
+    return out, tables
 
 
 def main(argv: list[str] | None = None) -> Path:
     args = common.parse_args(Args, argv, __doc__.splitlines()[0])
-    if args.episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {args.episodes}")
-    config = common.make_config(args.scenario, args.override)
-    if args.out_dir is not None and Path(args.out_dir).exists():
-        raise FileExistsError(f"results folder {args.out_dir!r} already exists; refusing to overwrite it")
-    results, notes = evaluate_all(args, config)
-    out = common.new_results_dir(args.out_root, args.out_dir)
-    rows = summarize(results)
-    curves = learning_curves(args.models, args.curve_episodes) if args.models else []
-    write_outputs(out, args, config, rows, notes, curves)
-    if args.plots:
-        plot_learning_curves(curves, out / "learning_curves.png")
-        plot_trajectories(results, out / "trajectories.png")
-    print(markdown_table(rows))
-    print(f"results written to {out}/ (results.md, results.csv, results.json, learning_curves.png, trajectories.png)")
-    return out
+    return run(args)[0]
 
 
 if __name__ == "__main__":

@@ -43,6 +43,15 @@ class Args:
     action_scale: float = field(
         default=1.0, metadata={"help": "torque authority: torque = max_torque * action_scale * action"}
     )
+    error_scaling: bool = field(
+        default=False,
+        metadata={"help": "error-scaled features and actions (train/features.py; needs --frame-diff)"},
+    )
+    error_gain: float = field(default=0.2, metadata={"help": "error scaling: applied action = gain * scale * a"})
+    error_rate_time: float = field(default=1.0, metadata={"help": "error scaling: weight T [s] of the rates"})
+    error_level_low: float = field(
+        default=-2.0, metadata={"help": "error scaling: the features are scale-free below scale 10**this"}
+    )
     normalize_reward: bool = field(
         default=False, metadata={"help": "VecNormalize the rewards (not decisive in our ablation: see README)"}
     )
@@ -110,6 +119,7 @@ def _prepare(args, algo: str):
     )
     common.set_torch_threads(args.torch_threads)
     gamma = getattr(args, "gamma", 0.99)
+    es = common.error_scaling_of(vars(args))
     env = common.build_env(
         config,
         args.n_copies,
@@ -121,6 +131,7 @@ def _prepare(args, algo: str):
         vecnormalize_path=vn,
         frame_diff=args.frame_diff,
         action_scale=args.action_scale,
+        error_scaling=es,
     )
     eval_env = common.build_env(
         eval_config,
@@ -133,6 +144,7 @@ def _prepare(args, algo: str):
         training=False,
         frame_diff=args.frame_diff,
         action_scale=args.action_scale,
+        error_scaling=es,
     )
     return args, config, eval_config, run_dir, env, eval_env, ckpt, resumed_from
 
@@ -188,9 +200,12 @@ def _finish(model, run_dir: Path, args, t0: float, steps_before: int, algo: str 
     if vn is not None:
         vn.save(str(run_dir / "vecnormalize.pkl"))
     wall = time.time() - t0
+    cpu = time.process_time()
     done = model.num_timesteps - steps_before
     with open(run_dir / "timing.txt", "x") as fh:
-        fh.write(f"wall_s {wall:.1f}\nagent_steps {done}\nagent_steps_per_s {done / max(wall, 1e-9):.0f}\n")
+        fh.write(
+            f"wall_s {wall:.1f}\ncpu_s {cpu:.1f}\nagent_steps {done}\nagent_steps_per_s {done / max(wall, 1e-9):.0f}\n"
+        )
     print(f"[{algo}] run folder: {run_dir} ({done} agent-steps in {wall:.0f} s)")
     return run_dir
 

@@ -248,3 +248,46 @@ class VecFrameDelta(VecEnvWrapper):
             out[k, obs.shape[-1] :] = 0.0
         self._prev = obs.copy()
         return out, rew, done, infos
+
+
+class VecErrorScaling(VecEnvWrapper):
+    """Error-scaled features and actions (:mod:`train.features`) over a :class:`VecFrameDelta` stack.
+
+    Observations become :func:`train.features.error_scaled` features; the policy's action ``a`` in
+    [-1, 1] is applied as ``clip(gain * s * a, -1, 1)`` with the scale ``s`` of the observation it was
+    chosen from. Terminal observations are transformed the same way.
+    """
+
+    def __init__(self, venv: VecEnv, layout: Any, params: Any) -> None:
+        from .features import feature_dim
+
+        self.layout = layout
+        self.params = params
+        n = feature_dim(layout)
+        space = gymnasium.spaces.Box(-1.0, 1.0, (n,), dtype=np.float32)  # every feature is in [-1, 1]
+        super().__init__(venv, observation_space=space)
+        self._scale: NDArray | None = None
+
+    def _transform(self, aug: NDArray) -> tuple[NDArray, NDArray]:
+        from .features import error_scaled
+
+        return error_scaled(aug, self.layout, self.params)
+
+    def reset(self) -> NDArray:
+        feats, self._scale = self._transform(self.venv.reset())
+        return feats
+
+    def step_async(self, actions: NDArray) -> None:
+        from .features import scaled_action
+
+        assert self._scale is not None, "reset() first"
+        self.venv.step_async(scaled_action(actions, self._scale, self.params))
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs, rew, done, infos = self.venv.step_wait()
+        feats, self._scale = self._transform(obs)
+        for k in np.flatnonzero(done):
+            term = infos[k].get("terminal_observation")
+            if term is not None:
+                infos[k]["terminal_observation"] = self._transform(term)[0]
+        return feats, rew, done, infos

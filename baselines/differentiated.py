@@ -1,0 +1,126 @@
+"""Velocity from differentiated measurements: the alternative the paper's auxiliary system avoids.
+
+An agent that sees its own body vectors ``b_l`` at every control period can estimate its own body
+rate from their change: in the body frame ``db_l/dt = -omega x b_l = b_l x omega``, so
+``d_l x b_l = (I - b_l b_l^T) omega`` and, by least squares over the ``m >= 2`` non-collinear vectors,
+
+    omega_hat = (sum_l (I - b_l b_l^T))^-1 sum_l (d_l x b_l),     d_l = (b_l(t) - b_l(t - dt)) / dt.
+
+The controller then applies the rate-feedback law with ``omega_hat`` in place of a gyro:
+
+    tau_i = k_Q sum_j sum_l c_l (b_j^l x b_i^l) - k_w omega_hat_i  (+ k_1 sum_l c_d_l (b_d^l x b_1^l), leader)
+
+(the edge and leader terms are eqs. (16) / (30) of the paper, ``\\label{eq:tau_leaderless}`` and
+``\\label{eq:tau_lf}``, without its auxiliary term). It uses exactly the observations the paper's law
+uses, is decentralised (agent i's action depends only on its own observation row and its own previous
+row), and needs no inertia. Without noise it is first order in dt; with measurement noise of std
+``sigma`` the difference amplifies it by about ``sqrt(2) sigma / dt``: that is the paper's case for its
+auxiliary system, and what ``train.crossover`` measures.
+
+Two forms:
+
+- ``filter_time=0``: the raw finite difference;
+- ``filter_time=T > 0``: a first-order low-pass on the estimate,
+  ``w_f <- w_f + a (omega_hat - w_f)`` with ``a = dt / (T + dt)`` (cut-off ``1 / (2 pi T)`` Hz).
+
+On the first period of an episode there is no previous measurement: ``omega_hat = 0`` (the filter
+state starts at 0 too), as the frame difference of :class:`train.vec_env.VecFrameDelta` does.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from quatsync_env.config import SyncConfig
+
+from .controllers import ObservationPolicy, rate_feedback_gains, rate_feedback_law
+
+DEFAULT_FILTER_TIME = 0.05
+"""Default low-pass time constant [s] of the filtered form (cut-off about 3.2 Hz at dt = 0.01 s);
+chosen from the noise scan of ``train.crossover`` (see docs/baselines.md)."""
+
+
+def omega_from_vector_rates(b: NDArray, d: NDArray) -> NDArray:
+    """Least-squares body rate from body vectors and their time derivatives.
+
+    ``omega = (sum_l (I - b_l b_l^T))^-1 sum_l (d_l x b_l)``, exact when ``d_l = b_l x omega``.
+
+    Args:
+        b: body vectors ``b_l`` (unit), shape (..., m, 3), m >= 2 and not all collinear.
+        d: their time derivatives ``db_l/dt`` [1/s], shape (..., m, 3).
+    Returns:
+        ``omega`` [rad/s], shape (..., 3).
+    """
+    m = b.shape[-2]
+    gram = m * np.eye(3) - np.einsum("...li,...lj->...ij", b, b)  # sum_l (I - b_l b_l^T)
+    rhs = np.cross(d, b).sum(axis=-2)
+    return np.linalg.solve(gram, rhs[..., None])[..., 0]
+
+
+class DifferentiatedRateController(ObservationPolicy):
+    """Rate feedback with the body rate estimated by differentiating the agent's own measurements.
+
+    "Velocity-free by differentiation": it reads the same observation rows as the paper's law and keeps
+    its previous own measurements (and, filtered, the low-pass state) as internal state.
+
+    Args:
+        config: the scenario (``include_angular_velocity`` is ignored: the observed rate is never read).
+        k_q, c, k_1, c_d: edge and leader gains; None takes the scenario's (or the paper's) velocity-free
+            gains, as :class:`~baselines.RateFeedbackController` does (k_Q 0.04, c (2, 2) on the default
+            leaderless scenario).
+        k_w: rate-damping gain [N m s/rad] (0.03, as the rate-feedback reference).
+        filter_time: low-pass time constant T [s]; 0 for the raw finite difference.
+        n_envs: number of environment copies B.
+    """
+
+    def __init__(
+        self,
+        config: SyncConfig,
+        k_q: float | None = None,
+        k_w: float = 0.03,
+        c: Any = None,
+        k_1: float | None = None,
+        c_d: Any = None,
+        filter_time: float = 0.0,
+        n_envs: int = 1,
+    ) -> None:
+        super().__init__(config, n_envs)
+        self.gains, self.k_w = rate_feedback_gains(config, k_q=k_q, k_w=k_w, c=c, k_1=k_1, c_d=c_d)
+        if (
+            isinstance(filter_time, bool)
+            or not isinstance(filter_time, (int, float, np.integer, np.floating))
+            or not (np.isfinite(filter_time) and filter_time >= 0)
+        ):
+            raise ValueError(f"filter_time must be a finite number >= 0 [s], got {filter_time!r}")
+        self.filter_time = float(filter_time)
+        self._alpha = config.dt / (self.filter_time + config.dt)
+        m = config.n_vectors
+        self._prev = np.zeros((self.n_envs, self.n_agents, m, 3))
+        self._has_prev = np.zeros((self.n_envs, self.n_agents), dtype=bool)
+        self.omega_hat = np.zeros((self.n_envs, self.n_agents, 3))
+        """The (filtered) rate estimate [rad/s] used by the last call, (B, N, 3)."""
+
+    @property
+    def label(self) -> str:  # type: ignore[override]
+        form = "raw difference" if self.filter_time == 0 else f"low-pass T = {self.filter_time:g} s"
+        return f"velocity-free by differentiation ({form})"
+
+    def _reset_state(self, idx: NDArray) -> None:
+        self._prev[idx] = 0.0
+        self._has_prev[idx] = False
+        self.omega_hat[idx] = 0.0
+
+    def _torque(self, parts: dict[str, NDArray], agents: NDArray) -> NDArray:
+        own = parts["own"]  # (B, K, m, 3)
+        had = self._has_prev[:, agents]
+        d = np.where(had[..., None, None], own - self._prev[:, agents], 0.0) / self.config.dt
+        raw = omega_from_vector_rates(own, d)
+        est = self.omega_hat[:, agents]
+        est = est + self._alpha * (raw - est) if self.filter_time > 0 else raw
+        self.omega_hat[:, agents] = est
+        self._prev[:, agents] = own
+        self._has_prev[:, agents] = True
+        return rate_feedback_law(parts, self.gains, self.k_w, est)

@@ -1,0 +1,128 @@
+"""The evaluation convention (train/evaluate.py): settling, success, ranking, intervals, held-out seeds."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from train import evaluate as ev
+
+T = np.arange(6) * 1.0
+
+
+def test_dip_below_and_leave_is_not_a_success():
+    s = np.array([[5.0, 0.5, 0.5, 2.0, 3.0, 4.0]])
+    assert ev.settle_time(s, T, 1.0)[0] == np.inf
+    m = ev.episode_metrics(s, T, np.zeros(1), np.zeros(1), np.zeros(1))
+    assert m["success_1deg"][0] == 0.0
+
+
+def test_stays_below_from_t_counts_with_time_t():
+    s = np.array([[5.0, 0.5, 2.0, 0.9, 0.2, 0.05]])
+    assert ev.settle_time(s, T, 1.0)[0] == 3.0
+    assert ev.settle_time(s, T, 0.1)[0] == 5.0
+    m = ev.episode_metrics(s, T, np.zeros(1), np.zeros(1), np.zeros(1))
+    assert m["success_1deg"][0] == 1.0 and m["time_to_1deg_s"][0] == 3.0
+    assert m["success_0.1deg"][0] == 1.0 and m["final_error_deg"][0] == 0.05
+
+
+def test_threshold_is_strict_and_nan_is_not_below():
+    # exactly at the threshold is not below it (the sample at t = 4 s equals 1.0)
+    s = np.array([[2.0, 0.5, 0.5, 0.5, 1.0, 0.5], [0.5] * 6, [0.5, 0.5, np.nan, 0.5, 0.5, 0.5]])
+    out = ev.settle_time(s, T, 1.0)
+    assert out.tolist() == [5.0, 0.0, 3.0]
+
+
+def test_settle_time_rejects_mismatched_shapes():
+    with pytest.raises(ValueError, match="series must be"):
+        ev.settle_time(np.zeros((2, 3)), T, 1.0)
+
+
+def _row(success1, success01, t1, ret):
+    return {"success_1deg": success1, "success_0.1deg": success01, "median_time_to_1deg_s": t1, "mean_return": ret}
+
+
+def test_ranking_puts_a_never_synchronising_policy_below_whatever_its_return():
+    never = dict(_row(0.0, 0.0, np.inf, -1.0), policy="stalls at 9 deg, better return")
+    sync = dict(_row(1.0, 0.9, 19.0, -4.3), policy="synchronises")
+    ranked = ev.rank([never, sync])
+    assert [r["policy"] for r in ranked] == ["synchronises", "stalls at 9 deg, better return"]
+    assert ranked[0]["rank"] == 1 and ranked[1]["rank"] == 2
+
+
+def test_ranking_order_of_criteria():
+    a = dict(_row(0.9, 0.0, 5.0, 0.0), policy="a")
+    b = dict(_row(1.0, 0.0, 30.0, -9.0), policy="b")  # more successes beats faster
+    c = dict(_row(1.0, 0.5, 30.0, -9.0), policy="c")  # then 0.1 deg successes
+    d = dict(_row(1.0, 0.5, 10.0, -9.0), policy="d")  # then time to 1 deg
+    e = dict(_row(1.0, 0.5, 10.0, -1.0), policy="e")  # then return
+    assert [r["policy"] for r in ev.rank([a, b, c, d, e])] == ["e", "d", "c", "b", "a"]
+
+
+def test_aggregate_intervals_bracket_the_point_estimate():
+    rng = np.random.default_rng(0)
+    n = 40
+    pooled = {
+        "success_1deg": (rng.random(n) < 0.7).astype(float),
+        "success_0.1deg": (rng.random(n) < 0.3).astype(float),
+        "time_to_1deg_s": np.where(rng.random(n) < 0.7, rng.uniform(5, 20, n), np.inf),
+        "final_error_deg": rng.lognormal(0, 2, n),
+        "return": rng.normal(-4, 1, n),
+        "effort": np.ones(n),
+        "saturation": np.zeros(n),
+    }
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        agg = ev.aggregate(pooled, reps=300)
+    for name in ev.AGGREGATES:
+        lo, hi = agg[name + "_ci"]
+        assert lo <= agg[name] <= hi, name
+    assert agg["success_1deg"] == pytest.approx(pooled["success_1deg"].mean())
+    assert agg["episodes"] == n
+    # the same seed gives the same intervals
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert ev.aggregate(pooled, reps=300)["iqm_final_error_deg_ci"] == agg["iqm_final_error_deg_ci"]
+
+
+def test_median_time_is_inf_when_most_episodes_never_settle():
+    n = 10
+    pooled = {k: np.zeros(n) for k in ev.PER_EPISODE}
+    pooled["time_to_1deg_s"] = np.array([1.0, 2.0, 3.0] + [np.inf] * 7)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        agg = ev.aggregate(pooled, reps=200)
+    assert agg["median_time_to_1deg_s"] == np.inf and agg["median_time_to_1deg_s_ci"][1] == np.inf
+
+
+def test_training_seeds_cannot_reach_the_evaluation_streams():
+    assert ev.check_training_seed(ev.TRAIN_SEED_LIMIT - 1) == ev.TRAIN_SEED_LIMIT - 1
+    for bad in (-5, ev.TRAIN_SEED_LIMIT, 1.5, "7", True):
+        with pytest.raises(ValueError, match="--seed"):
+            ev.check_training_seed(bad)
+    r = ev.training_seed_range(ev.TRAIN_SEED_LIMIT - 1, n_copies=4096, eval_copies=4096)
+    assert r.stop <= ev.EVAL_SEED
+
+
+def test_rollout_matches_the_simulator_metrics():
+    from baselines import ZeroTorquePolicy
+    from quatsync_env import SyncConfig
+
+    cfg = SyncConfig(n_agents=4, graph="path", max_steps=30, mode="leader_follower", w_precision=1.0)
+    res = ev.rollout(ZeroTorquePolicy(cfg, n_envs=3), cfg, 3, seed=7)
+    assert res["error_deg"].shape == (3, 31) and res["t"][0] == 0.0 and res["t"][-1] == pytest.approx(0.3)
+    # the recorded error is the max of edge and reference angles; the return is the quadratic one
+    from quatsync_env.core import Simulator
+
+    sim = Simulator(cfg.replace(w_precision=0.0), 3)
+    sim.reset(seed=7)
+    np.testing.assert_allclose(res["error_deg"][:, 0], ev.sync_error_deg(sim))
+    ret = np.zeros(3)
+    for _ in range(30):
+        _, r, _, info = sim.step(np.zeros((3, 4, 3)))
+        ret += r.mean(axis=-1)
+    np.testing.assert_allclose(res["return"], ret)
+    np.testing.assert_allclose(res["error_deg"][:, -1], np.maximum(info["max_edge_angle_deg"], info["max_angle_to_ref_deg"]))
+    assert res["saturation"].tolist() == [0.0, 0.0, 0.0]

@@ -1,0 +1,250 @@
+"""The evaluation every comparison uses: task metrics, one settling convention, a ranking, intervals.
+
+**Synchronisation error** of an environment copy at a sample time: the largest relative attitude
+angle over the graph's edges [deg]; in leader-follower mode the larger of that and the largest
+angle between an agent and ``Q_d`` [deg]. It is sampled at ``t_k = k dt`` for ``k = 0 .. T`` (``t_0``
+is the initial state, ``T`` the horizon).
+
+**Success at a threshold** (1 deg and 0.1 deg): the error is strictly below the threshold at every
+sample from some ``t_k`` to the episode's end; the **time to the threshold** is the first such
+``t_k`` (``inf`` when the last sample is not below). A trajectory that dips below and leaves again
+is not a success; one that stays below from ``t`` counts with time ``t``.
+
+Per episode: ``final_error_deg`` (last sample), ``time_to_1deg_s``, ``time_to_0.1deg_s``, the paper's
+quadratic ``return`` (sum over the episode of the agents' mean reward ``-dt * cost``, always without
+the optional precision term), ``effort`` ``(1/N) sum_i int |tau_i|^2 dt`` [N^2 m^2 s] and
+``saturation`` (fraction of torque components at the torque bound, ``|action| = 1``).
+
+**Ranking** (:func:`rank`): success rate at 1 deg first, then success rate at 0.1 deg, then the median
+time to 1 deg, then the mean return; a policy that never synchronises cannot outrank one that does,
+whatever their returns.
+
+**Intervals** (:func:`aggregate`): point estimates with 95% stratified-bootstrap confidence intervals
+from ``rliable`` (Agarwal et al., 2021) over the pooled episodes of a policy (its training seeds x
+the held-out initial conditions): mean success rates, the median time to 1 deg, the interquartile
+mean (IQM) and median of the final error, the mean return.
+
+**Held-out initial conditions**: comparisons draw copy ``b`` from a generator seeded
+``EVAL_SEED + b`` (``EVAL_SEED = 10**9``); training scripts refuse seeds at or above
+``TRAIN_SEED_LIMIT = 10**8`` and seed their copies ``seed + b`` and their periodic evaluation
+``seed + 1_000_003 + b`` (:func:`training_seed_range`), so no training episode comes from a
+comparison's generator stream.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from quatsync_env.config import SyncConfig
+from quatsync_env.core import Simulator
+from quatsync_env.rewards import angles_to_reference, edge_angles
+
+THRESHOLDS_DEG = (1.0, 0.1)
+EVAL_SEED = 10**9
+TRAIN_SEED_LIMIT = 10**8
+EVAL_CALLBACK_OFFSET = 1_000_003
+
+
+def threshold_key(threshold: float) -> str:
+    """``1.0 -> "1deg"``, ``0.1 -> "0.1deg"``."""
+    return f"{threshold:g}deg"
+
+
+def training_seed_range(seed: int, n_copies: int, eval_copies: int = 0) -> range:
+    """Generator seeds a training run uses (its copies and its periodic evaluation copies)."""
+    return range(int(seed), int(seed) + EVAL_CALLBACK_OFFSET + max(int(n_copies), int(eval_copies)))
+
+
+def check_training_seed(seed: Any, flag: str = "--seed") -> int:
+    """A training seed must be an integer in ``[0, TRAIN_SEED_LIMIT)`` (held-out evaluation streams)."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < TRAIN_SEED_LIMIT:
+        raise ValueError(
+            f"{flag} must be an integer in [0, {TRAIN_SEED_LIMIT}) (higher seeds are reserved for held-out "
+            f"evaluation), got {seed!r}"
+        )
+    return int(seed)
+
+
+# ----------------------------------------------------------------------------------------------
+# per-episode metrics
+
+
+def sync_error_deg(sim: Simulator) -> NDArray:
+    """The synchronisation error [deg] of every copy of ``sim`` in its current state, shape (B,)."""
+    cfg = sim.config
+    g = sim.graph
+    err = (
+        np.rad2deg(edge_angles(sim.quat, g.src, g.dst).max(axis=-1)) if g.n_edges else np.zeros(sim.n_envs)
+    )
+    if cfg.leader_follower:
+        err = np.maximum(err, np.rad2deg(angles_to_reference(sim.quat, sim.quat_d).max(axis=-1)))
+    return err
+
+
+def step_error_deg(info: dict[str, NDArray], leader_follower: bool) -> NDArray:
+    """The synchronisation error [deg] (B,) from a ``Simulator.step`` info dict."""
+    err = info["max_edge_angle_deg"]
+    return np.maximum(err, info["max_angle_to_ref_deg"]) if leader_follower else err
+
+
+def settle_time(series: NDArray, t: NDArray, threshold: float) -> NDArray:
+    """First sample time from which ``series`` stays strictly below ``threshold`` to the end.
+
+    Args:
+        series: (B, T) samples; t: (T,) their times [s].
+    Returns:
+        (B,) times [s]; ``inf`` where the last sample is not below the threshold.
+    """
+    series = np.asarray(series, dtype=float)
+    t = np.asarray(t, dtype=float)
+    if series.ndim != 2 or series.shape[1] != t.shape[0] or t.shape[0] == 0:
+        raise ValueError(f"series must be (B, T) with T = len(t) > 0, got {series.shape} and {t.shape}")
+    not_below = ~(series < threshold)  # NaN counts as not below
+    T = series.shape[1]
+    any_nb = not_below.any(axis=1)
+    last_nb = np.where(any_nb, T - 1 - np.argmax(not_below[:, ::-1], axis=1), -1)
+    out = np.full(series.shape[0], np.inf)
+    ok = last_nb < T - 1
+    out[ok] = t[last_nb[ok] + 1]
+    return out
+
+
+def episode_metrics(
+    error: NDArray, t: NDArray, returns: NDArray, effort: NDArray, saturation: NDArray
+) -> dict[str, NDArray]:
+    """Per-episode metrics from the error series (B, T) at times t (T,) and the accumulated terms (B,)."""
+    out: dict[str, NDArray] = {
+        "final_error_deg": np.asarray(error)[:, -1].astype(float),
+        "return": np.asarray(returns, dtype=float),
+        "effort": np.asarray(effort, dtype=float),
+        "saturation": np.asarray(saturation, dtype=float),
+    }
+    for thr in THRESHOLDS_DEG:
+        k = threshold_key(thr)
+        t_thr = settle_time(error, t, thr)
+        out[f"time_to_{k}_s"] = t_thr
+        out[f"success_{k}"] = np.isfinite(t_thr).astype(float)
+    return out
+
+
+def rollout(policy: Any, config: SyncConfig, episodes: int, seed: int = EVAL_SEED) -> dict[str, NDArray]:
+    """Run ``episodes`` copies for the full horizon under ``policy.act_batch`` (B, N, d) -> (B, N, 3).
+
+    The evaluation uses the paper's quadratic reward (``w_precision`` is set to 0). Returns the
+    :func:`episode_metrics` arrays plus the series ``error_deg`` (B, T + 1) and ``t`` (T + 1,) [s].
+    """
+    if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    if config.w_precision != 0.0:
+        config = config.replace(w_precision=0.0)
+    sim = Simulator(config, n_envs=int(episodes))
+    obs = sim.reset(seed=seed)
+    policy.reset()
+    T, N, dt = config.horizon, config.n_agents, config.dt
+    lf = config.leader_follower
+    ret = np.zeros(episodes)
+    effort = np.zeros(episodes)
+    sat = np.zeros(episodes)
+    error = np.empty((episodes, T + 1))
+    error[:, 0] = sync_error_deg(sim)
+    for k in range(T):
+        act = np.clip(np.asarray(policy.act_batch(obs), dtype=np.float64), -1.0, 1.0)
+        sat += (np.abs(act) >= 1.0 - 1e-9).sum(axis=(1, 2))
+        tau = config.max_torque * act
+        effort += dt * (tau * tau).sum(axis=(1, 2)) / N
+        obs, r, _trunc, info = sim.step(act)
+        ret += r.mean(axis=-1)
+        error[:, k + 1] = step_error_deg(info, lf)
+    t = dt * np.arange(T + 1)
+    out = episode_metrics(error, t, ret, effort, sat / (T * N * 3))
+    out["error_deg"] = error
+    out["t"] = t
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# aggregation over episodes (and training seeds)
+
+PER_EPISODE = ("success_1deg", "success_0.1deg", "time_to_1deg_s", "final_error_deg", "return", "effort", "saturation")
+
+
+def pool(results: Sequence[dict[str, NDArray]]) -> dict[str, NDArray]:
+    """Concatenate per-episode metrics of several runs (training seeds) of one policy."""
+    return {k: np.concatenate([np.asarray(r[k], dtype=float) for r in results]) for k in PER_EPISODE}
+
+
+def _iqm(x: NDArray) -> float:
+    from scipy.stats import trim_mean
+
+    return float(trim_mean(np.sort(x), 0.25))
+
+
+AGGREGATES: dict[str, tuple[str, Any]] = {
+    # name: (per-episode metric, aggregate function of a 1-D array)
+    "success_1deg": ("success_1deg", np.mean),
+    "success_0.1deg": ("success_0.1deg", np.mean),
+    "median_time_to_1deg_s": ("time_to_1deg_s", np.median),
+    "iqm_final_error_deg": ("final_error_deg", _iqm),
+    "median_final_error_deg": ("final_error_deg", np.median),
+    "mean_return": ("return", np.mean),
+}
+
+
+def aggregate(pooled: dict[str, NDArray], reps: int = 2000, seed: int = 0) -> dict[str, Any]:
+    """Point estimates and 95% stratified-bootstrap intervals (rliable) of :data:`AGGREGATES`.
+
+    Returns ``{name: value, name + "_ci": (low, high)}`` plus ``episodes``, ``mean_effort`` and
+    ``mean_saturation``. The median time is ``inf`` when half the episodes or more never settle.
+    """
+    from rliable import library as rly
+
+    n = int(pooled["return"].size)
+    out: dict[str, Any] = {"episodes": n}
+    for name, (metric, fn) in AGGREGATES.items():
+        x = np.asarray(pooled[metric], dtype=float)
+        point = float(fn(x))
+        out[name] = point
+        if n < 2:
+            out[name + "_ci"] = (point, point)
+            continue
+        # rliable's score matrix: (runs, tasks); one task, every pooled episode a run
+        finite_cap = np.where(np.isfinite(x), x, 1e300)  # the bootstrap cannot carry inf; mapped back below
+        # rliable 1.2 draws its resamples from numpy's global generator (its random_state argument does not
+        # reach them): seed it for reproducible intervals and give the caller's state back afterwards
+        saved = np.random.get_state()
+        try:
+            np.random.seed(seed)
+            with np.errstate(all="ignore"):
+                _, ci = rly.get_interval_estimates(
+                    {"p": finite_cap[:, None]}, lambda s, fn=fn: np.array([fn(s[:, 0])]), reps=reps
+                )
+        finally:
+            np.random.set_state(saved)
+        lo, hi = (float(v) for v in ci["p"][:, 0])
+        out[name + "_ci"] = tuple(math.inf if v >= 1e299 else v for v in (lo, hi))
+    out["mean_effort"] = float(np.mean(pooled["effort"]))
+    out["mean_saturation"] = float(np.mean(pooled["saturation"]))
+    return out
+
+
+def rank_key(row: dict[str, Any]) -> tuple[float, float, float, float]:
+    """Sort key of :func:`rank` (smaller is better)."""
+    return (
+        -row["success_1deg"],
+        -row["success_0.1deg"],
+        row["median_time_to_1deg_s"],
+        -row["mean_return"],
+    )
+
+
+def rank(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Rows sorted best first, each given its 1-based ``rank``; see the module docstring."""
+    out = sorted(rows, key=rank_key)
+    for k, r in enumerate(out, 1):
+        r["rank"] = k
+    return out
