@@ -198,3 +198,30 @@ def test_parallel_env_infos_hold_every_term_and_metric():
         assert all(isinstance(inf[k], float) for k in REWARD_TERMS)
         np.testing.assert_allclose(sum(inf[k] for k in REWARD_TERMS), rewards[a], rtol=1e-12, atol=1e-18)
     assert infos["agent_0"]["reward_leader"] < 0 and infos["agent_1"]["reward_leader"] == 0.0
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+@pytest.mark.parametrize("shared", [False, True])
+def test_precision_term_is_the_log_of_the_attitude_cost_and_off_by_default(backend, shared):
+    from quatsync_env.rewards import precision_term
+
+    base = SyncConfig(n_agents=4, graph="star", mode="leader_follower", shared_reward=shared)
+    cfg = base.replace(w_precision=0.5, precision_eps=1e-6)
+    a, b = Simulator(base, 2, backend=backend), Simulator(cfg, 2, backend=backend)
+    a.reset(seed=4)
+    b.reset(seed=4)
+    act = np.random.default_rng(0).uniform(-1, 1, (2, 4, 3))
+    _, r0, _, i0 = a.step(act)
+    _, r1, _, i1 = b.step(act)
+    assert "reward_precision" not in i0
+    cost = (i1["reward_attitude"] + i1["reward_leader"]) / -cfg.dt
+    expected = cfg.dt * 0.5 * precision_term(cost, 1e-6)
+    np.testing.assert_allclose(i1["reward_precision"], expected, rtol=1e-12)
+    np.testing.assert_allclose(expected, -cfg.dt * 0.5 * np.log10(1 + cost / 1e-6), rtol=1e-12)
+    added = expected.mean(axis=-1, keepdims=True) if shared else expected
+    np.testing.assert_allclose(r1, r0 + added, rtol=1e-12, atol=1e-15)
+    assert np.all(i1["reward_precision"] <= 0)
+    with pytest.raises(ValueError, match="precision_eps"):
+        base.replace(precision_eps=0.0)
+    with pytest.raises(ValueError, match="w_precision"):
+        base.replace(w_precision=-1.0)
