@@ -124,5 +124,7 @@ def test_rollout_matches_the_simulator_metrics():
         _, r, _, info = sim.step(np.zeros((3, 4, 3)))
         ret += r.mean(axis=-1)
     np.testing.assert_allclose(res["return"], ret)
-    np.testing.assert_allclose(res["error_deg"][:, -1], np.maximum(info["max_edge_angle_deg"], info["max_angle_to_ref_deg"]))
+    np.testing.assert_allclose(
+        res["error_deg"][:, -1], np.maximum(info["max_edge_angle_deg"], info["max_angle_to_ref_deg"])
+    )
     assert res["saturation"].tolist() == [0.0, 0.0, 0.0]

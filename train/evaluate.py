@@ -78,9 +78,7 @@ def sync_error_deg(sim: Simulator) -> NDArray:
     """The synchronisation error [deg] of every copy of ``sim`` in its current state, shape (B,)."""
     cfg = sim.config
     g = sim.graph
-    err = (
-        np.rad2deg(edge_angles(sim.quat, g.src, g.dst).max(axis=-1)) if g.n_edges else np.zeros(sim.n_envs)
-    )
+    err = np.rad2deg(edge_angles(sim.quat, g.src, g.dst).max(axis=-1)) if g.n_edges else np.zeros(sim.n_envs)
     if cfg.leader_follower:
         err = np.maximum(err, np.rad2deg(angles_to_reference(sim.quat, sim.quat_d).max(axis=-1)))
     return err
@@ -216,15 +214,15 @@ def aggregate(pooled: dict[str, NDArray], reps: int = 2000, seed: int = 0) -> di
         finite_cap = np.where(np.isfinite(x), x, 1e300)  # the bootstrap cannot carry inf; mapped back below
         # rliable 1.2 draws its resamples from numpy's global generator (its random_state argument does not
         # reach them): seed it for reproducible intervals and give the caller's state back afterwards
-        saved = np.random.get_state()
+        saved = np.random.get_state()  # noqa: NPY002 (rliable uses the legacy global generator)
         try:
-            np.random.seed(seed)
+            np.random.seed(seed)  # noqa: NPY002
             with np.errstate(all="ignore"):
                 _, ci = rly.get_interval_estimates(
                     {"p": finite_cap[:, None]}, lambda s, fn=fn: np.array([fn(s[:, 0])]), reps=reps
                 )
         finally:
-            np.random.set_state(saved)
+            np.random.set_state(saved)  # noqa: NPY002
         lo, hi = (float(v) for v in ci["p"][:, 0])
         out[name + "_ci"] = tuple(math.inf if v >= 1e299 else v for v in (lo, hi))
     out["mean_effort"] = float(np.mean(pooled["effort"]))

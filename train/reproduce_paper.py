@@ -39,13 +39,11 @@ def make_run_dir(out: str | os.PathLike, name: str) -> Path:
 
 
 def settle_time(t: np.ndarray, err: np.ndarray, threshold: float) -> float | None:
-    """First time after which ``err`` stays below ``threshold`` to the end of the run (None if never)."""
-    above = np.flatnonzero(err >= threshold)
-    if above.size == 0:
-        return float(t[0])
-    if above[-1] == len(err) - 1:
-        return None
-    return float(t[above[-1] + 1])
+    """:func:`train.evaluate.settle_time` of one series (None instead of inf when it never settles)."""
+    from train.evaluate import settle_time as settle
+
+    out = float(settle(np.asarray(err)[None], t, threshold)[0])
+    return out if np.isfinite(out) else None
 
 
 def run_scenario(config: SyncConfig, duration: float, frontend: str = "simulator") -> dict[str, Any]:

@@ -9,8 +9,9 @@
     several ``dt``.
 (b) Almost-global convergence, Monte Carlo: random trees of 3 to 10 agents, attitudes and ``P_i(0)``
     uniform on SO(3), rates uniform in a ball, random ``Q_d``; both modes with the paper's gains. The
-    fraction that synchronises (max edge angle and leader angle below 1 deg) within the horizon and the
-    distribution of times to 1 deg (the time after which both stay below 1 deg). Copies are batched per
+    fraction that synchronises within the horizon and the distribution of times to 1 deg, by the
+    convention of :mod:`train.evaluate` (the max edge angle and, leader-follower, the max angle to ``Q_d``
+    stay below 1 deg from that time on). Copies are batched per
     tree; a group stops early only once every copy's ``V`` is below a level that certifies (V being
     non-increasing) that no edge or leader angle can exceed 1 deg again.
 (c) Undesired equilibria, Theorems 1(ii) and 2(ii): with gains whose ``W`` have distinct eigenvalues,
@@ -40,6 +41,7 @@ from baselines import Gains, RepeatedEigenvalueWarning, VelocityFreeController
 from baselines import theory as th
 from quatsync_env import Simulator, SyncConfig, graph, so3
 from quatsync_env.scenarios import PAPER_INERTIA, make_scenario
+from train import evaluate
 from train.reproduce_paper import make_run_dir
 
 DISTINCT_GAINS = {
@@ -159,29 +161,28 @@ def monte_carlo_group(
     q0, qd0 = sim.quat.copy(), sim.quat_d.copy()
     v0 = th.lyapunov(cfg, gains, sim.quat, ctrl.aux_quat, sim.omega, sim.quat_d)
     cert = _certificate(cfg, gains)
-    last_bad = np.full(n_ics, -1)
+    error = np.empty((n_ics, steps + 1), dtype=np.float32)  # the synchronisation error of train.evaluate
+    error[:, 0] = evaluate.sync_error_deg(sim)
     k = 0
     for k in range(steps):
         obs, _, _, info = sim.step(ctrl.act_batch(obs))
-        bad = info["max_edge_angle_deg"] >= 1.0
-        if cfg.leader_follower:
-            bad |= info["leader_angle_deg"] >= 1.0
-        last_bad[bad] = k
-        if k % 100 == 99 and not bad.any():
+        error[:, k + 1] = evaluate.step_error_deg(info, cfg.leader_follower)
+        if k % 100 == 99 and not (error[:, k + 1] >= 1.0).any():
             v = th.lyapunov(cfg, gains, sim.quat, ctrl.aux_quat, sim.omega, sim.quat_d)
             if np.all(v < cert):
-                break
+                break  # V below the certificate level: no angle can reach 1 deg again
     ran = (k + 1) * dt
+    t_1deg = evaluate.settle_time(error[:, : k + 2], dt * np.arange(k + 2), 1.0)
     out = []
     for e in range(n_ics):
-        synced = last_bad[e] < k
+        synced = bool(np.isfinite(t_1deg[e]))
         rec = {
             "mode": mode,
             "n_agents": n_agents,
             "tree_seed": tree_seed,
             "edges": [list(x) for x in edges],
             "synchronised": bool(synced),
-            "time_to_1deg_s": float((last_bad[e] + 1) * dt) if synced else None,
+            "time_to_1deg_s": float(t_1deg[e]) if synced else None,
             "simulated_s": ran,
             "final_max_edge_angle_deg": float(info["max_edge_angle_deg"][e]),
             "initial_max_edge_angle_deg": float(
