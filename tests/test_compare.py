@@ -67,7 +67,17 @@ def test_comparison_seed_must_not_overlap_training_streams():
 
 def test_end_to_end_without_models(tmp_path):
     out = compare.main(
-        ["--override", "n_agents=3", "max_steps=20", "--episodes", "2", "--reps", "20", "--out-dir", str(tmp_path / "r")]
+        [
+            "--override",
+            "n_agents=3",
+            "max_steps=20",
+            "--episodes",
+            "2",
+            "--reps",
+            "20",
+            "--out-dir",
+            str(tmp_path / "r"),
+        ]
     )
     for name in ("results.md", "results.csv", "results.json", "trajectories.png", "success.png"):
         assert (out / name).stat().st_size > 0, name

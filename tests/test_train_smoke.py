@@ -267,6 +267,60 @@ def test_error_scaled_model_reloads_and_applies_the_same_torques(es_run):
     assert np.all(np.abs(obs) <= 1.0)
 
 
+def test_residual_model_drives_the_same_trajectory_as_its_training_stack(tmp_path):
+    """A residual (paper's law + learned correction) model: the training stack and LoadedPolicy on a separate
+    Simulator, from the same seed, give the same states step by step (base law state reset included)."""
+    from quatsync_env.core import Simulator
+
+    run = ppo.main(
+        [
+            *OV,
+            *TINY_PPO,
+            "--total-timesteps",
+            "256",
+            "--eval-freq",
+            "0",
+            "--residual",
+            "paper",
+            "--error-scaling",
+            "--run-dir",
+            str(tmp_path / "res"),
+        ]
+    )
+    meta = common.read_config_json(run)
+    cfg = common.SyncConfig.from_dict(meta["sync_config"])
+    env = common.build_env(
+        cfg,
+        2,
+        5,
+        1,
+        False,
+        False,
+        0.99,
+        training=False,
+        frame_diff=True,
+        error_scaling=common.error_scaling_of(meta["args"]),
+        residual="paper",
+    )
+    model = PPO.load(str(run / "final_model.zip"), device="cpu")
+    pol = common.LoadedPolicy(run, which="final", n_envs=2)
+    sim = Simulator(cfg, 2)
+    obs_ref = env.reset()
+    obs = sim.reset(seed=5)
+    pol.reset()
+    for _ in range(cfg.horizon + 5):  # crosses an episode boundary
+        a_net, _ = model.predict(obs_ref, deterministic=True)
+        obs_ref, _, done, _ = env.step(a_net)
+        obs, _, trunc, _ = sim.step(pol.act_batch(obs))
+        if trunc.any():
+            idx = np.flatnonzero(trunc)
+            obs = sim.reset(env_indices=idx)
+            pol.reset(idx)
+        np.testing.assert_allclose(sim.quat, env.unwrapped.sim.quat, atol=1e-9)
+    with pytest.raises(ValueError, match="residual must be one of"):
+        common.residual_base("nope", cfg, 1)
+
+
 def test_compare_end_to_end(ppo_run, sac_run, es_run, tmp_path):
     out = compare.main(
         [

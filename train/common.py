@@ -184,6 +184,22 @@ def latest_checkpoint(run_dir: str | os.PathLike) -> tuple[Path, Path | None, in
 # env stacks
 
 
+RESIDUAL_BASES = ("paper",)
+
+
+def residual_base(name: str, config: SyncConfig, n_envs: int):
+    """The analytic law under a residual policy: ``"paper"``, the velocity-free controller with the scenario's gains."""
+    if name not in RESIDUAL_BASES:
+        raise ValueError(f"residual must be one of {RESIDUAL_BASES} or None, got {name!r}")
+    import warnings
+
+    from baselines import RepeatedEigenvalueWarning, VelocityFreeController
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RepeatedEigenvalueWarning)  # the paper's own gains; documented
+        return VelocityFreeController(config, n_envs=n_envs)
+
+
 def error_scaling_of(args: dict[str, Any]):
     """The :class:`train.features.ErrorScaling` a run's args ask for (``error_scaling``), or None."""
     if not args.get("error_scaling", False):
@@ -231,9 +247,11 @@ def build_env(
     frame_diff: bool = False,
     action_scale: float = 1.0,
     error_scaling: Any = None,
+    residual: str | None = None,
 ):
     """``VecNormalize(VecFrameStack(VecErrorScaling(VecFrameDelta(VecMonitor(QuatSyncVecEnv)))))``; all but the
     innermost two are optional (``error_scaling``: a :class:`train.features.ErrorScaling`, needs ``frame_diff``).
+    ``residual="paper"`` puts :class:`train.vec_env.VecResidual` with the paper's law right above the monitor.
 
     VecNormalize is outermost (SB3's convention: off-policy algorithms store its
     ``get_original_obs()``, which must have the stacked shape).
@@ -248,6 +266,10 @@ def build_env(
     if error_scaling is not None and not frame_diff:
         raise ValueError("error scaling needs the frame difference (frame_diff=True)")
     env = VecMonitor(make_vec_env(config, n_copies, seed=seed, action_scale=action_scale))
+    if residual is not None:
+        from .vec_env import VecResidual
+
+        env = VecResidual(env, residual_base(residual, config, n_copies))
     if frame_diff:
         env = VecFrameDelta(env, config.dt)
     if error_scaling is not None:
@@ -314,9 +336,18 @@ class LoadedPolicy:
         from quatsync_env.core import ObsLayout
 
         self.layout = ObsLayout.from_config(self.config)
+        self.residual = args.get("residual")
         # one shared per-agent policy: it can drive another network size with the same observation layout
         self.n_agents = self.config.n_agents if n_agents is None else int(n_agents)
         self.n_envs = n_envs
+        self._base = None
+        if self.residual is not None:
+            if self.n_agents != self.config.n_agents:
+                raise ValueError(
+                    f"residual model {str(self.run_dir)!r} drives the paper's law of its own "
+                    f"{self.config.n_agents}-agent scenario, not {self.n_agents} agents"
+                )
+            self._base = residual_base(self.residual, self.config, n_envs)
         model_path, vn_path = self._pick(which)
         self.model_path = model_path
         cls = self._algo_class()
@@ -374,6 +405,8 @@ class LoadedPolicy:
         obs_dim = frame // 2 if self.frame_diff else frame
         if self.error_scaling is not None:
             obs_dim = self.layout.dim
+        if getattr(self, "_base", None) is not None:
+            self._base.reset(env_indices)
         if env_indices is None or not hasattr(self, "_stack"):
             self._stack = np.zeros((n, frame * self.frame_stack), dtype=np.float32)
             self._prev = np.zeros((n, obs_dim), dtype=np.float32)
@@ -424,7 +457,10 @@ class LoadedPolicy:
             from .features import scaled_action
 
             act = scaled_action(act, scale, self.error_scaling)
-        return self.action_scale * act.reshape(B, N, 3)
+        act = act.reshape(B, N, 3)
+        if self._base is not None:
+            act = np.clip(self._base.act_batch(obs) + act, -1.0, 1.0)
+        return self.action_scale * act
 
 
 def ensure_runs_root(path: str | os.PathLike) -> Path:

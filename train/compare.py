@@ -27,6 +27,7 @@ import csv
 import json
 import math
 import sys
+import textwrap
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -286,7 +287,7 @@ def plot_trajectories(all_series: dict[str, dict[str, dict[str, NDArray]]], path
         for k, (name, res) in enumerate(series.items()):
             e = np.maximum(res["error_deg"], 1e-6)
             lo, med, hi = np.percentile(e, [25, 50, 75], axis=0)
-            ax.semilogy(res["t"], med, color=f"C{k}", label=name)
+            ax.semilogy(res["t"], med, color=f"C{k}", label=textwrap.shorten(name, 60))
             ax.fill_between(res["t"], lo, hi, color=f"C{k}", alpha=0.15)
         for thr in ev.THRESHOLDS_DEG:
             ax.axhline(thr, color="0.5", ls=":", lw=1)
@@ -306,14 +307,16 @@ def plot_success(tables: dict[str, list[dict[str, Any]]], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     n = len(tables)
-    fig, axes = plt.subplots(1, n, figsize=(7 * n, 4.5), squeeze=False)
+    fig, axes = plt.subplots(1, n, figsize=(9 * n, 0.5 * max(len(r) for r in tables.values()) + 2), squeeze=False)
     for ax, (scen, rows) in zip(axes[0], tables.items(), strict=True):
         y = np.arange(len(rows))
         for j, (key, lab) in enumerate((("success_1deg", "1 deg"), ("success_0.1deg", "0.1 deg"))):
             v = np.array([100 * r[key] for r in rows])
-            ci = np.array([[100 * r[key] - 100 * r[key + "_ci"][0], 100 * r[key + "_ci"][1] - 100 * r[key]] for r in rows])
+            ci = np.array(
+                [[100 * r[key] - 100 * r[key + "_ci"][0], 100 * r[key + "_ci"][1] - 100 * r[key]] for r in rows]
+            )
             ax.barh(y + 0.2 * (1 - 2 * j), v, height=0.38, xerr=ci.T, label=f"success at {lab}", color=f"C{j}")
-        ax.set_yticks(y, [r["policy"] for r in rows], fontsize=7)
+        ax.set_yticks(y, [textwrap.fill(r["policy"], 36) for r in rows], fontsize=7)
         ax.invert_yaxis()
         ax.set_xlabel("held-out episodes that synchronise [%] (95% CI)")
         ax.set_xlim(0, 105)
@@ -379,7 +382,9 @@ def write_outputs(out: Path, args: Args, tables: dict[str, list[dict[str, Any]]]
             fh.write(f"## `{scen}` ({cfg.horizon} control periods of {cfg.dt:g} s, {cfg.mode})\n\n")
             fh.write(markdown_table(rows) + "\n\n")
             for r in rows:
-                extra = f" success at 1 deg per seed: {r['success_1deg_per_seed']}" if "success_1deg_per_seed" in r else ""
+                extra = (
+                    f" success at 1 deg per seed: {r['success_1deg_per_seed']}" if "success_1deg_per_seed" in r else ""
+                )
                 if r["note"] or extra:
                     fh.write(f"- {r['policy']}: {r['note']}{extra}\n")
             fh.write("\n")
@@ -450,7 +455,9 @@ def run(args: Args) -> tuple[Path, dict[str, list[dict[str, Any]]]]:
     tables: dict[str, list[dict[str, Any]]] = {}
     all_series: dict[str, dict[str, dict[str, NDArray]]] = {}
     for title, cfg in configs.items():
-        print(f"[compare] scenario {title}: {args.episodes} held-out episodes of {cfg.horizon * cfg.dt:g} s", flush=True)
+        print(
+            f"[compare] scenario {title}: {args.episodes} held-out episodes of {cfg.horizon * cfg.dt:g} s", flush=True
+        )
         tables[title], all_series[title] = evaluate_scenario(cfg, per_scenario[title], labels, args)
     out = common.new_results_dir(args.out_root, args.out_dir)
     curves = learning_curves(args.models)

@@ -58,8 +58,10 @@ class ErrorScaling:
     def __post_init__(self) -> None:
         for name in ("rate_time", "gain", "floor"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (
-                np.isfinite(v) and v > 0
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, (int, float, np.integer, np.floating))
+                or not (np.isfinite(v) and v > 0)
             ):
                 raise ValueError(f"error scaling {name} must be a positive finite number, got {v!r}")
         if not (np.isfinite(self.level_low) and np.isfinite(self.level_high) and self.level_low < self.level_high):

@@ -49,6 +49,9 @@ class Args:
     )
     error_gain: float = field(default=0.2, metadata={"help": "error scaling: applied action = gain * scale * a"})
     error_rate_time: float = field(default=1.0, metadata={"help": "error scaling: weight T [s] of the rates"})
+    residual: str | None = field(
+        default=None, metadata={"help": "residual policy over an analytic law: 'paper' (applied = law + a)"}
+    )
     error_level_low: float = field(
         default=-2.0, metadata={"help": "error scaling: the features are scale-free below scale 10**this"}
     )
@@ -132,6 +135,7 @@ def _prepare(args, algo: str):
         frame_diff=args.frame_diff,
         action_scale=args.action_scale,
         error_scaling=es,
+        residual=getattr(args, "residual", None),
     )
     eval_env = common.build_env(
         eval_config,
@@ -145,6 +149,7 @@ def _prepare(args, algo: str):
         frame_diff=args.frame_diff,
         action_scale=args.action_scale,
         error_scaling=es,
+        residual=getattr(args, "residual", None),
     )
     return args, config, eval_config, run_dir, env, eval_env, ckpt, resumed_from
 

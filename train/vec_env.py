@@ -291,3 +291,35 @@ class VecErrorScaling(VecEnvWrapper):
             if term is not None:
                 infos[k]["terminal_observation"] = self._transform(term)[0]
         return feats, rew, done, infos
+
+
+class VecResidual(VecEnvWrapper):
+    """Residual control: the applied action is ``clip(base(obs) + a, -1, 1)``, where ``base`` is an analytic
+    policy (``act_batch``/``reset``, e.g. :class:`baselines.VelocityFreeController`) run on the simulator's
+    raw observations and ``a`` the learner's action (a learned correction of the analytic law).
+
+    Wraps a :class:`QuatSyncVecEnv` (optionally under :class:`VecMonitor`); the base policy's internal
+    state (the paper's auxiliary quaternions) restarts with each copy's episode.
+    """
+
+    def __init__(self, venv: VecEnv, base: Any) -> None:
+        super().__init__(venv)
+        self.base = base
+        self._sim = venv.unwrapped.sim
+
+    def reset(self) -> NDArray:
+        obs = self.venv.reset()
+        self.base.reset()
+        return obs
+
+    def step_async(self, actions: NDArray) -> None:
+        B, N = self._sim.n_envs, self._sim.n_agents
+        base = self.base.act_batch(self._sim.obs).reshape(B * N, 3)
+        self.venv.step_async(np.clip(base + np.asarray(actions, dtype=np.float64).reshape(B * N, 3), -1.0, 1.0))
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs, rew, done, infos = self.venv.step_wait()
+        if done.any():
+            N = self._sim.n_agents
+            self.base.reset(np.flatnonzero(done.reshape(-1, N).any(axis=1)))
+        return obs, rew, done, infos
