@@ -118,7 +118,8 @@ class SyncConfig:
     include_angular_velocity: bool = False
     """Append ``omega_i`` [rad/s] (clipped to +-``omega_obs_bound``) to each agent's observation."""
     omega_obs_bound: float = 50.0
-    """Bound [rad/s] of the observed angular velocity (observation space is bounded)."""
+    """Bound [rad/s] of the observed angular velocity and of the rates in the global ``state()``
+    (observation and state spaces are bounded; values beyond it are clipped)."""
 
     # --- reward ---------------------------------------------------------------------------
     reward_vector_weights: Any = (1.0, 1.0)

@@ -15,7 +15,7 @@ As the ParallelEnv: random or given initial conditions; truncation after ``max_s
 termination.
 
 ## Arguments
-``gymnasium.make("QuatSync-v0", config=None, render_mode=None, **SyncConfig fields)``.
+``gymnasium.make("QuatSync-v0", config=None, render_mode=None, state_dtype="float32", **SyncConfig fields)``.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import numpy as np
 
 from .config import SyncConfig, apply_overrides
 from .core import ResetNeededError, Simulator
-from .parallel_env import observation_space_for
+from .parallel_env import check_state_dtype, global_state, observation_space_for
 
 
 class QuatSyncEnv(gymnasium.Env):
@@ -35,7 +35,14 @@ class QuatSyncEnv(gymnasium.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
 
-    def __init__(self, config: SyncConfig | None = None, render_mode: str | None = None, **overrides: Any):
+    def __init__(
+        self,
+        config: SyncConfig | None = None,
+        render_mode: str | None = None,
+        state_dtype: str = "float32",
+        **overrides: Any,
+    ):
+        self._state_dtype = check_state_dtype(state_dtype)
         self.config = apply_overrides(config, overrides)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
@@ -74,8 +81,9 @@ class QuatSyncEnv(gymnasium.Env):
         return obs[0].reshape(-1).astype(np.float32), float(reward[0].sum()), False, bool(truncated[0]), out_info
 
     def state(self) -> np.ndarray:
-        """The true global state ``[quat (N x 4), omega (N x 3)]``, float64."""
-        return self.sim.state()[0].copy()
+        """The global state ``[quat (N x 4), omega (N x 3)]``, as ``QuatSyncParallelEnv.state``
+        (``state_dtype``, float32 by default; rates clipped to ``+-omega_obs_bound``)."""
+        return global_state(self.sim, self._state_dtype)
 
     def render(self):
         if self.render_mode is None:

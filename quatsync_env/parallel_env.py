@@ -5,7 +5,7 @@
 | Agents | ``N`` (default 10): ``agent_0 ... agent_{N-1}``; ``agent_0`` is the leader |
 | Action shape | (3,) per agent, ``Box(-1, 1)`` |
 | Observation shape | ``(3m(2 + D) + D + 1,)`` per agent, +3 with ``include_angular_velocity`` |
-| State shape | ``(7N,)``: all quaternions then all rates, float64 |
+| State shape | ``(7N,)``: all quaternions then all rates (clipped to ``+-omega_obs_bound``), float32 |
 | Import | ``quatsync_env.parallel_env(config=None, render_mode=None, **overrides)`` |
 
 A network of rigid bodies (eqs. 1-2) must reach a common attitude (leaderless) or the attitude
@@ -39,7 +39,8 @@ takes ``quat`` (N, 4), ``omega`` (N, 3), ``quat_d`` (4,).
 Truncation after ``max_steps`` control periods (default 40 s); no termination.
 
 ## Arguments
-Any :class:`quatsync_env.SyncConfig` field as a keyword; ``render_mode="rgb_array"``.
+Any :class:`quatsync_env.SyncConfig` field as a keyword; ``render_mode="rgb_array"``;
+``state_dtype="float32"`` (default) or ``"float64"`` for :meth:`state` and ``state_space``.
 
 ## Version History
 * v0: initial release.
@@ -69,6 +70,33 @@ def observation_space_for(sim: Simulator) -> gymnasium.spaces.Box:
         low[lay.omega] = -sim.config.omega_obs_bound
         high[lay.omega] = sim.config.omega_obs_bound
     return gymnasium.spaces.Box(low, high, dtype=np.float32)
+
+
+STATE_DTYPES = ("float32", "float64")
+
+
+def check_state_dtype(state_dtype: Any) -> np.dtype:
+    """``state_dtype`` as a numpy dtype; ``"float32"`` (the default) or ``"float64"``."""
+    if str(state_dtype) not in STATE_DTYPES:  # np.float32, np.dtype("float32") and "float32" all pass
+        raise ValueError(f"state_dtype must be one of {STATE_DTYPES}, got {state_dtype!r}")
+    return np.dtype(str(state_dtype))
+
+
+def state_space_for(config: SyncConfig, dtype: np.dtype) -> gymnasium.spaces.Box:
+    """Bounded global state Box ``(7N,)``: quaternion components in [-1, 1], rates in +-omega_obs_bound."""
+    n = config.n_agents
+    high = np.concatenate((np.ones(4 * n), np.full(3 * n, config.omega_obs_bound))).astype(dtype)
+    return gymnasium.spaces.Box(-high, high, dtype=dtype)
+
+
+def global_state(sim: Simulator, dtype: np.dtype, b: int = 0) -> NDArray:
+    """Copy ``b``'s state ``[quat (N*4), omega (N*3)]`` as a fresh ``dtype`` array, clipped to
+    :func:`state_space_for` (rates to ``+-omega_obs_bound``; ``sim.state()`` is the unclipped float64 state)."""
+    n, bound = sim.n_agents, sim.config.omega_obs_bound
+    out = np.empty(7 * n, dtype=dtype)
+    out[: 4 * n] = np.clip(sim.quat[b].reshape(-1), -1.0, 1.0)  # a unit norm can round to 1 + eps
+    out[4 * n :] = np.clip(sim.omega[b].reshape(-1), -bound, bound)
+    return out
 
 
 def per_agent_info(info: dict[str, NDArray], b: int, i: int) -> dict[str, Any]:
@@ -102,7 +130,14 @@ class QuatSyncParallelEnv(ParallelEnv):
 
     metadata = {"render_modes": ["rgb_array"], "name": "quatsync_v0", "render_fps": 25, "is_parallelizable": True}
 
-    def __init__(self, config: SyncConfig | None = None, render_mode: str | None = None, **overrides: Any):
+    def __init__(
+        self,
+        config: SyncConfig | None = None,
+        render_mode: str | None = None,
+        state_dtype: str = "float32",
+        **overrides: Any,
+    ):
+        self._state_dtype = check_state_dtype(state_dtype)
         self.config = apply_overrides(config, overrides)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
@@ -116,8 +151,7 @@ class QuatSyncParallelEnv(ParallelEnv):
         act_space = gymnasium.spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
         self.observation_spaces = {a: obs_space for a in self.possible_agents}
         self.action_spaces = {a: act_space for a in self.possible_agents}
-        n = self.config.n_agents
-        self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (7 * n,), dtype=np.float64)
+        self.state_space = state_space_for(self.config, self._state_dtype)
         self._renderer = None
         self._has_reset = False
 
@@ -189,8 +223,10 @@ class QuatSyncParallelEnv(ParallelEnv):
         return dict(zip(self.possible_agents, obs[0].astype(np.float32), strict=True))
 
     def state(self) -> NDArray:
-        """The true global state ``[quat (N x 4, scalar last), omega (N x 3)]``, float64."""
-        return self.sim.state()[0].copy()
+        """The global state ``[quat (N x 4, scalar last), omega (N x 3)]`` as a new ``state_dtype`` array
+        (float32 by default, as torch-based MARL libraries expect), rates clipped to ``+-omega_obs_bound``;
+        ``state_dtype="float64"`` keeps full precision. ``self.sim.state()`` is the unclipped float64 state."""
+        return global_state(self.sim, self._state_dtype)
 
     def render(self):
         if self.render_mode is None:

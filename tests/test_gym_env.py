@@ -102,7 +102,7 @@ def test_gym_env_bad_input():
 
 
 def test_gym_env_reset_options_exact(rng):
-    env = qs.QuatSyncEnv(n_agents=3, graph="path")
+    env = qs.QuatSyncEnv(n_agents=3, graph="path", state_dtype="float64")
     quat = qs.so3.random_quat(rng, 3)
     omega = rng.uniform(-0.1, 0.1, (3, 3))
     env.reset(seed=0, options={"quat": quat, "omega": omega})

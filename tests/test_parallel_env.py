@@ -120,17 +120,37 @@ def test_default_episode_is_40_seconds():
     assert qs.parallel_env(dt=0.02).sim.horizon == 2000
 
 
-def test_state_is_the_true_global_state(rng):
-    env = make_parallel(n_agents=4, graph="star")
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_state_is_the_true_global_state(rng, dtype):
+    env = make_parallel(n_agents=4, graph="star", state_dtype=dtype)
     env.reset(seed=3)
     env.step({a: rng.uniform(-1, 1, 3) for a in env.agents})
     s = env.state()
-    assert s.shape == (28,) and s.dtype == np.float64 and env.state_space.shape == (28,)
-    np.testing.assert_array_equal(s[:16].reshape(4, 4), env.sim.quat[0])
-    np.testing.assert_array_equal(s[16:].reshape(4, 3), env.sim.omega[0])
+    assert s.shape == (28,) and s.dtype == np.dtype(dtype) and env.state_space.dtype == np.dtype(dtype)
+    np.testing.assert_array_equal(s[:16].reshape(4, 4), env.sim.quat[0].astype(dtype))
+    np.testing.assert_array_equal(s[16:].reshape(4, 3), env.sim.omega[0].astype(dtype))
     assert env.state_space.contains(s)
     s[0] = 5.0  # a copy, not a view on the simulator
     assert env.sim.quat[0, 0, 0] != 5.0
+
+
+def test_state_space_is_bounded_and_rates_are_clipped_into_it():
+    env = make_parallel(n_agents=3, graph="path", omega_obs_bound=2.0)
+    space = env.state_space
+    assert np.isfinite(space.low).all() and np.isfinite(space.high).all()
+    np.testing.assert_array_equal(space.high, [1.0] * 12 + [2.0] * 9)
+    np.testing.assert_array_equal(space.low, -space.high)
+    omega = np.array([[5.0, -7.0, 0.5], [0.0, 0.0, 0.0], [1.0, 2.0, 3.0]])
+    env.reset(seed=0, options={"omega": omega})
+    s = env.state()
+    assert space.contains(s)
+    np.testing.assert_array_equal(s[12:], np.clip(omega, -2.0, 2.0).ravel())
+    np.testing.assert_array_equal(env.sim.state()[0, 12:], omega.ravel())  # the simulator keeps the true rates
+
+
+def test_bad_state_dtype_raises():
+    with pytest.raises(ValueError, match="state_dtype must be one of .* got 'float16'"):
+        make_parallel(state_dtype="float16")
 
 
 def test_spaces_are_cached_and_observations_contained(env_case):
@@ -241,13 +261,13 @@ def test_reset_options_set_initial_conditions_exactly(mode, rng):
     if mode == "leader_follower":
         opts["quat_d"] = so3.random_quat(rng)
     env.reset(seed=0, options=opts)
-    np.testing.assert_array_equal(env.state(), np.concatenate((quat.ravel(), omega.ravel())))
+    np.testing.assert_array_equal(env.sim.state()[0], np.concatenate((quat.ravel(), omega.ravel())))
     if mode == "leader_follower":
         np.testing.assert_array_equal(env.sim.quat_d[0], opts["quat_d"])
     # only the given keys are overridden; the rest is drawn
     env.reset(seed=0, options={"omega": omega})
-    np.testing.assert_array_equal(env.state()[20:], omega.ravel())
-    assert not np.array_equal(env.state()[:20], quat.ravel())
+    np.testing.assert_array_equal(env.sim.state()[0, 20:], omega.ravel())
+    assert not np.array_equal(env.sim.state()[0, :20], quat.ravel())
 
 
 @pytest.mark.parametrize(
@@ -284,7 +304,7 @@ def test_config_initial_conditions_and_quat_d(rng):
     quat = so3.random_quat(rng, 3)
     env = make_parallel(n_agents=3, graph="path", mode="leader_follower", init_quat=quat, quat_d=quat[0])
     env.reset(seed=1)
-    np.testing.assert_allclose(env.state()[:12], quat.ravel(), atol=1e-15)
+    np.testing.assert_allclose(env.sim.state()[0, :12], quat.ravel(), atol=1e-15)
     np.testing.assert_allclose(env.sim.quat_d[0], quat[0], atol=1e-15)
     # Q_d is drawn per episode when not given, and only in leader-follower mode
     lf = make_parallel(mode="leader_follower")

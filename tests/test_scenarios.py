@@ -88,8 +88,8 @@ def test_paper_env_starts_at_the_paper_initial_conditions(name):
     env = qs.parallel_env(config=scenarios.make_scenario(name))
     for seed in (0, 1):
         env.reset(seed=seed)
-        np.testing.assert_allclose(env.state()[:40].reshape(10, 4), _paper_quat(), atol=1e-15)
-        np.testing.assert_array_equal(env.state()[40:].reshape(10, 3), OMEGA0)
+        np.testing.assert_allclose(env.sim.state()[0, :40].reshape(10, 4), _paper_quat(), atol=1e-15)
+        np.testing.assert_array_equal(env.sim.state()[0, 40:].reshape(10, 3), OMEGA0)
         np.testing.assert_allclose(env.sim.quat_d[0], so3.IDENTITY, atol=0)
 
 
