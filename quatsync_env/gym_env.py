@@ -25,15 +25,16 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from .config import SyncConfig, apply_overrides
-from .core import ResetNeededError, Simulator
-from .parallel_env import check_state_dtype, global_state, observation_space_for
+from .config import SyncConfig
+from .core import ResetNeededError
+from .front_end import RENDER_MODES, SimFrontEnd
+from .parallel_env import observation_space_for
 
 
-class QuatSyncEnv(gymnasium.Env):
+class QuatSyncEnv(SimFrontEnd, gymnasium.Env):
     __doc__ = __doc__
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
+    metadata = {"render_modes": RENDER_MODES, "render_fps": 100}
 
     def __init__(
         self,
@@ -42,24 +43,17 @@ class QuatSyncEnv(gymnasium.Env):
         state_dtype: str = "float32",
         **overrides: Any,
     ):
-        self._state_dtype = check_state_dtype(state_dtype)
-        self.config = apply_overrides(config, overrides)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
-        self.render_mode = render_mode
-        self.sim = Simulator(self.config, n_envs=1)
-        self.layout = self.sim.layout
+        self._setup(config, render_mode, state_dtype, overrides)
         n = self.config.n_agents
         per = observation_space_for(self.sim)
         self.observation_space = gymnasium.spaces.Box(np.tile(per.low, n), np.tile(per.high, n), dtype=np.float32)
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (3 * n,), dtype=np.float32)
-        self._renderer = None
-        self._has_reset = False
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         obs = self.sim.reset(seed=seed, options=options)
         self._has_reset = True
+        self._human_frame()
         return obs[0].reshape(-1).astype(np.float32), {}
 
     def step(self, action):
@@ -78,25 +72,5 @@ class QuatSyncEnv(gymnasium.Env):
             out_info[k] = (
                 (float(v[0].sum()) if v.dtype.kind == "f" else int(v[0].sum())) if v.ndim == 2 else float(v[0])
             )
+        self._human_frame()
         return obs[0].reshape(-1).astype(np.float32), float(reward[0].sum()), False, bool(truncated[0]), out_info
-
-    def state(self) -> np.ndarray:
-        """The global state ``[quat (N x 4), omega (N x 3)]``, as ``QuatSyncParallelEnv.state``
-        (``state_dtype``, float32 by default; rates clipped to ``+-omega_obs_bound``)."""
-        return global_state(self.sim, self._state_dtype)
-
-    def render(self):
-        if self.render_mode is None:
-            gymnasium.logger.warn("render() called without render_mode; pass render_mode='rgb_array'")
-            return None
-        from .render import Renderer
-
-        if self._renderer is None:
-            self._renderer = Renderer(self.config)
-        qd = self.sim.quat_d[0] if self.config.leader_follower else None
-        return self._renderer.draw(self.sim.quat[0], qd, t=self.sim.steps[0] * self.config.dt)
-
-    def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None

@@ -36,11 +36,15 @@ uniform in a ball of radius ``init_max_rate``; ``Q_d`` random or given. ``reset(
 takes ``quat`` (N, 4), ``omega`` (N, 3), ``quat_d`` (4,).
 
 ## Episode End
-Truncation after ``max_steps`` control periods (default 40 s); no termination.
+Truncation after ``max_steps`` control periods (default 40 s); no termination. PettingZoo's
+``max_cycles`` keyword is accepted as the same thing.
 
 ## Arguments
-Any :class:`quatsync_env.SyncConfig` field as a keyword; ``render_mode="rgb_array"``;
-``state_dtype="float32"`` (default) or ``"float64"`` for :meth:`state` and ``state_space``.
+Any :class:`quatsync_env.SyncConfig` field as a keyword; ``max_cycles`` (= ``max_steps``);
+``render_mode="rgb_array"`` or ``"human"`` (a matplotlib window showing every
+``render_frame_interval``-th state at real time); ``state_dtype="float32"`` (default) or ``"float64"``
+for :meth:`state` and ``state_space``. ``metadata["render_fps"]`` is ``1 / dt``: one frame per step
+plays at real time. See ``docs/environment-conventions.md``.
 
 ## Version History
 * v0: initial release.
@@ -48,7 +52,6 @@ Any :class:`quatsync_env.SyncConfig` field as a keyword; ``render_mode="rgb_arra
 
 from __future__ import annotations
 
-import functools
 from typing import Any
 
 import gymnasium
@@ -56,8 +59,19 @@ import numpy as np
 from numpy.typing import NDArray
 from pettingzoo import ParallelEnv
 
-from .config import SyncConfig, apply_overrides
+from .config import SyncConfig
 from .core import ResetNeededError, Simulator, agent_name
+from .front_end import RENDER_MODES, SimFrontEnd, state_space_for
+
+
+def merge_max_cycles(max_cycles: Any, config: SyncConfig | None, overrides: dict[str, Any]) -> int:
+    """PettingZoo's ``max_cycles`` keyword is the episode length ``max_steps``; both given must agree."""
+    if isinstance(max_cycles, bool) or not isinstance(max_cycles, (int, np.integer)) or max_cycles < 1:
+        raise ValueError(f"max_cycles must be a positive integer, got {max_cycles!r}")
+    given = overrides.get("max_steps", config.max_steps if config is not None else None)
+    if given is not None and given != max_cycles:
+        raise ValueError(f"max_cycles={max_cycles} and max_steps={given} disagree; max_cycles is max_steps, give one")
+    return int(max_cycles)
 
 
 def observation_space_for(sim: Simulator) -> gymnasium.spaces.Box:
@@ -70,33 +84,6 @@ def observation_space_for(sim: Simulator) -> gymnasium.spaces.Box:
         low[lay.omega] = -sim.config.omega_obs_bound
         high[lay.omega] = sim.config.omega_obs_bound
     return gymnasium.spaces.Box(low, high, dtype=np.float32)
-
-
-STATE_DTYPES = ("float32", "float64")
-
-
-def check_state_dtype(state_dtype: Any) -> np.dtype:
-    """``state_dtype`` as a numpy dtype; ``"float32"`` (the default) or ``"float64"``."""
-    if str(state_dtype) not in STATE_DTYPES:  # np.float32, np.dtype("float32") and "float32" all pass
-        raise ValueError(f"state_dtype must be one of {STATE_DTYPES}, got {state_dtype!r}")
-    return np.dtype(str(state_dtype))
-
-
-def state_space_for(config: SyncConfig, dtype: np.dtype) -> gymnasium.spaces.Box:
-    """Bounded global state Box ``(7N,)``: quaternion components in [-1, 1], rates in +-omega_obs_bound."""
-    n = config.n_agents
-    high = np.concatenate((np.ones(4 * n), np.full(3 * n, config.omega_obs_bound))).astype(dtype)
-    return gymnasium.spaces.Box(-high, high, dtype=dtype)
-
-
-def global_state(sim: Simulator, dtype: np.dtype, b: int = 0) -> NDArray:
-    """Copy ``b``'s state ``[quat (N*4), omega (N*3)]`` as a fresh ``dtype`` array, clipped to
-    :func:`state_space_for` (rates to ``+-omega_obs_bound``; ``sim.state()`` is the unclipped float64 state)."""
-    n, bound = sim.n_agents, sim.config.omega_obs_bound
-    out = np.empty(7 * n, dtype=dtype)
-    out[: 4 * n] = np.clip(sim.quat[b].reshape(-1), -1.0, 1.0)  # a unit norm can round to 1 + eps
-    out[4 * n :] = np.clip(sim.omega[b].reshape(-1), -bound, bound)
-    return out
 
 
 def per_agent_info(info: dict[str, NDArray], b: int, i: int) -> dict[str, Any]:
@@ -125,25 +112,22 @@ def per_agent_infos(info: dict[str, NDArray], b: int) -> list[dict[str, Any]]:
     return [dict(zip(keys, vals, strict=True)) for vals in zip(*columns, strict=True)]
 
 
-class QuatSyncParallelEnv(ParallelEnv):
+class QuatSyncParallelEnv(SimFrontEnd, ParallelEnv):
     __doc__ = __doc__
 
-    metadata = {"render_modes": ["rgb_array"], "name": "quatsync_v0", "render_fps": 25, "is_parallelizable": True}
+    metadata = {"render_modes": RENDER_MODES, "name": "quatsync_v0", "render_fps": 100, "is_parallelizable": True}
 
     def __init__(
         self,
         config: SyncConfig | None = None,
         render_mode: str | None = None,
         state_dtype: str = "float32",
+        max_cycles: int | None = None,
         **overrides: Any,
     ):
-        self._state_dtype = check_state_dtype(state_dtype)
-        self.config = apply_overrides(config, overrides)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
-        self.render_mode = render_mode
-        self.sim = Simulator(self.config, n_envs=1)
-        self.layout = self.sim.layout
+        if max_cycles is not None:
+            overrides = {**overrides, "max_steps": merge_max_cycles(max_cycles, config, overrides)}
+        self._setup(config, render_mode, state_dtype, overrides)
         self.possible_agents = [agent_name(i) for i in range(self.config.n_agents)]
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
         self.agents: list[str] = []
@@ -152,15 +136,12 @@ class QuatSyncParallelEnv(ParallelEnv):
         self.observation_spaces = {a: obs_space for a in self.possible_agents}
         self.action_spaces = {a: act_space for a in self.possible_agents}
         self.state_space = state_space_for(self.config, self._state_dtype)
-        self._renderer = None
-        self._has_reset = False
 
-    # PettingZoo asks that these return the same object every call
-    @functools.cache  # noqa: B019 - spaces are fixed per instance
+    # PettingZoo asks that these return the same object every call: the dicts hold one object per agent
+    # (no functools.cache, which would keep every env ever asked alive)
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
         return self.observation_spaces[agent]
 
-    @functools.cache  # noqa: B019
     def action_space(self, agent: str) -> gymnasium.spaces.Box:
         return self.action_spaces[agent]
 
@@ -168,6 +149,7 @@ class QuatSyncParallelEnv(ParallelEnv):
         obs = self.sim.reset(seed=seed, options=options)
         self.agents = list(self.possible_agents)
         self._has_reset = True
+        self._human_frame()
         return self._obs_dict(obs), {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, Any]):
@@ -186,6 +168,7 @@ class QuatSyncParallelEnv(ParallelEnv):
         infos = dict(zip(self.possible_agents, per_agent_infos(info, 0), strict=True))
         if trunc:
             self.agents = []
+        self._human_frame()
         return observations, rewards, terminations, truncations, infos
 
     def _action_array(self, actions: dict[str, Any]) -> NDArray:
@@ -221,28 +204,3 @@ class QuatSyncParallelEnv(ParallelEnv):
 
     def _obs_dict(self, obs: NDArray) -> dict[str, NDArray]:
         return dict(zip(self.possible_agents, obs[0].astype(np.float32), strict=True))
-
-    def state(self) -> NDArray:
-        """The global state ``[quat (N x 4, scalar last), omega (N x 3)]`` as a new ``state_dtype`` array
-        (float32 by default, as torch-based MARL libraries expect), rates clipped to ``+-omega_obs_bound``;
-        ``state_dtype="float64"`` keeps full precision. ``self.sim.state()`` is the unclipped float64 state."""
-        return global_state(self.sim, self._state_dtype)
-
-    def render(self):
-        if self.render_mode is None:
-            gymnasium.logger.warn("render() called without render_mode; pass render_mode='rgb_array'")
-            return None
-        from .render import Renderer
-
-        if self._renderer is None:
-            self._renderer = Renderer(self.config)
-        return self._renderer.draw(
-            self.sim.quat[0],
-            self.sim.quat_d[0] if self.config.leader_follower else None,
-            t=self.sim.steps[0] * self.config.dt,
-        )
-
-    def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None

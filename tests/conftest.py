@@ -88,3 +88,20 @@ def env_case(request) -> tuple[str, dict]:
 
 def make_parallel(max_steps: int = 30, **overrides):
     return qs.parallel_env(max_steps=max_steps, **overrides)
+
+
+@pytest.fixture
+def window_backend() -> Iterator[list[tuple[str, int]]]:
+    """pyplot on ``tests/recording_backend.py`` (an interactive backend without a display) for the block;
+    yields its event list (``show``/``blit``/``flush``); the previous backend is restored afterwards."""
+    import matplotlib.pyplot as plt
+    import recording_backend
+
+    previous = plt.get_backend()
+    plt.switch_backend("module://recording_backend")
+    recording_backend.EVENTS.clear()
+    try:
+        yield recording_backend.EVENTS
+    finally:
+        plt.close("all")
+        plt.switch_backend(previous)

@@ -98,7 +98,7 @@ def test_gym_env_bad_input():
     with pytest.raises(ValueError, match=r"options\['quat'\] must hold unit quaternions"):
         env.reset(options={"quat": np.ones((3, 4))})
     with pytest.raises(ValueError, match="render_mode must be None or one of"):
-        qs.QuatSyncEnv(render_mode="human")
+        qs.QuatSyncEnv(render_mode="ansi")
 
 
 def test_gym_env_reset_options_exact(rng):

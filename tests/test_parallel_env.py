@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from conftest import ENV_CASES, make_parallel, no_warnings, rotmat
-from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
+from pettingzoo.test import api_test, max_cycles_test, parallel_api_test, parallel_seed_test, seed_test, state_test
 from scipy import stats
 
 import quatsync_env as qs
@@ -48,6 +48,62 @@ def test_aec_api_test(name):
 def test_parallel_seed_test(name):
     with no_warnings():
         parallel_seed_test(lambda: make_parallel(max_steps=50, **ENV_CASES[name]))
+
+
+@pytest.mark.parametrize("name", ["paper_tree_leader_follower", "path4_noise"])
+def test_aec_seed_test(name):
+    with no_warnings():
+        seed_test(lambda: qs.env(max_steps=30, **ENV_CASES[name]), num_cycles=30)
+
+
+def test_max_cycles_test():
+    """PettingZoo's max_cycles keyword is the episode length (max_steps), in both the parallel and AEC forms."""
+    with no_warnings():
+        max_cycles_test(qs)
+    assert qs.parallel_env(max_cycles=7).sim.horizon == 7
+    assert qs.env(max_cycles=7).unwrapped.sim.horizon == 7
+    assert qs.parallel_env(max_cycles=7, max_steps=7).sim.horizon == 7
+    with pytest.raises(ValueError, match="max_cycles=7 and max_steps=9 disagree"):
+        qs.parallel_env(max_cycles=7, max_steps=9)
+    with pytest.raises(ValueError, match="max_cycles=7 and max_steps=9 disagree"):
+        qs.parallel_env(qs.SyncConfig(max_steps=9), max_cycles=7)
+    with pytest.raises(ValueError, match="max_cycles must be a positive integer, got 0"):
+        qs.parallel_env(max_cycles=0)
+
+
+@pytest.mark.parametrize("name", ["paper_tree_leader_follower", "star5_omega"])
+def test_state_test(name):
+    kw = ENV_CASES[name]
+    with no_warnings():
+        state_test(qs.env(max_steps=20, **kw), qs.parallel_env(max_steps=20, **kw), num_cycles=25)
+
+
+def test_performance_benchmark_runs_without_warnings(monkeypatch, capsys):
+    """PettingZoo's benchmark runs for 5 s of wall time; a clock advancing 1 s per call keeps it to a few cycles."""
+    import sys
+    import types
+
+    pb = sys.modules["pettingzoo.test.performance_benchmark"]  # the package attribute is the function
+    clock = iter(float(t) for t in range(1000))
+    monkeypatch.setattr(pb, "time", types.SimpleNamespace(time=lambda: next(clock)))
+    with no_warnings():
+        pb.performance_benchmark(qs.env(max_steps=3))
+    out = capsys.readouterr().out
+    assert "turns per second" in out and "Finished performance benchmark" in out
+
+
+def test_spaces_do_not_keep_the_env_alive():
+    import gc
+    import weakref
+
+    env = qs.parallel_env(n_agents=3)
+    a = env.possible_agents[0]
+    assert env.observation_space(a) is env.observation_space(a) is env.observation_spaces[a]
+    assert env.action_space(a) is env.action_space(a) is env.action_spaces[a]
+    ref = weakref.ref(env)
+    del env
+    gc.collect()
+    assert ref() is None
 
 
 # --------------------------------------------------------------------------------------------

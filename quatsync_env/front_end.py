@@ -1,0 +1,102 @@
+"""What the PettingZoo and the Gymnasium front ends share: construction from a config, the global
+state, rendering (``human`` and ``rgb_array``) and closing."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium
+import numpy as np
+from numpy.typing import NDArray
+
+from .config import SyncConfig, apply_overrides
+from .core import Simulator
+
+RENDER_MODES = ["human", "rgb_array"]
+STATE_DTYPES = ("float32", "float64")
+
+
+def check_state_dtype(state_dtype: Any) -> np.dtype:
+    """``state_dtype`` as a numpy dtype; ``"float32"`` (the default) or ``"float64"``."""
+    if str(state_dtype) not in STATE_DTYPES:  # np.float32, np.dtype("float32") and "float32" all pass
+        raise ValueError(f"state_dtype must be one of {STATE_DTYPES}, got {state_dtype!r}")
+    return np.dtype(str(state_dtype))
+
+
+def state_space_for(config: SyncConfig, dtype: np.dtype) -> gymnasium.spaces.Box:
+    """Bounded global state Box ``(7N,)``: quaternion components in [-1, 1], rates in +-omega_obs_bound."""
+    n = config.n_agents
+    high = np.concatenate((np.ones(4 * n), np.full(3 * n, config.omega_obs_bound))).astype(dtype)
+    return gymnasium.spaces.Box(-high, high, dtype=dtype)
+
+
+def global_state(sim: Simulator, dtype: np.dtype, b: int = 0) -> NDArray:
+    """Copy ``b``'s state ``[quat (N*4), omega (N*3)]`` as a fresh ``dtype`` array, clipped to
+    :func:`state_space_for` (rates to ``+-omega_obs_bound``; ``sim.state()`` is the unclipped float64 state)."""
+    n, bound = sim.n_agents, sim.config.omega_obs_bound
+    out = np.empty(7 * n, dtype=dtype)
+    out[: 4 * n] = np.clip(sim.quat[b].reshape(-1), -1.0, 1.0)  # a unit norm can round to 1 + eps
+    out[4 * n :] = np.clip(sim.omega[b].reshape(-1), -bound, bound)
+    return out
+
+
+class SimFrontEnd:
+    """Mixin of both front ends around a single-copy :class:`Simulator` (``self.sim``)."""
+
+    metadata: dict[str, Any]
+    _renderer: Any = None
+
+    def _setup(
+        self, config: SyncConfig | None, render_mode: str | None, state_dtype: Any, overrides: dict[str, Any]
+    ) -> None:
+        self._state_dtype = check_state_dtype(state_dtype)
+        self.config = apply_overrides(config, overrides)
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(f"render_mode must be None or one of {RENDER_MODES}, got {render_mode!r}")
+        self.render_mode = render_mode
+        self.sim = Simulator(self.config, n_envs=1)
+        self.layout = self.sim.layout
+        # one rendered frame per control period plays at real time at 1 / dt frames per second
+        self.metadata = {**type(self).metadata, "render_fps": 1.0 / self.config.dt}
+        from .render import frame_interval  # render.py imports matplotlib only inside Renderer
+
+        self.render_frame_interval = frame_interval(self.config.dt)
+        """Control periods between two frames in ``human`` mode (25 frames per second of simulated time)."""
+        self._renderer = None
+        self._has_reset = False
+
+    def state(self) -> NDArray:
+        """The global state ``[quat (N x 4, scalar last), omega (N x 3)]`` as a new ``state_dtype`` array
+        (float32 by default, as torch-based MARL libraries expect), rates clipped to ``+-omega_obs_bound``;
+        ``state_dtype="float64"`` keeps full precision. ``self.sim.state()`` is the unclipped float64 state."""
+        return global_state(self.sim, self._state_dtype)
+
+    def render(self) -> NDArray | None:
+        """``rgb_array``: the current frame, (480, 480, 3) uint8. ``human``: draw it in the window, return None."""
+        if self.render_mode is None:
+            gymnasium.logger.warn("render() called without render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        return self._draw(pace=False)
+
+    def _draw(self, pace: bool) -> NDArray | None:
+        from .render import Renderer
+
+        if self._renderer is None:
+            self._renderer = Renderer(self.config, window=self.render_mode == "human")
+        cfg = self.config
+        return self._renderer.draw(
+            self.sim.quat[0],
+            self.sim.quat_d[0] if cfg.leader_follower else None,
+            t=self.sim.steps[0] * cfg.dt,
+            pace=cfg.dt * self.render_frame_interval if pace else None,
+        )
+
+    def _human_frame(self) -> None:
+        """After reset and step in ``human`` mode: show every ``render_frame_interval``-th state at real time."""
+        if self.render_mode == "human" and self.sim.steps[0] % self.render_frame_interval == 0:
+            self._draw(pace=True)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
