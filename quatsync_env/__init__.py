@@ -51,5 +51,13 @@ def env(config: SyncConfig | None = None, render_mode: str | None = None, **over
 
 raw_env = env
 
+DEFAULT_HORIZON = SyncConfig().horizon
+"""Steps of a default episode (40 s at dt = 0.01 s): ``max_episode_steps`` of the registered spec."""
+
 if "QuatSync-v0" not in gymnasium.registry:
-    gymnasium.register(id="QuatSync-v0", entry_point="quatsync_env.gym_env:QuatSyncEnv")
+    gymnasium.register(
+        id="QuatSync-v0",
+        entry_point="quatsync_env.gym_env:QuatSyncEnv",
+        vector_entry_point="quatsync_env.vector_env:QuatSyncVectorEnv",
+        max_episode_steps=DEFAULT_HORIZON,
+    )

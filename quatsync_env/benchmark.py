@@ -12,12 +12,16 @@ against the peer come from the same run. Entries:
   N = 100 and N = 1000 (``graph="random_tree"``): cost per agent-step [ns]; each also through the
   plain-numpy reference path (``backend="numpy"``) for comparison;
 - the SB3 VecEnv adapter (``train.vec_env.make_vec_env``) at 64 copies and its overhead over the bare core;
+- the native Gymnasium vector env (``gymnasium.make_vec("QuatSync-v0", num_envs=64)``, with its infos) and
+  its throughput over the bare core's at 64 copies;
 - the batched velocity-free controller (``baselines.VelocityFreeController.act_batch``): cost per agent-step;
 - the peer, PettingZoo's MPE2 ``simple_spread_v4`` with N = 10 and continuous actions: env-steps/s
   and agent-steps/s (``max_cycles`` is set high so its resets, slow in MPE2, hardly count);
 - the ratios of ours to the peer and the peak memory at B = 4096, N = 10 (tracemalloc, which
   tracks numpy's array allocations, over construction, reset and steps);
-- the numba kernel's compile time (fresh cache) and load time (warm cache), in subprocesses.
+- the numba kernel's compile time (fresh cache) and load time (warm cache), in subprocesses;
+- recording a 40 s episode at real time (``rgb_array`` frames at 25 fps, one every 4 steps): CPU seconds
+  of the whole loop, once (``--no-render`` skips it).
 
 Random actions are drawn before timing (a pool cycled through, antithetic so that it has zero mean
 and never spins the bodies up); copies are reset when they truncate, as a training loop would.
@@ -47,6 +51,8 @@ TARGETS = {
     "parallel_env_vs_peer": 20.0,  # ParallelEnv env-steps/s over MPE2's env-steps/s, at least
     "core_b1024_vs_peer": 1000.0,  # core agent-steps/s at B=1024, N=10 over MPE2's agent-steps/s, at least
     "adapter_overhead": 0.20,  # 1 - adapter/core agent-steps/s at 64 copies, at most
+    "vector_env_vs_core_b64": 0.80,  # native Gymnasium vector env / core agent-steps/s at 64 copies, at least
+    "record_40s_episode_cpu_s": 30.0,  # CPU seconds to record a 40 s episode at 25 fps, at most
     "flatness_n1000_vs_n10": 2.0,  # ns per agent-step at N=1000 over N=10, "roughly flat": at most
     "memory_b4096_mb": 200.0,  # peak MB at B=4096, N=10, at most
 }
@@ -183,6 +189,56 @@ def make_adapter(n_copies: int, config: SyncConfig) -> Step | None:
     return step
 
 
+def make_vector_env(num_envs: int) -> Step:
+    """``gymnasium.make_vec("QuatSync-v0", num_envs)``: the native vector env over the batched core
+    (NEXT_STEP autoreset inside, infos built every step)."""
+    import gymnasium
+
+    venv = gymnasium.make_vec("QuatSync-v0", num_envs=num_envs, vectorization_mode="vector_entry_point")
+    venv.reset(seed=0)
+    rng = np.random.default_rng(4)
+    pool = _antithetic(rng, venv.action_space.shape, 64).astype(np.float32)
+
+    def step(k: int) -> None:
+        venv.step(pool[k % len(pool)])
+
+    return step
+
+
+def record_episode_cpu_s(seconds: float = 40.0) -> dict[str, float]:
+    """CPU seconds of the loop that records ``seconds`` of the paper tree (leader-follower) at real time:
+    ``QuatSync-v0`` stepped with random actions, an ``rgb_array`` frame every ``frame_interval(dt)``
+    steps (25 fps). Also the CPU ms per frame of the render calls alone."""
+    from .gym_env import QuatSyncEnv
+    from .render import VIDEO_FPS, frame_interval
+
+    env = QuatSyncEnv(render_mode="rgb_array", mode="leader_follower", max_steps=round(seconds / 0.01))
+    env.reset(seed=0)
+    env.render()  # the first frame builds the figure (imports matplotlib): not part of recording
+    k = frame_interval(env.config.dt, VIDEO_FPS)
+    rng = np.random.default_rng(5)
+    pool = _antithetic(rng, env.action_space.shape, 64).astype(np.float32)
+    render_cpu = 0.0
+    frames = 0
+    c0 = time.process_time()
+    for t in range(env.config.horizon):
+        env.step(pool[t % len(pool)])
+        if (t + 1) % k == 0:
+            r0 = time.process_time()
+            env.render()
+            render_cpu += time.process_time() - r0
+            frames += 1
+    total = time.process_time() - c0
+    env.close()
+    return {
+        "seconds": seconds,
+        "fps": VIDEO_FPS,
+        "frames": frames,
+        "cpu_s": total,
+        "ms_per_frame": 1e3 * render_cpu / frames,
+    }
+
+
 def make_controller(n_envs: int) -> Step | None:
     """``VelocityFreeController(...).act_batch`` on the paper's leaderless scenario."""
     try:
@@ -307,7 +363,12 @@ CONTROLLER_BATCHES = (1, 64, 1024)
 
 
 def run(
-    budget: float = 0.25, repeats: int = 5, with_compile: bool = True, with_plain: bool = True, clock: str = "cpu"
+    budget: float = 0.25,
+    repeats: int = 5,
+    with_compile: bool = True,
+    with_plain: bool = True,
+    clock: str = "cpu",
+    record_seconds: float | None = 40.0,
 ) -> dict[str, Any]:
     """Run every measurement; returns a JSON-serialisable dict (see :func:`to_markdown`)."""
     t_start = time.perf_counter()
@@ -333,6 +394,7 @@ def run(
         if with_plain:
             add(f"core_B{n_envs}_N{n_agents}_numpy", make_core(n_envs, cfg, "numpy"), n_envs * n_agents)
     add("adapter_B64", make_adapter(64, base), 64 * 10)
+    add("vector_env_B64", make_vector_env(64), 64 * 10)
     for b in CONTROLLER_BATCHES:
         add(f"controller_B{b}", make_controller(b), b * 10)
     rates = best_rates({k: v for k, v in steps.items() if v is not None}, budget, repeats, clock)
@@ -355,11 +417,13 @@ def run(
         }
     res["core"] = core
     res["adapter_b64_agent_steps_per_s"] = agent_rate["adapter_B64"]
+    res["vector_env_b64_agent_steps_per_s"] = agent_rate["vector_env_B64"]
     res["controller_agent_steps_per_s"] = {f"B{b}": agent_rate[f"controller_B{b}"] for b in CONTROLLER_BATCHES}
     steps.clear()  # free the front ends before measuring memory
     res["memory_b4096_mb_tracemalloc"] = peak_memory_mb(4096)
     if with_compile:
         res["numba_compile_s"], res["numba_cache_load_s"] = compile_times()
+    res["record_episode"] = None if record_seconds is None else record_episode_cpu_s(record_seconds)
     res["ratios"] = ratios(res)
     res["wall_s"] = time.perf_counter() - t_start
     return res
@@ -374,6 +438,9 @@ def ratios(res: dict[str, Any]) -> dict[str, float | None]:
     out["core_b1024_vs_peer"] = core["B1024_N10"]["agent_steps_per_s"] / (10 * peer) if peer else None
     ad = res.get("adapter_b64_agent_steps_per_s")
     out["adapter_overhead"] = 1.0 - ad / core["B64_N10"]["agent_steps_per_s"] if ad else None
+    out["vector_env_vs_core_b64"] = res["vector_env_b64_agent_steps_per_s"] / core["B64_N10"]["agent_steps_per_s"]
+    rec = res.get("record_episode")
+    out["record_40s_episode_cpu_s"] = rec["cpu_s"] if rec else None
     ns = {k: 1e9 / v["agent_steps_per_s"] for k, v in core.items()}
     out["flatness_n1000_vs_n10"] = ns["B10_N1000"] / ns["B1024_N10"]
     out["flatness_n100_vs_n10"] = ns["B100_N100"] / ns["B1024_N10"]
@@ -432,6 +499,7 @@ def to_markdown(res: dict[str, Any]) -> str:
         )
     ad = res.get("adapter_b64_agent_steps_per_s")
     row("SB3 VecEnv adapter", "64 x 10", None if ad is None else ad / 10, 10)
+    row("Gymnasium vector env (make_vec, native)", "64 x 10", res["vector_env_b64_agent_steps_per_s"] / 10, 10)
     for k, v in res["controller_agent_steps_per_s"].items():
         b = int(k[1:])
         row("VelocityFreeController.act_batch", f"{b} x 10", None if v is None else v / 10, 10)
@@ -445,6 +513,8 @@ def to_markdown(res: dict[str, Any]) -> str:
         f"| core B=1024 agent-steps/s / MPE2 agent-steps/s | {_fmt(r['core_b1024_vs_peer'], ',.0f')} | >= 1000 |",
         f"| adapter overhead over the bare core, 64 x 10 | "
         f"{'n/a' if r['adapter_overhead'] is None else format(100 * r['adapter_overhead'], '.1f') + ' %'} | <= 20 % |",
+        f"| native Gymnasium vector env / bare core agent-steps/s, 64 x 10 | "
+        f"{r['vector_env_vs_core_b64']:.2f} | >= 0.80 |",
         f"| ns per agent-step, N=100 (B=100) / N=10 (B=1024) | {r['flatness_n100_vs_n10']:.2f} | ~1 |",
         f"| ns per agent-step, N=1000 (B=10) / N=10 (B=1024) | {r['flatness_n1000_vs_n10']:.2f} | ~1 |",
         f"| the same per observation entry (obs_dim {res['core']['B10_N1000']['obs_dim']} vs "
@@ -455,6 +525,12 @@ def to_markdown(res: dict[str, Any]) -> str:
         lines.append(
             f"| numba kernel: compile (empty cache) / load (warm cache), s | "
             f"{res['numba_compile_s']:.2f} / {res['numba_cache_load_s']:.2f} | |"
+        )
+    rec = res.get("record_episode")
+    if rec:
+        lines.append(
+            f"| record a {rec['seconds']:g} s episode at {rec['fps']} fps ({rec['frames']} rgb_array frames): "
+            f"CPU s, whole loop ({rec['ms_per_frame']:.1f} ms per frame) | {rec['cpu_s']:.1f} | <= 30 |"
         )
     lines.append(f"\nWall time of the benchmark: {res['wall_s']:.0f} s.")
     return "\n".join(lines)
@@ -469,12 +545,18 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--no-compile", action="store_true", help="skip the numba compile-time subprocesses")
     ap.add_argument("--no-plain", action="store_true", help="skip the plain-numpy comparison rows")
+    ap.add_argument("--no-render", action="store_true", help="skip recording a 40 s episode (about 10 s)")
     ap.add_argument("--out", help="write the result as JSON (path.json) and Markdown (same stem, .md)")
     args = ap.parse_args(argv)
     if args.budget <= 0 or args.repeats < 1:
         raise ValueError(f"--budget must be > 0 and --repeats >= 1, got {args.budget}, {args.repeats}")
     res = run(
-        args.budget, args.repeats, with_compile=not args.no_compile, with_plain=not args.no_plain, clock=args.clock
+        args.budget,
+        args.repeats,
+        with_compile=not args.no_compile,
+        with_plain=not args.no_plain,
+        clock=args.clock,
+        record_seconds=None if args.no_render else 40.0,
     )
     md = to_markdown(res)
     print(md)

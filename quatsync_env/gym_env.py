@@ -12,10 +12,16 @@ The sum of the agents' rewards; the summed reward terms and the episode metrics 
 
 ## Starting State / Episode End
 As the ParallelEnv: random or given initial conditions; truncation after ``max_steps``, never
-termination.
+termination. The registered spec has ``max_episode_steps = 4000`` (the default 40 s horizon), so
+``gymnasium.make`` adds a ``TimeLimit`` at 4000 steps: for longer episodes (``max_steps`` above 4000
+or a smaller ``dt``) pass ``max_episode_steps`` as well.
 
 ## Arguments
-``gymnasium.make("QuatSync-v0", config=None, render_mode=None, state_dtype="float32", **SyncConfig fields)``.
+``gymnasium.make("QuatSync-v0", config=None, render_mode=None, state_dtype="float32", **SyncConfig fields)``;
+``render_mode`` ``"rgb_array"`` or ``"human"`` (a matplotlib window, every ``render_frame_interval``-th
+state at real time); ``metadata["render_fps"] = 1 / dt``. ``gymnasium.make_vec("QuatSync-v0", num_envs)``
+builds the batched :class:`~quatsync_env.vector_env.QuatSyncVectorEnv`. See
+``docs/environment-conventions.md``.
 """
 
 from __future__ import annotations
