@@ -112,9 +112,16 @@ class Renderer:
         config: the scenario (graph, mode, ``dt``).
         size_px: image size (width, height) in pixels.
         window: open a pyplot window (``render_mode="human"``) instead of an off-screen canvas.
+        label: a caption drawn above the picture (e.g. the policy's name).
     """
 
-    def __init__(self, config: SyncConfig, size_px: tuple[int, int] = (480, 480), window: bool = False):
+    def __init__(
+        self,
+        config: SyncConfig,
+        size_px: tuple[int, int] = (480, 480),
+        window: bool = False,
+        label: str | None = None,
+    ):
         from matplotlib.collections import LineCollection
         from matplotlib.patches import Circle, Rectangle
 
@@ -154,7 +161,8 @@ class Renderer:
         self.scale = 0.3  # triad arm length; leaves are 1 apart and levels 1 apart
         leader = config.leader_follower
 
-        ax = self.ax = self.fig.add_axes((0.0, 0.0, 1.0, 0.92))
+        top = 0.86 if label else 0.92  # the axes' share of the height; title (and label) above
+        ax = self.ax = self.fig.add_axes((0.0, 0.0, 1.0, top))
         ax.set_axis_off()
         lo, hi = self.pos.min(axis=0), self.pos.max(axis=0)
         pad = 0.55
@@ -162,8 +170,8 @@ class Renderer:
         lo = lo - pad - np.array([1.0 if leader else 0.0, 0.0])
         hi = hi + pad
         # equal scale on both axes, the scene centred and filling the frame's longer side
-        units_per_px = max((hi[0] - lo[0]) / size_px[0], (hi[1] - lo[1]) / (0.92 * size_px[1]))
-        half = 0.5 * units_per_px * np.array([size_px[0], 0.92 * size_px[1]])
+        units_per_px = max((hi[0] - lo[0]) / size_px[0], (hi[1] - lo[1]) / (top * size_px[1]))
+        half = 0.5 * units_per_px * np.array([size_px[0], top * size_px[1]])
         mid = 0.5 * (lo + hi)
         ax.set_xlim(mid[0] - half[0], mid[0] + half[0])
         ax.set_ylim(mid[1] - half[1], mid[1] + half[1])
@@ -184,9 +192,12 @@ class Renderer:
         self._triads = LineCollection(np.zeros((3 * n_triads, 2, 2)), colors=colours, capstyle="round")
         self._styles = ["solid"] * (3 * config.n_agents) + (["--"] * 3 if leader else [])
         self._triads.set_linestyles(self._styles)
+        fontsize = min(10.0, size_px[0] / 48)
         self._title = self.fig.text(
-            0.5, 0.96, "", ha="center", va="center", fontsize=min(10.0, size_px[0] / 48), family="monospace"
+            0.5, 0.5 * (1 + top), "", ha="center", va="center", fontsize=fontsize, family="monospace"
         )
+        if label:
+            self.fig.text(0.5, 0.965, label, ha="center", va="center", fontsize=1.2 * fontsize, weight="bold")
         self._dynamic = (self._triads, self._title)
         ax.add_collection(self._triads)
         self._background = None

@@ -258,3 +258,13 @@ def test_compare_refuses_a_model_with_another_observation_layout(ppo_run, tmp_pa
             ]
         )
     assert not (tmp_path / "res").exists()
+
+
+def test_video_of_a_trained_policy_on_its_own_scenario(ppo_run, tmp_path, capsys):
+    from train import video
+
+    out = video.main(["--policy", str(ppo_run), "--seconds", "0.08", "--size", "96", "--out", str(tmp_path / "v.gif")])
+    assert out.is_file() and "3 frames" in capsys.readouterr().out  # the run's 4-agent scenario, t = 0, 0.04, 0.08
+    with pytest.raises(ValueError, match="observations of size"):
+        video.main(["--policy", str(ppo_run), "--scenario", "default", "--out", str(tmp_path / "w.gif")])
+    assert not (tmp_path / "w.gif").exists()

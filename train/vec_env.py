@@ -80,6 +80,11 @@ class QuatSyncVecEnv(VecEnv):
         self._actions: NDArray | None = None
         self._renderers: dict[int, Any] = {}
         self._empty_infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        self.listeners: list[Any] = []
+        """Objects told about every episode (``train.tb_metrics.SyncEpisodeTracker``): ``on_reset()`` when
+        ``reset()`` restarts all copies, ``on_step(action, info, truncated)`` after each simulator step,
+        before truncated copies are reset (``action`` (B, N, 3) as the simulator got it, ``info`` its
+        batched info arrays)."""
 
     # ------------------------------------------------------------------------------------
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
@@ -103,6 +108,8 @@ class QuatSyncVecEnv(VecEnv):
         self._reset_seeds()
         self._reset_options()
         self.reset_infos = [{} for _ in range(self.num_envs)]
+        for listener in self.listeners:
+            listener.on_reset()
         return self._flat(obs)
 
     def step_async(self, actions: NDArray) -> None:
@@ -116,7 +123,9 @@ class QuatSyncVecEnv(VecEnv):
         if self.action_scale != 1.0:
             action = self.action_scale * np.clip(action, -1.0, 1.0)
         self._actions = None
-        obs, reward, truncated, _info = self.sim.step(action)
+        obs, reward, truncated, info = self.sim.step(action)
+        for listener in self.listeners:
+            listener.on_step(action, info, truncated)
         rewards = reward.reshape(-1).astype(np.float32)
         dones = np.repeat(truncated, N)
         # Building num_envs fresh dicts every step was most of the adapter's overhead over the bare core;

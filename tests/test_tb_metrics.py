@@ -1,0 +1,122 @@
+"""train.tb_metrics: the synchronisation metrics of training and evaluation episodes in TensorBoard."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from quatsync_env import SyncConfig, scenarios
+from quatsync_env.core import Simulator
+from train import compare
+from train.tb_metrics import SyncEpisodeTracker, attach_tracker, summarize_episodes, sync_metric_callbacks
+from train.vec_env import QuatSyncVecEnv
+
+
+def test_tracker_matches_compare_rollout_metrics():
+    """Per-episode final angle, time to 1 deg, success and saturation as train.compare computes them."""
+    from baselines import VelocityFreeController
+
+    # the paper's gains on a 4-agent star from within 4 deg, torque bound 0.3 N m: after 15 s some
+    # episodes are within 1 deg and some not, and a few torque components saturate
+    cfg = scenarios.make_scenario(
+        "paper_leader_follower",
+        **dict(n_agents=4, graph="star", init_quat=None, init_omega=None, quat_d=None, aux_quat0=None),
+        **dict(init_attitude="near", init_max_angle_deg=4.0, max_steps=1500, max_torque=0.3),
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = compare.rollout(VelocityFreeController(cfg, n_envs=6), cfg, 6, seed=3)
+        policy = VelocityFreeController(cfg, n_envs=6)
+    sim = Simulator(cfg, n_envs=6)
+    obs = sim.reset(seed=3)
+    tracker = SyncEpisodeTracker(6, 4, cfg.dt)
+    tracker.on_reset()
+    for _ in range(cfg.horizon):
+        act = policy.act_batch(obs)
+        obs, _, trunc, info = sim.step(act)
+        tracker.on_step(act, info, trunc)
+    eps = tracker.pop_finished()
+    assert len(eps) == 6 and tracker.pop_finished() == []
+    got = {k: np.array([e[k] for e in eps]) for k in eps[0]}
+    np.testing.assert_array_equal(got["final_max_edge_deg"], ref["final_max_edge_deg"])
+    np.testing.assert_array_equal(got["final_max_angle_to_ref_deg"], ref["final_max_angle_to_ref_deg"])
+    np.testing.assert_allclose(got["time_to_1deg_s"], ref["time_to_1deg_s"], rtol=1e-12)
+    np.testing.assert_allclose(got["saturation"], ref["saturation"], rtol=1e-12)
+    np.testing.assert_array_equal(got["success_1deg"], np.isfinite(ref["time_to_1deg_s"]))
+    assert 0 < got["success_1deg"].sum() < 6 and got["saturation"].max() > 0  # both outcomes, some saturation
+    s = summarize_episodes(eps)
+    assert s["time_to_1deg_s"] == pytest.approx(ref["time_to_1deg_s"][np.isfinite(ref["time_to_1deg_s"])].mean())
+
+
+def test_tracker_needs_a_quatsync_vec_env():
+    import gymnasium
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    with pytest.raises(TypeError, match="does not wrap a train.vec_env.QuatSyncVecEnv"):
+        attach_tracker(DummyVecEnv([lambda: gymnasium.make("QuatSync-v0", n_agents=2)]))
+    with pytest.raises(ValueError, match="threshold_deg must be positive"):
+        SyncEpisodeTracker(1, 2, 0.01, threshold_deg=0)
+
+
+def _scalars(logdir) -> dict[str, list[tuple[int, float]]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    files = sorted(logdir.rglob("events.out.tfevents.*"))
+    assert files, f"no event file under {logdir}"
+    out: dict[str, list[tuple[int, float]]] = {}
+    for f in files:
+        ea = EventAccumulator(str(f))
+        ea.Reload()
+        for tag in ea.Tags()["scalars"]:
+            out.setdefault(tag, []).extend((e.step, e.value) for e in ea.Scalars(tag))
+    return out
+
+
+def test_callbacks_write_sync_scalars_during_ppo_training_and_evaluation(tmp_path):
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import EvalCallback
+    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+
+    # tiny torques from near-synchronised starts: every episode succeeds, so time_to_1deg is logged too
+    cfg = SyncConfig(
+        n_agents=3,
+        graph="path",
+        init_attitude="near",
+        init_max_angle_deg=0.3,
+        init_max_rate=0.0,
+        max_torque=1e-4,
+        max_steps=8,
+    )
+    env = VecNormalize(VecMonitor(QuatSyncVecEnv(cfg, 2, seed=0)))  # wrappers do not hide the simulator
+    eval_env = VecNormalize(VecMonitor(QuatSyncVecEnv(cfg, 2, seed=100)), training=False, norm_reward=False)
+    evaluate = EvalCallback(eval_env, n_eval_episodes=eval_env.num_envs, eval_freq=16, verbose=0)
+    cbs = sync_metric_callbacks(env, eval_env)
+    model = PPO(
+        "MlpPolicy",
+        env,
+        n_steps=16,
+        batch_size=48,
+        n_epochs=1,
+        seed=0,
+        policy_kwargs={"net_arch": [8]},
+        tensorboard_log=str(tmp_path),
+        device="cpu",
+    )
+    model.learn(total_timesteps=3 * 96, callback=[evaluate, *cbs])  # 3 rollouts of 16 steps x 6 slots
+    tags = _scalars(tmp_path)
+    for prefix in ("sync_train", "sync_eval"):
+        for key in ("final_max_edge_deg", "success_1deg", "time_to_1deg_s", "saturation"):
+            assert f"{prefix}/{key}" in tags, (prefix, key, sorted(tags))
+    train_steps = [s for s, _ in tags["sync_train/success_1deg"]]
+    # written by the next dump of the logger: PPO's after each rollout, or the evaluation's before it
+    assert sorted(set(train_steps)) == [96, 192, 288]
+    evals = tags["sync_eval/episodes"]
+    assert [s for s, _ in evals] == [96, 192, 288] and all(v == 2 for _, v in evals)  # 2 copies per evaluation
+    assert all(v == 1.0 for _, v in tags["sync_eval/success_1deg"] + tags["sync_train/success_1deg"])
+    assert all(0.0 < v < 0.61 for _, v in tags["sync_train/final_max_edge_deg"])  # two offsets of <= 0.3 deg
+    assert all(v == pytest.approx(0.01) for _, v in tags["sync_eval/time_to_1deg_s"])  # never above 1 deg
+    assert all(0.0 < v < 1.0 for _, v in tags["sync_train/saturation"])  # random actions, some at the bound
+    assert not any(c.tracker for c in cbs)  # listeners removed after learn()
+    assert eval_env.venv.venv.listeners == [] and env.venv.venv.listeners == []

@@ -1,0 +1,164 @@
+"""Synchronisation metrics in TensorBoard during SB3 training: :func:`sync_metric_callbacks`.
+
+SB3 logs returns and losses; these callbacks add, for every finished episode of the training env
+(``sync_train/...``) and of each periodic evaluation (``sync_eval/...``, the episodes ``EvalCallback``
+runs on the evaluation env):
+
+- ``final_max_edge_deg``: the largest relative attitude angle over the graph's edges at the episode end;
+- ``success_1deg``: the fraction of episodes ending with that angle at or below 1 deg (``threshold_deg``);
+- ``time_to_1deg_s``: the first time after which the angle stays at or below 1 deg, over the
+  successful episodes (not logged when none succeeded);
+- ``saturation``: the fraction of torque components at the action bound (``|a| = 1``) over the episode;
+- ``final_max_angle_to_ref_deg`` (leader-follower): the largest angle to ``Q_d`` at the episode end.
+
+They are the definitions of ``python -m train.compare`` (``tests/test_tb_metrics.py`` checks them equal).
+The numbers come from the simulator itself (``QuatSyncVecEnv.listeners``), so frame stacking,
+VecNormalize and VecMonitor wrappers change nothing. Training metrics are written with the algorithm's
+own log dumps (means over the episodes since the previous dump); evaluation metrics are written at the
+step of the evaluation.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from stable_baselines3.common.callbacks import BaseCallback
+
+SATURATED = 1.0 - 1e-9
+"""``|action| >= SATURATED`` counts as at the bound (as ``train.compare.rollout``)."""
+
+
+class SyncEpisodeTracker:
+    """Accumulates the metrics of each copy's current episode from a ``QuatSyncVecEnv`` (a listener:
+    ``on_reset``/``on_step``) and keeps the finished episodes until :meth:`pop_finished`."""
+
+    def __init__(self, n_copies: int, n_agents: int, dt: float, threshold_deg: float = 1.0) -> None:
+        if not threshold_deg > 0:
+            raise ValueError(f"threshold_deg must be positive, got {threshold_deg!r}")
+        self.n_agents, self.dt, self.threshold_deg = n_agents, dt, float(threshold_deg)
+        self._steps = np.zeros(n_copies, dtype=np.int64)
+        self._last_above = np.full(n_copies, -1, dtype=np.int64)  # last step index with the angle above
+        self._saturated = np.zeros(n_copies, dtype=np.int64)
+        self.finished: list[dict[str, float]] = []
+
+    def on_reset(self) -> None:
+        """Every copy starts a new episode (the partial ones are dropped)."""
+        self._steps[:] = 0
+        self._last_above[:] = -1
+        self._saturated[:] = 0
+
+    def on_step(self, action: NDArray, info: dict[str, NDArray], truncated: NDArray) -> None:
+        angle = info["max_edge_angle_deg"]
+        above = angle > self.threshold_deg
+        self._last_above[above] = self._steps[above]
+        self._steps += 1
+        self._saturated += np.count_nonzero(np.abs(action) >= SATURATED, axis=(1, 2))
+        for b in np.flatnonzero(truncated):
+            steps, last = int(self._steps[b]), int(self._last_above[b])
+            ep = {
+                "final_max_edge_deg": float(angle[b]),
+                "success_1deg": float(not above[b]),
+                # sample k is at time dt * (k + 1): settled from the sample after the last one above
+                "time_to_1deg_s": float("inf") if above[b] else self.dt * (last + 2),
+                "saturation": self._saturated[b] / (steps * self.n_agents * 3),
+            }
+            if "max_angle_to_ref_deg" in info:
+                ep["final_max_angle_to_ref_deg"] = float(info["max_angle_to_ref_deg"][b])
+            self.finished.append(ep)
+            self._steps[b], self._last_above[b], self._saturated[b] = 0, -1, 0
+
+    def pop_finished(self) -> list[dict[str, float]]:
+        out, self.finished = self.finished, []
+        return out
+
+
+def summarize_episodes(episodes: list[dict[str, float]]) -> dict[str, float]:
+    """Means over the episodes; ``time_to_1deg_s`` over the successful ones only (absent if none)."""
+    out: dict[str, float] = {}
+    for key in episodes[0]:
+        vals = [e[key] for e in episodes if np.isfinite(e[key])]
+        if vals:
+            out[key] = float(np.mean(vals))
+    return out
+
+
+def quatsync_vec_env(env: Any) -> Any:
+    """The ``QuatSyncVecEnv`` under SB3 wrappers (``.venv`` chain); TypeError if there is none."""
+    from .vec_env import QuatSyncVecEnv
+
+    inner = env
+    while not isinstance(inner, QuatSyncVecEnv):
+        if not hasattr(inner, "venv"):
+            raise TypeError(f"{type(env).__name__} does not wrap a train.vec_env.QuatSyncVecEnv")
+        inner = inner.venv
+    return inner
+
+
+def attach_tracker(env: Any, threshold_deg: float = 1.0) -> SyncEpisodeTracker:
+    """A :class:`SyncEpisodeTracker` listening to the ``QuatSyncVecEnv`` inside ``env``."""
+    vec = quatsync_vec_env(env)
+    tracker = SyncEpisodeTracker(vec.n_copies, vec.n_agents, vec.config.dt, threshold_deg)
+    vec.listeners.append(tracker)
+    return tracker
+
+
+class SyncMetricsCallback(BaseCallback):
+    """Logs :class:`SyncEpisodeTracker` episodes of ``env`` under ``prefix/``.
+
+    Args:
+        env: a (wrapped) ``QuatSyncVecEnv``: the training env or the evaluation env of an ``EvalCallback``.
+        prefix: ``sync_train`` or ``sync_eval``.
+        dump: write the logger at once when episodes finished (evaluations, which happen between the
+            algorithm's own dumps); otherwise record means that the algorithm's next dump writes.
+    """
+
+    def __init__(self, env: Any, prefix: str, dump: bool = False, threshold_deg: float = 1.0, verbose: int = 0):
+        super().__init__(verbose)
+        self.prefix, self.dump, self.threshold_deg = prefix, dump, threshold_deg
+        self._vec = quatsync_vec_env(env)
+        self.tracker: SyncEpisodeTracker | None = None
+
+    def _init_callback(self) -> None:  # at each learn(): listen from here on
+        self.tracker = attach_tracker(self._vec, self.threshold_deg)
+
+    def _on_step(self) -> bool:
+        assert self.tracker is not None
+        episodes = self.tracker.pop_finished()
+        if not episodes:
+            return True
+        summary = summarize_episodes(episodes)
+        if self.dump:
+            for key, value in summary.items():
+                self.logger.record(f"{self.prefix}/{key}", value)
+            self.logger.record(f"{self.prefix}/episodes", len(episodes))
+            self.logger.dump(self.num_timesteps)
+        else:  # one record_mean per episode: the next dump writes the mean over the episodes since the last
+            for ep in episodes:
+                for key, value in ep.items():
+                    if np.isfinite(value):
+                        self.logger.record_mean(f"{self.prefix}/{key}", value)
+        if self.verbose:
+            print(f"[{self.prefix}] {len(episodes)} episodes: {summary}")
+        return True
+
+    def _on_training_end(self) -> None:
+        if self.tracker in self._vec.listeners:
+            self._vec.listeners.remove(self.tracker)
+        self.tracker = None
+
+
+def sync_metric_callbacks(
+    env: Any, eval_env: Any | None = None, threshold_deg: float = 1.0, verbose: int = 0
+) -> list[BaseCallback]:
+    """Callbacks logging the synchronisation metrics of the training ``env`` (``sync_train/``) and, if
+    given, of the evaluation env of an ``EvalCallback`` (``sync_eval/``, one dump per evaluation).
+
+    Put them in the callback list with the ``EvalCallback``; the order does not matter (the evaluation
+    metrics are written at the step after the evaluation if they come first).
+    """
+    cbs: list[BaseCallback] = [SyncMetricsCallback(env, "sync_train", threshold_deg=threshold_deg, verbose=verbose)]
+    if eval_env is not None:
+        cbs.append(SyncMetricsCallback(eval_env, "sync_eval", dump=True, threshold_deg=threshold_deg, verbose=verbose))
+    return cbs
