@@ -101,12 +101,14 @@ def _ones(n: int) -> NDArray:
 
 
 def _drop(infos: dict[str, NDArray], where: NDArray) -> None:
-    """Blank the info entries of the copies ``where`` (value 0, mask False), as ``SyncVectorEnv`` leaves
-    the entries of copies that returned no such key."""
-    for k in infos:
-        if not k.startswith("_"):
-            infos[k][where] = 0
-            infos["_" + k][where] = False
+    """Blank the info entries of the copies ``where`` (value 0, mask False) and remove keys no copy has
+    left, as ``SyncVectorEnv`` builds infos only from the keys the copies returned."""
+    for k in [k for k in infos if not k.startswith("_")]:
+        infos[k][where] = 0
+        mask = infos["_" + k]
+        mask[where] = False
+        if not mask.any():
+            del infos[k], infos["_" + k]
 
 
 class QuatSyncVectorEnv(VectorEnv):

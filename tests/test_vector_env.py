@@ -76,6 +76,8 @@ def test_native_vector_env_equals_gymnasium_sync_vector_env(autoreset, kw):
         if t == 3:
             opts = {"reset_mask": np.array([False, True, False])}
             _same(sync.reset(seed=5, options=dict(opts)), native.reset(seed=5, options=dict(opts)), "partial")
+        if t == 17:  # one seed per copy; None continues that copy's generator
+            _same(sync.reset(seed=[8, None, 9]), native.reset(seed=[8, None, 9]), "seed list")
         act = rng.uniform(-1.2, 1.2, native.action_space.shape).astype(np.float32)
         out_s, out_n = sync.step(act), native.step(act)
         for name, a, b in zip(("obs", "reward", "term", "trunc"), out_s[:4], out_n[:4], strict=True):
