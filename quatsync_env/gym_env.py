@@ -12,10 +12,16 @@ The sum of the agents' rewards; the summed reward terms and the episode metrics 
 
 ## Starting State / Episode End
 As the ParallelEnv: random or given initial conditions; truncation after ``max_steps``, never
-termination.
+termination. The registered spec has ``max_episode_steps = 4000`` (the default 40 s horizon), so
+``gymnasium.make`` adds a ``TimeLimit`` at 4000 steps: for longer episodes (``max_steps`` above 4000
+or a smaller ``dt``) pass ``max_episode_steps`` as well.
 
 ## Arguments
-``gymnasium.make("QuatSync-v0", config=None, render_mode=None, **SyncConfig fields)``.
+``gymnasium.make("QuatSync-v0", config=None, render_mode=None, state_dtype="float32", **SyncConfig fields)``;
+``render_mode`` ``"rgb_array"`` or ``"human"`` (a matplotlib window, every ``render_frame_interval``-th
+state at real time); ``metadata["render_fps"] = 1 / dt``. ``gymnasium.make_vec("QuatSync-v0", num_envs)``
+builds the batched :class:`~quatsync_env.vector_env.QuatSyncVectorEnv`. See
+``docs/environment-conventions.md``.
 """
 
 from __future__ import annotations
@@ -25,34 +31,35 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from .config import SyncConfig, apply_overrides
-from .core import ResetNeededError, Simulator
+from .config import SyncConfig
+from .core import ResetNeededError
+from .front_end import RENDER_MODES, SimFrontEnd
 from .parallel_env import observation_space_for
 
 
-class QuatSyncEnv(gymnasium.Env):
+class QuatSyncEnv(SimFrontEnd, gymnasium.Env):
     __doc__ = __doc__
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
+    metadata = {"render_modes": RENDER_MODES, "render_fps": 100}
 
-    def __init__(self, config: SyncConfig | None = None, render_mode: str | None = None, **overrides: Any):
-        self.config = apply_overrides(config, overrides)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
-        self.render_mode = render_mode
-        self.sim = Simulator(self.config, n_envs=1)
-        self.layout = self.sim.layout
+    def __init__(
+        self,
+        config: SyncConfig | None = None,
+        render_mode: str | None = None,
+        state_dtype: str = "float32",
+        **overrides: Any,
+    ):
+        self._setup(config, render_mode, state_dtype, overrides)
         n = self.config.n_agents
         per = observation_space_for(self.sim)
         self.observation_space = gymnasium.spaces.Box(np.tile(per.low, n), np.tile(per.high, n), dtype=np.float32)
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (3 * n,), dtype=np.float32)
-        self._renderer = None
-        self._has_reset = False
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         obs = self.sim.reset(seed=seed, options=options)
         self._has_reset = True
+        self._human_frame()
         return obs[0].reshape(-1).astype(np.float32), {}
 
     def step(self, action):
@@ -71,24 +78,5 @@ class QuatSyncEnv(gymnasium.Env):
             out_info[k] = (
                 (float(v[0].sum()) if v.dtype.kind == "f" else int(v[0].sum())) if v.ndim == 2 else float(v[0])
             )
+        self._human_frame()
         return obs[0].reshape(-1).astype(np.float32), float(reward[0].sum()), False, bool(truncated[0]), out_info
-
-    def state(self) -> np.ndarray:
-        """The true global state ``[quat (N x 4), omega (N x 3)]``, float64."""
-        return self.sim.state()[0].copy()
-
-    def render(self):
-        if self.render_mode is None:
-            gymnasium.logger.warn("render() called without render_mode; pass render_mode='rgb_array'")
-            return None
-        from .render import Renderer
-
-        if self._renderer is None:
-            self._renderer = Renderer(self.config)
-        qd = self.sim.quat_d[0] if self.config.leader_follower else None
-        return self._renderer.draw(self.sim.quat[0], qd, t=self.sim.steps[0] * self.config.dt)
-
-    def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
