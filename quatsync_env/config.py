@@ -136,8 +136,8 @@ class SyncConfig:
     """Give every agent the team mean instead of its own reward."""
     w_precision: float = 0.0
     """Weight of the optional precision term ``-log10(1 + e_i / precision_eps)`` (0 = off, the paper's
-    quadratic reward alone); ``e_i`` is agent i's weighted attitude cost (its edge and leader terms). It pays
-    the same for every decade of synchronisation error, where the quadratic terms barely pay below a degree."""
+    quadratic reward alone); ``e_i`` is agent i's weighted cost without effort (edge, leader and kinetic
+    terms). It pays the same for every decade of error, where the quadratic terms barely pay below a degree."""
     precision_eps: float = 1e-9
     """Cost at which the precision term saturates (1e-9 is an edge angle of about 1e-3 deg)."""
 

@@ -337,7 +337,7 @@ class Simulator:
         adds ``info["reward_precision"]`` (B, N) to ``info`` and to ``reward`` in place (the team mean of it
         with ``shared_reward``)."""
         cfg = self.config
-        cost = (info["reward_attitude"] + info["reward_leader"]) / -cfg.dt
+        cost = (info["reward_attitude"] + info["reward_leader"] + info["reward_kinetic"]) / -cfg.dt
         prec = cfg.dt * cfg.w_precision * precision_term(np.maximum(cost, 0.0), cfg.precision_eps)
         info["reward_precision"] = prec
         reward += prec.mean(axis=-1, keepdims=True) if cfg.shared_reward else prec

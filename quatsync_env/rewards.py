@@ -16,10 +16,12 @@ so perfect synchronisation at rest scores 0 and the agents' rewards sum to the t
 
 Optional precision term (``w_precision > 0``; off by default), a training aid, not the paper's cost:
 
-    reward_i += -dt * w_precision * log10(1 + e_i / eps),   e_i = w_attitude * 1/2 sum_k e_k + w_leader [i = 0] e_d
+    reward_i += -dt * w_precision * log10(1 + e_i / eps),
+    e_i = w_attitude * 1/2 sum_k e_k + w_leader [i = 0] e_d + w_kinetic * 1/2 w_i^T J_i w_i
 
-It pays ``dt * w_precision`` per step for each decade of ``e_i`` above ``eps`` (about two per decade of
-angle), so a policy is paid as much for going from 0.1 deg to 0.01 deg as from 10 deg to 1 deg.
+(agent i's cost without the effort term). It pays ``dt * w_precision`` per step for each decade of
+``e_i`` above ``eps`` (a decade of ``e_i`` is half a decade of angle), so a policy is paid as much for
+going from 0.1 deg to 0.01 deg as from 10 deg to 1 deg, and for damping its rate to rest.
 """
 
 from __future__ import annotations
@@ -56,7 +58,7 @@ def precision_term(attitude_cost: NDArray, eps: float) -> NDArray:
     """``-log10(1 + e / eps)``, the per-step precision term (before ``dt * w_precision``).
 
     Args:
-        attitude_cost: the weighted attitude cost ``e_i >= 0`` per agent (edge and leader terms), (..., N).
+        attitude_cost: the weighted cost ``e_i >= 0`` per agent (edge, leader and kinetic terms), (..., N).
         eps: the cost at which the term saturates (> 0).
     """
     return -np.log10(1.0 + attitude_cost / eps)

@@ -214,7 +214,7 @@ def test_precision_term_is_the_log_of_the_attitude_cost_and_off_by_default(backe
     _, r0, _, i0 = a.step(act)
     _, r1, _, i1 = b.step(act)
     assert "reward_precision" not in i0
-    cost = (i1["reward_attitude"] + i1["reward_leader"]) / -cfg.dt
+    cost = (i1["reward_attitude"] + i1["reward_leader"] + i1["reward_kinetic"]) / -cfg.dt
     expected = cfg.dt * 0.5 * precision_term(cost, 1e-6)
     np.testing.assert_allclose(i1["reward_precision"], expected, rtol=1e-12)
     np.testing.assert_allclose(expected, -cfg.dt * 0.5 * np.log10(1 + cost / 1e-6), rtol=1e-12)

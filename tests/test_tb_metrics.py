@@ -9,30 +9,34 @@ import pytest
 
 from quatsync_env import SyncConfig, scenarios
 from quatsync_env.core import Simulator
-from train import compare
+from train import evaluate as ev
 from train.tb_metrics import SyncEpisodeTracker, attach_tracker, summarize_episodes, sync_metric_callbacks
 from train.vec_env import QuatSyncVecEnv
 
 
-def test_tracker_matches_compare_rollout_metrics():
-    """Per-episode final angle, time to 1 deg, success and saturation as train.compare computes them."""
+@pytest.mark.parametrize("scenario", ["paper_leaderless", "paper_leader_follower"])
+def test_tracker_matches_the_evaluation_metrics(scenario):
+    """Per-episode final error, time to 1 deg, success and saturation as train.evaluate computes them."""
     from baselines import VelocityFreeController
 
-    # the paper's gains on a 4-agent star from within 4 deg, torque bound 0.3 N m: after 15 s some
-    # episodes are within 1 deg and some not, and a few torque components saturate
+    # the paper's gains on a 4-agent star from within 4 deg, torque bound 0.3 N m: after 6 s some
+    # leaderless episodes are within 1 deg and some not, and a few torque components saturate
+    # (leader-follower: Q_d is random, so no episode is within 1 deg of it yet)
     cfg = scenarios.make_scenario(
-        "paper_leader_follower",
-        **dict(n_agents=4, graph="star", init_quat=None, init_omega=None, quat_d=None, aux_quat0=None),
-        **dict(init_attitude="near", init_max_angle_deg=4.0, max_steps=1500, max_torque=0.3),
+        scenario,
+        **dict(n_agents=4, graph="star", init_quat=None, init_omega=None, aux_quat0=None),
+        **dict(init_attitude="near", init_max_angle_deg=4.0, max_torque=0.3),
+        max_steps=600 if scenario == "paper_leaderless" else 1500,
+        **({"quat_d": None} if scenario == "paper_leader_follower" else {}),
     )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        ref = compare.rollout(VelocityFreeController(cfg, n_envs=6), cfg, 6, seed=3)
+        ref = ev.rollout(VelocityFreeController(cfg, n_envs=6), cfg, 6, seed=3)
         policy = VelocityFreeController(cfg, n_envs=6)
     sim = Simulator(cfg, n_envs=6)
     obs = sim.reset(seed=3)
     tracker = SyncEpisodeTracker(6, 4, cfg.dt)
-    tracker.on_reset()
+    tracker.on_reset(sim)
     for _ in range(cfg.horizon):
         act = policy.act_batch(obs)
         obs, _, trunc, info = sim.step(act)
@@ -40,11 +44,15 @@ def test_tracker_matches_compare_rollout_metrics():
     eps = tracker.pop_finished()
     assert len(eps) == 6 and tracker.pop_finished() == []
     got = {k: np.array([e[k] for e in eps]) for k in eps[0]}
-    np.testing.assert_array_equal(got["final_max_edge_deg"], ref["final_max_edge_deg"])
-    np.testing.assert_array_equal(got["final_max_angle_to_ref_deg"], ref["final_max_angle_to_ref_deg"])
+    np.testing.assert_array_equal(got["final_error_deg"], ref["final_error_deg"])
+    np.testing.assert_array_equal(got["final_max_edge_deg"], info["max_edge_angle_deg"])
     np.testing.assert_allclose(got["time_to_1deg_s"], ref["time_to_1deg_s"], rtol=1e-12)
     np.testing.assert_allclose(got["saturation"], ref["saturation"], rtol=1e-12)
-    np.testing.assert_array_equal(got["success_1deg"], np.isfinite(ref["time_to_1deg_s"]))
+    np.testing.assert_array_equal(got["success_1deg"], ref["success_1deg"])
+    if cfg.leader_follower:
+        np.testing.assert_array_equal(got["final_max_angle_to_ref_deg"], info["max_angle_to_ref_deg"])
+        assert got["success_1deg"].sum() == 0
+        return
     assert 0 < got["success_1deg"].sum() < 6 and got["saturation"].max() > 0  # both outcomes, some saturation
     s = summarize_episodes(eps)
     assert s["time_to_1deg_s"] == pytest.approx(ref["time_to_1deg_s"][np.isfinite(ref["time_to_1deg_s"])].mean())
@@ -116,7 +124,7 @@ def test_callbacks_write_sync_scalars_during_ppo_training_and_evaluation(tmp_pat
     assert [s for s, _ in evals] == [96, 192, 288] and all(v == 2 for _, v in evals)  # 2 copies per evaluation
     assert all(v == 1.0 for _, v in tags["sync_eval/success_1deg"] + tags["sync_train/success_1deg"])
     assert all(0.0 < v < 0.61 for _, v in tags["sync_train/final_max_edge_deg"])  # two offsets of <= 0.3 deg
-    assert all(v == pytest.approx(0.01) for _, v in tags["sync_eval/time_to_1deg_s"])  # never above 1 deg
+    assert all(v == 0.0 for _, v in tags["sync_eval/time_to_1deg_s"])  # below 1 deg from the initial state on
     assert all(0.0 < v < 1.0 for _, v in tags["sync_train/saturation"])  # random actions, some at the bound
     assert not any(c.tracker for c in cbs)  # listeners removed after learn()
     assert eval_env.venv.venv.listeners == [] and env.venv.venv.listeners == []

@@ -20,6 +20,7 @@ import argparse
 import dataclasses
 import datetime as _dt
 import json
+import math
 import os
 import re
 from pathlib import Path
@@ -44,11 +45,15 @@ def _parse_bool(s: str) -> bool:
     raise argparse.ArgumentTypeError(f"expected a boolean, got {s!r}")
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults in the flag help; the description (a module docstring) keeps its paragraphs."""
+
+
 def build_parser(args_cls: type, description: str) -> argparse.ArgumentParser:
     """An argparse parser from a CleanRL-style ``Args`` dataclass: field ``foo_bar`` -> ``--foo-bar``;
     the docstring attribute comments are not available at runtime, so help text comes from
     ``field(metadata={"help": ...})``."""
-    p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(description=description, formatter_class=_HelpFormatter)
     for f in dataclasses.fields(args_cls):
         flag = "--" + f.name.replace("_", "-")
         help_ = f.metadata.get("help", "")
@@ -210,6 +215,7 @@ def error_scaling_of(args: dict[str, Any]):
         gain=args.get("error_gain", 0.2),
         rate_time=args.get("error_rate_time", 1.0),
         level_low=args.get("error_level_low", -2.0),
+        scale_cap=args.get("error_scale_cap", math.inf),
     )
 
 

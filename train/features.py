@@ -18,8 +18,8 @@ the velocity-free observation and its frame difference (the same inputs the pape
   T delta b_j / s, level]`` with ``level = clip(log10 s, level_low, level_high)`` rescaled to [0, 1]: the
   relative parts are O(1) at every scale, and below ``10**level_low`` the features are exactly
   scale-free, so what is learnt at 1 deg holds at 0.001 deg;
-- **action**: the network's ``a`` in [-1, 1] is applied as ``clip(gain * s * a, -1, 1)``, so the
-  torque (and the exploration noise of a Gaussian policy) shrinks with the error.
+- **action**: the network's ``a`` in [-1, 1] is applied as ``clip(gain * min(s, scale_cap) * a, -1, 1)``,
+  so the torque (and the exploration noise of a Gaussian policy) shrinks with the error.
 
 A policy of this form is still a function of the agent's own observation row and the previous one
 (decentralised, velocity-free); it is an inductive bias (a gain-scheduled, homogeneous policy), not
@@ -29,6 +29,7 @@ the same two functions at evaluation.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -47,6 +48,8 @@ class ErrorScaling:
         gain: action per unit scale: the applied action is ``clip(gain * s * a, -1, 1)``.
         floor: smallest scale (float32 observations resolve vector differences of about 1e-7).
         level_low, level_high: ``log10 s`` range of the ``level`` feature (scale-free below ``level_low``).
+        scale_cap: largest scale the action uses: ``clip(gain * min(s, scale_cap) * a, -1, 1)`` (bounds the
+            torque authority at large errors and high rates, where an unbounded gain can feed a spin-up).
     """
 
     rate_time: float = 1.0
@@ -54,8 +57,13 @@ class ErrorScaling:
     floor: float = 1e-6
     level_low: float = -2.0
     level_high: float = 0.5
+    scale_cap: float = math.inf
 
     def __post_init__(self) -> None:
+        if isinstance(self.scale_cap, bool) or not (
+            isinstance(self.scale_cap, (int, float, np.integer, np.floating)) and self.scale_cap > 0
+        ):
+            raise ValueError(f"error scaling scale_cap must be a positive number (inf for none), got {self.scale_cap!r}")
         for name in ("rate_time", "gain", "floor"):
             v = getattr(self, name)
             if (
@@ -143,6 +151,6 @@ def error_scaled(aug: NDArray, layout: ObsLayout, p: ErrorScaling) -> tuple[NDAr
 
 
 def scaled_action(a: NDArray, scale: NDArray, p: ErrorScaling) -> NDArray:
-    """The applied action ``clip(gain * s * clip(a, -1, 1), -1, 1)``; a (..., 3), scale (...,)."""
+    """The applied action ``clip(gain * min(s, scale_cap) * clip(a, -1, 1), -1, 1)``; a (..., 3), scale (...,)."""
     a = np.clip(np.asarray(a, dtype=np.float64), -1.0, 1.0)
-    return np.clip(p.gain * scale[..., None] * a, -1.0, 1.0)
+    return np.clip(p.gain * np.minimum(scale, p.scale_cap)[..., None] * a, -1.0, 1.0)

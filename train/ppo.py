@@ -3,6 +3,13 @@
 ``python -m train.ppo --help``. Writes a run folder (see :mod:`train.common`). Timesteps count
 agent-steps (one per slot per control period), as SB3 counts them over the ``n_copies * N`` slots.
 
+TensorBoard (``tensorboard --logdir RUN/tb``): SB3's scalars plus the synchronisation metrics of
+:mod:`train.tb_metrics`: ``sync_train/`` (training episodes) and ``sync_eval/`` (periodic evaluations)
+``final_error_deg``, ``final_max_edge_deg``, ``success_1deg``, ``time_to_1deg_s``, ``saturation``.
+
+The synchronising recipe (docs/training.md): ``--error-scaling --log-std-init -2 --override
+w_precision=1 max_steps=1000``.
+
 Memory: the observation is velocity-free (measurements only), so a memoryless policy cannot
 see the body rate. ``--frame-diff`` (the default) appends ``(o_t - o_{t-1}) / dt``, a linear map of
 a 2-frame stack; ``--frame-stack k`` stacks the last k (augmented) observations; ``--recurrent``
@@ -52,6 +59,9 @@ class Args:
     residual: str | None = field(
         default=None, metadata={"help": "residual policy over an analytic law: 'paper' (applied = law + a)"}
     )
+    error_scale_cap: float = field(
+        default=float("inf"), metadata={"help": "error scaling: the action uses min(scale, this) (inf: no cap)"}
+    )
     error_level_low: float = field(
         default=-2.0, metadata={"help": "error scaling: the features are scale-free below scale 10**this"}
     )
@@ -83,6 +93,9 @@ class Args:
 
 def _prepare(args, algo: str):
     """Config, run folder, train and eval envs (shared by PPO and SAC)."""
+    from .evaluate import check_training_seed
+
+    check_training_seed(args.seed)
     resumed_from = None
     if args.resume is not None:
         meta = common.read_config_json(args.resume)
@@ -196,6 +209,9 @@ def _callbacks(args, run_dir: Path, env, eval_env, n_agents: int):
                 verbose=0,
             )
         )
+    from .tb_metrics import sync_metric_callbacks
+
+    cbs += sync_metric_callbacks(env, eval_env if args.eval_freq > 0 else None)
     return cbs
 
 
@@ -263,7 +279,7 @@ def train(args: Args) -> Path:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    args = common.parse_args(Args, argv, __doc__.splitlines()[0])
+    args = common.parse_args(Args, argv, __doc__)
     return train(args)
 
 

@@ -4,14 +4,15 @@ SB3 logs returns and losses; these callbacks add, for every finished episode of 
 (``sync_train/...``) and of each periodic evaluation (``sync_eval/...``, the episodes ``EvalCallback``
 runs on the evaluation env):
 
-- ``final_max_edge_deg``: the largest relative attitude angle over the graph's edges at the episode end;
-- ``success_1deg``: the fraction of episodes ending with that angle at or below 1 deg (``threshold_deg``);
-- ``time_to_1deg_s``: the first time after which the angle stays at or below 1 deg, over the
-  successful episodes (not logged when none succeeded);
+- ``final_error_deg``: the synchronisation error of :mod:`train.evaluate` at the episode end (the largest
+  edge angle; leader-follower: also the largest angle to ``Q_d``), and ``final_max_edge_deg``;
+- ``success_1deg``: the fraction of episodes whose error stays below 1 deg (``threshold_deg``) from some
+  time to the end (:func:`train.evaluate.settle_time`);
+- ``time_to_1deg_s``: that time, over the successful episodes (not logged when none succeeded);
 - ``saturation``: the fraction of torque components at the action bound (``|a| = 1``) over the episode;
 - ``final_max_angle_to_ref_deg`` (leader-follower): the largest angle to ``Q_d`` at the episode end.
 
-They are the definitions of ``python -m train.compare`` (``tests/test_tb_metrics.py`` checks them equal).
+They are the definitions of :mod:`train.evaluate` (``tests/test_tb_metrics.py`` checks them equal).
 The numbers come from the simulator itself (``QuatSyncVecEnv.listeners``), so frame stacking,
 VecNormalize and VecMonitor wrappers change nothing. Training metrics are written with the algorithm's
 own log dumps (means over the episodes since the previous dump); evaluation metrics are written at the
@@ -27,7 +28,7 @@ from numpy.typing import NDArray
 from stable_baselines3.common.callbacks import BaseCallback
 
 SATURATED = 1.0 - 1e-9
-"""``|action| >= SATURATED`` counts as at the bound (as ``train.compare.rollout``)."""
+"""``|action| >= SATURATED`` counts as at the bound (as :func:`train.evaluate.rollout`)."""
 
 
 class SyncEpisodeTracker:
@@ -39,35 +40,42 @@ class SyncEpisodeTracker:
             raise ValueError(f"threshold_deg must be positive, got {threshold_deg!r}")
         self.n_agents, self.dt, self.threshold_deg = n_agents, dt, float(threshold_deg)
         self._steps = np.zeros(n_copies, dtype=np.int64)
-        self._last_above = np.full(n_copies, -1, dtype=np.int64)  # last step index with the angle above
+        self._last_not_below = np.full(n_copies, -1, dtype=np.int64)  # last sample index not below the threshold
         self._saturated = np.zeros(n_copies, dtype=np.int64)
         self.finished: list[dict[str, float]] = []
 
-    def on_reset(self) -> None:
-        """Every copy starts a new episode (the partial ones are dropped)."""
-        self._steps[:] = 0
-        self._last_above[:] = -1
-        self._saturated[:] = 0
+    def on_reset(self, sim: Any, env_indices: NDArray | None = None) -> None:
+        """The given copies (all by default) start a new episode in ``sim``'s current state (sample 0)."""
+        from .evaluate import sync_error_deg
+
+        idx = np.arange(self._steps.size) if env_indices is None else np.asarray(env_indices)
+        err0 = sync_error_deg(sim)[idx]
+        self._steps[idx] = 0
+        self._last_not_below[idx] = np.where(err0 < self.threshold_deg, -1, 0)
+        self._saturated[idx] = 0
 
     def on_step(self, action: NDArray, info: dict[str, NDArray], truncated: NDArray) -> None:
-        angle = info["max_edge_angle_deg"]
-        above = angle > self.threshold_deg
-        self._last_above[above] = self._steps[above]
+        from .evaluate import step_error_deg
+
+        lf = "max_angle_to_ref_deg" in info
+        err = step_error_deg(info, lf)
         self._steps += 1
+        not_below = ~(err < self.threshold_deg)
+        self._last_not_below[not_below] = self._steps[not_below]
         self._saturated += np.count_nonzero(np.abs(action) >= SATURATED, axis=(1, 2))
         for b in np.flatnonzero(truncated):
-            steps, last = int(self._steps[b]), int(self._last_above[b])
+            steps, last = int(self._steps[b]), int(self._last_not_below[b])
             ep = {
-                "final_max_edge_deg": float(angle[b]),
-                "success_1deg": float(not above[b]),
-                # sample k is at time dt * (k + 1): settled from the sample after the last one above
-                "time_to_1deg_s": float("inf") if above[b] else self.dt * (last + 2),
+                "final_error_deg": float(err[b]),
+                "final_max_edge_deg": float(info["max_edge_angle_deg"][b]),
+                "success_1deg": float(last < steps),
+                # sample k is at time k dt (k = 0: the initial state): settled from the sample after the last one
+                "time_to_1deg_s": self.dt * (last + 1) if last < steps else float("inf"),
                 "saturation": self._saturated[b] / (steps * self.n_agents * 3),
             }
-            if "max_angle_to_ref_deg" in info:
+            if lf:
                 ep["final_max_angle_to_ref_deg"] = float(info["max_angle_to_ref_deg"][b])
             self.finished.append(ep)
-            self._steps[b], self._last_above[b], self._saturated[b] = 0, -1, 0
 
     def pop_finished(self) -> list[dict[str, float]]:
         out, self.finished = self.finished, []

@@ -81,10 +81,10 @@ class QuatSyncVecEnv(VecEnv):
         self._renderers: dict[int, Any] = {}
         self._empty_infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         self.listeners: list[Any] = []
-        """Objects told about every episode (``train.tb_metrics.SyncEpisodeTracker``): ``on_reset()`` when
-        ``reset()`` restarts all copies, ``on_step(action, info, truncated)`` after each simulator step,
-        before truncated copies are reset (``action`` (B, N, 3) as the simulator got it, ``info`` its
-        batched info arrays)."""
+        """Objects told about every episode (``train.tb_metrics.SyncEpisodeTracker``): ``on_reset(sim, idx)``
+        when copies ``idx`` (None: all) start an episode, ``on_step(action, info, truncated)`` after each
+        simulator step, before truncated copies are reset (``action`` (B, N, 3) as the simulator got it,
+        ``info`` its batched info arrays)."""
 
     # ------------------------------------------------------------------------------------
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
@@ -109,7 +109,7 @@ class QuatSyncVecEnv(VecEnv):
         self._reset_options()
         self.reset_infos = [{} for _ in range(self.num_envs)]
         for listener in self.listeners:
-            listener.on_reset()
+            listener.on_reset(self.sim, None)
         return self._flat(obs)
 
     def step_async(self, actions: NDArray) -> None:
@@ -140,6 +140,8 @@ class QuatSyncVecEnv(VecEnv):
                 for i in range(N):
                     infos[b * N + i] = {"terminal_observation": terminal[j, i], "TimeLimit.truncated": True}
             obs = self.sim.reset(env_indices=done_copies)
+            for listener in self.listeners:
+                listener.on_reset(self.sim, done_copies)
         return self._flat(obs), rewards, dones, infos
 
     def _flat(self, obs: NDArray) -> NDArray:
