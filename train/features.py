@@ -63,7 +63,9 @@ class ErrorScaling:
         if isinstance(self.scale_cap, bool) or not (
             isinstance(self.scale_cap, (int, float, np.integer, np.floating)) and self.scale_cap > 0
         ):
-            raise ValueError(f"error scaling scale_cap must be a positive number (inf for none), got {self.scale_cap!r}")
+            raise ValueError(
+                f"error scaling scale_cap must be a positive number (inf for none), got {self.scale_cap!r}"
+            )
         for name in ("rate_time", "gain", "floor"):
             v = getattr(self, name)
             if (
