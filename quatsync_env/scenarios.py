@@ -103,15 +103,23 @@ def default_training(**overrides: Any) -> SyncConfig:
     return apply_overrides(base, overrides)
 
 
+def default_leader_follower(**overrides: Any) -> SyncConfig:
+    """The default scenario in leader-follower mode: the paper's network, random initial conditions and a
+    reference ``Q_d`` drawn uniformly each episode (only ``agent_0`` sees it)."""
+    return default_training(**{"mode": "leader_follower", **overrides})
+
+
 SCENARIOS = {
     "paper_leaderless": paper_leaderless,
     "paper_leader_follower": paper_leader_follower,
     "default": default_training,
+    "default_leader_follower": default_leader_follower,
 }
+"""Named scenarios: ``make_scenario(name, **overrides)``; each function's docstring is its description."""
 
 
 def make_scenario(name: str, **overrides: Any) -> SyncConfig:
-    """A named scenario (``paper_leaderless``, ``paper_leader_follower``, ``default``) with overrides."""
+    """A named scenario (one of :data:`SCENARIOS`) with overrides."""
     if name not in SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; expected one of {sorted(SCENARIOS)}")
     return SCENARIOS[name](**overrides)

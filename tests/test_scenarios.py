@@ -104,4 +104,12 @@ def test_default_training_and_make_scenario():
     assert lf.leader_follower
     with pytest.raises(ValueError, match=r"unknown scenario 'paper'; expected one of \['default', "):
         scenarios.make_scenario("paper")
-    assert set(scenarios.SCENARIOS) == {"default", "paper_leaderless", "paper_leader_follower"}
+    assert set(scenarios.SCENARIOS) == {
+        "default",
+        "default_leader_follower",
+        "paper_leaderless",
+        "paper_leader_follower",
+    }
+    lf = scenarios.make_scenario("default_leader_follower", n_agents=5)
+    assert lf.mode == "leader_follower" and lf.quat_d is None and lf.n_agents == 5
+    assert scenarios.make_scenario("default_leader_follower", mode="leaderless").mode == "leaderless"

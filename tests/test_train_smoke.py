@@ -81,6 +81,8 @@ def test_existing_run_folder_not_overwritten(ppo_run, tmp_path, monkeypatch):
     a = common.new_run_dir(tmp_path, "ppo", "default", 1)
     (a / "keep.txt").write_text("user file")
     b = common.new_run_dir(tmp_path, "ppo", "default", 1)
+    c = common.new_run_dir(tmp_path, "ppo", "default", 1, overrides=["max_steps=10", "n_agents=5", 'graph="star"'])
+    assert c.name == "ppo__default+n_agents=5,graph=_star___1__20000101-000000"
     assert a != b and b.name.endswith("_2") and (a / "keep.txt").read_text() == "user file"
 
 
@@ -319,6 +321,49 @@ def test_residual_model_drives_the_same_trajectory_as_its_training_stack(tmp_pat
         np.testing.assert_allclose(sim.quat, env.unwrapped.sim.quat, atol=1e-9)
     with pytest.raises(ValueError, match="residual must be one of"):
         common.residual_base("nope", cfg, 1)
+
+
+def test_pretrain_clones_the_expert_and_keeps_the_clone(tmp_path):
+    run = ppo.main(
+        [
+            *OV,
+            *TINY_PPO,
+            "--total-timesteps",
+            "128",
+            "--eval-freq",
+            "0",
+            "--error-scaling",
+            "--pretrain",
+            "diff",
+            "--pretrain-rounds",
+            "2",
+            "--pretrain-steps",
+            "40",
+            "--pretrain-epochs",
+            "2",
+            "--run-dir",
+            str(tmp_path / "bc"),
+        ]
+    )
+    pol = common.LoadedPolicy(run, which="pretrained", n_envs=2)
+    assert pol.model_path.name == "pretrained_model.zip"
+    assert np.all(np.abs(pol.act_batch(np.zeros((2, 4, pol.obs_dim)))) <= 1)
+    with pytest.raises(ValueError, match="no pretrained_model.zip"):
+        common.LoadedPolicy(_no_pretrain_run(tmp_path), which="pretrained")
+    for bad, msg in (
+        (["--pretrain", "diff"], "needs --error-scaling"),
+        (["--error-scaling", "--pretrain", "expert"], "--pretrain must be one of"),
+        (["--residual", "lqr"], "--residual must be one of"),
+    ):
+        with pytest.raises(ValueError, match=msg):
+            ppo.main([*OV, *TINY_PPO, *bad, "--run-dir", str(tmp_path / "bad")])
+        assert not (tmp_path / "bad").exists()
+
+
+def _no_pretrain_run(tmp_path):
+    return ppo.main(
+        [*OV, *TINY_PPO, "--total-timesteps", "64", "--eval-freq", "0", "--run-dir", str(tmp_path / "plain")]
+    )
 
 
 def test_compare_end_to_end(ppo_run, sac_run, es_run, tmp_path):

@@ -137,9 +137,23 @@ def fresh_dir(root: str | os.PathLike, stem: str, explicit: str | os.PathLike | 
             path = base.with_name(f"{base.name}_{k}")
 
 
-def new_run_dir(root: str | os.PathLike, algo: str, scenario: str, seed: int, explicit: str | None = None) -> Path:
-    """A fresh training run folder ``<root>/<algo>__<scenario>__<seed>__<time>``; never reuses one."""
-    return fresh_dir(root, f"{algo}__{scenario}__{seed}", explicit, what="run")
+def new_run_dir(
+    root: str | os.PathLike,
+    algo: str,
+    scenario: str,
+    seed: int,
+    explicit: str | None = None,
+    overrides: list[str] | None = None,
+) -> Path:
+    """A fresh training run folder ``<root>/<algo>__<scenario>[+<overrides>]__<seed>__<time>``; never reuses one.
+
+    The scenario's overrides other than ``max_steps`` are part of the name (``ppo__default+n_agents=5__1__...``),
+    shortened to 60 characters, so runs of different scenarios are told apart at a glance.
+    """
+    tag = ",".join(o.replace(" ", "") for o in (overrides or []) if o.split("=", 1)[0].strip() != "max_steps")
+    tag = re.sub(r"[^A-Za-z0-9_.,=+-]", "_", tag)[:60]
+    name = f"{algo}__{scenario}" + (f"+{tag}" if tag else "") + f"__{seed}"
+    return fresh_dir(root, name, explicit, what="run")
 
 
 def new_results_dir(root: str | os.PathLike, explicit: str | None = None) -> Path:
@@ -393,10 +407,13 @@ class LoadedPolicy:
         cands = {
             "best": (d / "best_model.zip", d / "best_vecnormalize.pkl"),
             "final": (d / "final_model.zip", d / "vecnormalize.pkl"),
+            "pretrained": (d / "pretrained_model.zip", d / "no_vecnormalize"),
         }
-        order = [which] + [k for k in ("best", "final") if k != which]
         if which not in cands:
-            raise ValueError(f"which must be 'best' or 'final', got {which!r}")
+            raise ValueError(f"which must be 'best', 'final' or 'pretrained', got {which!r}")
+        if which == "pretrained" and not cands[which][0].is_file():
+            raise ValueError(f"{str(d)!r} has no pretrained_model.zip (trained without --pretrain)")
+        order = [which] + [k for k in ("best", "final") if k != which]
         for k in order:
             m, v = cands[k]
             if m.is_file():

@@ -69,7 +69,7 @@ class Args:
     )
     override: list[str] = field(default_factory=list, metadata={"help": "SyncConfig overrides key=value (JSON)"})
     models: list[str] = field(default_factory=list, metadata={"help": "run folders of trained models"})
-    which: str = field(default="best", metadata={"help": "model of each run folder: best or final"})
+    which: str = field(default="best", metadata={"help": "model of each run folder: best, final or pretrained"})
     episodes: int = field(default=100, metadata={"help": "held-out episodes (initial conditions) per policy"})
     seed: int = field(default=ev.EVAL_SEED, metadata={"help": "seed of the initial conditions (copy b: seed + b)"})
     reps: int = field(default=2000, metadata={"help": "bootstrap resamples of the confidence intervals"})
@@ -447,8 +447,8 @@ def run(args: Args) -> tuple[Path, dict[str, list[dict[str, Any]]]]:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     if args.reps < 1:
         raise ValueError(f"--reps must be >= 1, got {args.reps}")
-    if args.which not in ("best", "final"):
-        raise ValueError(f"--which must be 'best' or 'final', got {args.which!r}")
+    if args.which not in ("best", "final", "pretrained"):
+        raise ValueError(f"--which must be 'best', 'final' or 'pretrained', got {args.which!r}")
     if args.out_dir is not None and Path(args.out_dir).exists():
         raise FileExistsError(f"results folder {args.out_dir!r} already exists; refusing to overwrite it")
     configs, per_scenario, labels = plan(args)

@@ -26,8 +26,9 @@ mean (IQM) and median of the final error, the mean return.
 
 **Held-out initial conditions**: comparisons draw copy ``b`` from a generator seeded
 ``EVAL_SEED + b`` (``EVAL_SEED = 10**9``); training scripts refuse seeds at or above
-``TRAIN_SEED_LIMIT = 10**8`` and seed their copies ``seed + b`` and their periodic evaluation
-``seed + 1_000_003 + b`` (:func:`training_seed_range`), so no training episode comes from a
+``TRAIN_SEED_LIMIT = 10**8`` and seed their copies ``seed + b``, their periodic evaluation
+``seed + 1_000_003 + b`` and their expert data (``--pretrain``) ``seed + 2_000_003 + b``
+(:func:`training_seed_range`), so no training episode comes from a
 comparison's generator stream.
 """
 
@@ -48,6 +49,7 @@ THRESHOLDS_DEG = (1.0, 0.1)
 EVAL_SEED = 10**9
 TRAIN_SEED_LIMIT = 10**8
 EVAL_CALLBACK_OFFSET = 1_000_003
+PRETRAIN_OFFSET = 2_000_003
 
 
 def threshold_key(threshold: float) -> str:
@@ -56,8 +58,8 @@ def threshold_key(threshold: float) -> str:
 
 
 def training_seed_range(seed: int, n_copies: int, eval_copies: int = 0) -> range:
-    """Generator seeds a training run uses (its copies and its periodic evaluation copies)."""
-    return range(int(seed), int(seed) + EVAL_CALLBACK_OFFSET + max(int(n_copies), int(eval_copies)))
+    """Generator seeds a training run uses (its copies, its periodic evaluation and pretraining copies)."""
+    return range(int(seed), int(seed) + PRETRAIN_OFFSET + max(int(n_copies), int(eval_copies)))
 
 
 def check_training_seed(seed: Any, flag: str = "--seed") -> int:

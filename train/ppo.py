@@ -62,6 +62,13 @@ class Args:
     error_scale_cap: float = field(
         default=float("inf"), metadata={"help": "error scaling: the action uses min(scale, this) (inf: no cap)"}
     )
+    pretrain: str | None = field(
+        default=None,
+        metadata={"help": "warm start by behaviour cloning + DAgger from an expert: 'diff' (needs --error-scaling)"},
+    )
+    pretrain_rounds: int = field(default=3, metadata={"help": "pretraining: 1 expert-driven + (n - 1) DAgger rounds"})
+    pretrain_steps: int = field(default=4000, metadata={"help": "pretraining: control periods per round (40 s)"})
+    pretrain_epochs: int = field(default=3, metadata={"help": "pretraining: epochs over the data after each round"})
     error_level_low: float = field(
         default=-2.0, metadata={"help": "error scaling: the features are scale-free below scale 10**this"}
     )
@@ -96,6 +103,18 @@ def _prepare(args, algo: str):
     from .evaluate import check_training_seed
 
     check_training_seed(args.seed)
+    if getattr(args, "pretrain", None) is not None:
+        from .pretrain import EXPERTS
+
+        if args.pretrain not in EXPERTS:
+            raise ValueError(f"--pretrain must be one of {EXPERTS} (or omitted), got {args.pretrain!r}")
+        if not args.error_scaling:
+            raise ValueError("--pretrain clones the expert in error-scaled units: it needs --error-scaling")
+        for name in ("pretrain_rounds", "pretrain_steps", "pretrain_epochs"):
+            if getattr(args, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if getattr(args, "residual", None) not in (None, *common.RESIDUAL_BASES):
+        raise ValueError(f"--residual must be one of {common.RESIDUAL_BASES} (or omitted), got {args.residual!r}")
     resumed_from = None
     if args.resume is not None:
         meta = common.read_config_json(args.resume)
@@ -129,6 +148,7 @@ def _prepare(args, algo: str):
         args.scenario,
         args.seed,
         args.run_dir,
+        overrides=args.override,
     )
     common.write_config_json(
         run_dir, algo, args, config, eval_sync_config=eval_config.to_dict(), resumed_from=resumed_from
@@ -231,6 +251,29 @@ def _finish(model, run_dir: Path, args, t0: float, steps_before: int, algo: str 
     return run_dir
 
 
+def _pretrain(args, model, config) -> None:
+    """Behaviour cloning + DAgger (:mod:`train.pretrain`) on 40 s episodes of the training stack, seeded apart."""
+    from . import pretrain
+    from .evaluate import PRETRAIN_OFFSET
+
+    bc_env = common.build_env(
+        config.replace(max_steps=None),
+        args.n_copies,
+        args.seed + PRETRAIN_OFFSET,
+        args.frame_stack,
+        False,
+        False,
+        args.gamma,
+        frame_diff=args.frame_diff,
+        action_scale=args.action_scale,
+        error_scaling=common.error_scaling_of(vars(args)),
+        residual=args.residual,
+    )
+    pretrain.pretrain(
+        model, bc_env, config, args.pretrain, args.pretrain_rounds, args.pretrain_steps, args.pretrain_epochs, args.seed
+    )
+
+
 def train(args: Args) -> Path:
     t0 = time.time()
     args, config, _eval_config, run_dir, env, eval_env, ckpt, _resumed = _prepare(args, ALGO)
@@ -267,6 +310,9 @@ def train(args: Args) -> Path:
             verbose=args.verbose,
         )
         steps_before, remaining, reset = 0, args.total_timesteps, True
+        if args.pretrain is not None:
+            _pretrain(args, model, config)
+            model.save(str(run_dir / "pretrained_model.zip"))  # the clone before PPO, for comparison
     cbs = _callbacks(args, run_dir, env, eval_env, config.n_agents)
     model.learn(
         total_timesteps=remaining,
