@@ -1,0 +1,68 @@
+"""The README and docs/ stay true: every Python code block runs, every ``python -m`` module they name has
+a working ``--help``, every stated default of SyncConfig they quote matches the code, links resolve."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+BLOCK = re.compile(r"```(\w+)\n(.*?)```", re.S)
+
+
+def _blocks(lang: str):
+    for page in PAGES:
+        for k, m in enumerate(BLOCK.finditer(page.read_text())):
+            if m.group(1) == lang:
+                yield pytest.param(m.group(2), id=f"{page.name}-{k}")
+
+
+@pytest.mark.parametrize("code", list(_blocks("python")))
+def test_python_blocks_run(code, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # blocks that write files write them here
+    exec(compile(code, "<doc block>", "exec"), {"__name__": "__doc_block__"})
+
+
+def _modules() -> list[str]:
+    mods = set()
+    for page in PAGES:
+        for m in BLOCK.finditer(page.read_text()):
+            if m.group(1) in ("bash", "sh", "console"):
+                mods.update(re.findall(r"python -m ([\w.]+)", m.group(2)))
+    return sorted(mods)
+
+
+@pytest.mark.parametrize("module", _modules())
+def test_named_commands_have_help(module):
+    out = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "usage" in out.stdout.lower()
+
+
+def test_relative_links_resolve():
+    for page in PAGES:
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", page.read_text()):
+            if "://" in target or target.startswith("mailto:"):
+                continue
+            assert (page.parent / target).exists(), f"{page.name} links to missing {target}"
+
+
+def test_docs_never_point_at_internal_notes():
+    for page in PAGES:
+        assert "FACTS.md" not in page.read_text() and "../shared" not in page.read_text(), page.name
+
+
+def test_documented_config_defaults_are_the_codes():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("config_table", ROOT / "scripts" / "config_table.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    text = (ROOT / "docs" / "environment.md").read_text()
+    a, b = text.index(mod.BEGIN) + len(mod.BEGIN), text.index(mod.END)
+    assert text[a:b].strip() == mod.table().strip(), "run: python scripts/config_table.py --write"
