@@ -27,7 +27,13 @@ from quatsync_env.so3 import weight_matrix
 
 
 class RepeatedEigenvalueWarning(UserWarning):
-    """A weighting matrix ``W_kappa`` has a repeated eigenvalue, against the paper's design condition."""
+    """A weighting matrix ``W_kappa`` has a repeated eigenvalue, against the paper's design condition.
+
+    Issued once per process for each matrix and spectrum (the paper's own gains trigger it; see
+    docs/baselines.md)."""
+
+
+_WARNED: set[tuple[str, tuple[float, ...]]] = set()
 
 
 @dataclass(frozen=True)
@@ -161,7 +167,9 @@ class Gains:
             if ev[0] <= 0:
                 raise ValueError(f"W_{key} is not positive definite (eigenvalues {ev.tolist()})")
             gaps = np.diff(ev)
-            if gaps.min() <= rtol * ev[-1]:
+            key_ev = (key, tuple(np.round(ev, 12).tolist()))
+            if gaps.min() <= rtol * ev[-1] and key_ev not in _WARNED:
+                _WARNED.add(key_ev)  # once per process: the user cannot act on it beyond choosing other gains
                 warnings.warn(
                     f"W_{key} has repeated eigenvalues {np.round(ev, 12).tolist()}: the paper asks for distinct "
                     "ones (its undesired equilibria are then not isolated); the controller still runs",

@@ -265,16 +265,22 @@ def test_gain_validation_errors():
         VelocityFreeController(paper_leader_follower(), gains=DISTINCT_LL)
 
 
-def test_repeated_eigenvalue_warning():
+def test_repeated_eigenvalue_warning(monkeypatch):
+    from baselines import gains as gains_mod
+
+    monkeypatch.setattr(gains_mod, "_WARNED", set())
     a = paper_leaderless().ref_vectors
     with warnings.catch_warnings(record=True) as rec:
         warnings.simplefilter("always")
         Gains.paper("leaderless").validate(a, "leaderless")
         Gains.paper("leader_follower").validate(a, "leader_follower")
+        Gains.paper("leaderless").validate(a, "leaderless")  # shown once per process: nothing new
     msgs = [str(w.message) for w in rec if issubclass(w.category, RepeatedEigenvalueWarning)]
-    assert len(msgs) == 5, msgs  # leaderless: W_rho, W_gamma; leader-follower: W_rho, W_gamma, W_d
+    # leaderless: W_rho and W_gamma (2, 2, 4); leader-follower adds W_rho (1, 1, 2) and W_d (1, 1, 2), its
+    # W_gamma (2, 2, 4) having been shown already
+    assert len(msgs) == 4, msgs
     assert msgs[0].startswith("W_rho has repeated eigenvalues [2.0, 2.0, 4.0]")
-    assert msgs[4].startswith("W_d has repeated eigenvalues [1.0, 1.0, 2.0]")
+    assert msgs[3].startswith("W_d has repeated eigenvalues [1.0, 1.0, 2.0]")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         DISTINCT_LF.validate(a, "leader_follower")  # eigenvalues (1, 2, 3): no warning

@@ -66,3 +66,19 @@ def test_documented_config_defaults_are_the_codes():
     text = (ROOT / "docs" / "environment.md").read_text()
     a, b = text.index(mod.BEGIN) + len(mod.BEGIN), text.index(mod.END)
     assert text[a:b].strip() == mod.table().strip(), "run: python scripts/config_table.py --write"
+
+
+@pytest.mark.slow
+def test_api_reference_builds(tmp_path):
+    """``python -m pdoc -o DIR quatsync_env baselines train`` (the API reference of docs/README.md)."""
+    out = subprocess.run(
+        [sys.executable, "-m", "pdoc", "-o", str(tmp_path), "quatsync_env", "baselines", "train"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=ROOT,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    page = (tmp_path / "quatsync_env" / "config.html").read_text()
+    assert "SyncConfig" in page and "w_precision" in page
+    assert (tmp_path / "train" / "evaluate.html").is_file() and (tmp_path / "baselines" / "differentiated.html").is_file()
