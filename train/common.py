@@ -165,6 +165,17 @@ def read_config_json(run_dir: str | os.PathLike) -> dict[str, Any]:
         return json.load(fh)
 
 
+def resumed_args(args: Any, algo: str, keep: set[str]) -> tuple[Any, SyncConfig]:
+    """``args`` with the settings of the run folder ``args.resume`` (except the fields in ``keep``: budget and
+    bookkeeping), and that run's SyncConfig. Raises if the folder is a run of another algorithm."""
+    meta = read_config_json(args.resume)
+    if meta["algo"] != algo:
+        raise ValueError(f"--resume {args.resume!r} is a {meta['algo']} run, not {algo}")
+    known = {f.name for f in dataclasses.fields(args)}
+    args = dataclasses.replace(args, **{k: v for k, v in meta["args"].items() if k in known and k not in keep})
+    return args, SyncConfig.from_dict(meta["sync_config"])
+
+
 def latest_checkpoint(run_dir: str | os.PathLike) -> tuple[Path, Path | None, int]:
     """The newest ``checkpoints/ckpt_<n>_steps.zip`` of a run folder: (model, vecnormalize or None, n)."""
     ck = Path(run_dir) / "checkpoints"
@@ -178,6 +189,27 @@ def latest_checkpoint(run_dir: str | os.PathLike) -> tuple[Path, Path | None, in
     n, path = max(found)
     vn = ck / f"ckpt_vecnormalize_{n}_steps.pkl"
     return path, (vn if vn.is_file() else None), n
+
+
+# ----------------------------------------------------------------------------------------------
+# frame difference (shared by VecFrameDelta, LoadedPolicy and the RLlib env)
+
+
+def frame_delta_space(space: Any, dt: float) -> Any:
+    """The Box of ``[o_t, (o_t - o_{t-1}) / dt]`` for observations in ``space`` (a Box)."""
+    import gymnasium
+
+    if not dt > 0:
+        raise ValueError(f"dt must be positive, got {dt!r}")
+    span = (space.high - space.low) / dt
+    low = np.concatenate((space.low, -span)).astype(np.float32)
+    high = np.concatenate((space.high, span)).astype(np.float32)
+    return gymnasium.spaces.Box(low, high, dtype=np.float32)
+
+
+def with_frame_delta(obs: NDArray, prev: NDArray, dt: float) -> NDArray:
+    """``[o_t, (o_t - o_{t-1}) / dt]`` along the last axis, float32 (``prev = obs`` gives a zero delta)."""
+    return np.concatenate((obs, (obs - prev) / np.float32(dt)), axis=-1).astype(np.float32)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -353,7 +385,7 @@ class LoadedPolicy:
         if self.frame_diff:
             prev = np.where(self._starts[:, None], flat, self._prev)
             self._prev = flat
-            flat = np.concatenate((flat, (flat - prev) / np.float32(self.config.dt)), axis=-1).astype(np.float32)
+            flat = with_frame_delta(flat, prev, self.config.dt)
         if self.frame_stack > 1:
             f = flat.shape[-1]
             self._stack[:, :-f] = self._stack[:, f:]

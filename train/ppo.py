@@ -12,7 +12,6 @@ gives the measurements behind the defaults.
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 import time
 from dataclasses import dataclass, field
@@ -73,9 +72,6 @@ def _prepare(args, algo: str):
     """Config, run folder, train and eval envs (shared by PPO and SAC)."""
     resumed_from = None
     if args.resume is not None:
-        meta = common.read_config_json(args.resume)
-        if meta["algo"] != algo:
-            raise ValueError(f"--resume {args.resume!r} is a {meta['algo']} run, not {algo}")
         # the resumed run keeps the original settings; only the budget and bookkeeping change
         keep = {
             "total_timesteps",
@@ -87,11 +83,7 @@ def _prepare(args, algo: str):
             "torch_threads",
             "max_minutes",
         }
-        known = {f.name for f in dataclasses.fields(args)}
-        args = dataclasses.replace(args, **{k: v for k, v in meta["args"].items() if k in known and k not in keep})
-        from quatsync_env.config import SyncConfig
-
-        config = SyncConfig.from_dict(meta["sync_config"])
+        args, config = common.resumed_args(args, algo, keep)
         ckpt, vn, n_done = common.latest_checkpoint(args.resume)
         resumed_from = {"run_dir": str(args.resume), "checkpoint": str(ckpt), "timesteps": n_done}
     else:

@@ -35,6 +35,8 @@ from quatsync_env.config import SyncConfig
 from quatsync_env.core import Simulator
 from quatsync_env.parallel_env import observation_space_for
 
+from .common import frame_delta_space, with_frame_delta
+
 
 class QuatSyncVecEnv(VecEnv):
     """SB3 VecEnv with ``n_copies * N`` slots over ``Simulator(config, n_envs=n_copies)``.
@@ -219,14 +221,9 @@ class VecFrameDelta(VecEnvWrapper):
     """
 
     def __init__(self, venv: VecEnv, dt: float) -> None:
-        if not dt > 0:
-            raise ValueError(f"dt must be positive, got {dt!r}")
         space = venv.observation_space
         assert isinstance(space, gymnasium.spaces.Box)
-        span = (space.high - space.low) / dt
-        low = np.concatenate((space.low, -span)).astype(np.float32)
-        high = np.concatenate((space.high, span)).astype(np.float32)
-        super().__init__(venv, observation_space=gymnasium.spaces.Box(low, high, dtype=np.float32))
+        super().__init__(venv, observation_space=frame_delta_space(space, dt))
         self.dt = float(dt)
         self._prev: NDArray | None = None
 
@@ -238,13 +235,11 @@ class VecFrameDelta(VecEnvWrapper):
     def step_wait(self) -> VecEnvStepReturn:
         obs, rew, done, infos = self.venv.step_wait()
         assert self._prev is not None, "reset() first"
-        out = np.concatenate((obs, (obs - self._prev) / self.dt), axis=-1).astype(np.float32)
+        out = with_frame_delta(obs, self._prev, self.dt)
         for k in np.flatnonzero(done):
             term = infos[k].get("terminal_observation")
             if term is not None:
-                infos[k]["terminal_observation"] = np.concatenate((term, (term - self._prev[k]) / self.dt)).astype(
-                    np.float32
-                )
+                infos[k]["terminal_observation"] = with_frame_delta(term, self._prev[k], self.dt)
             out[k, obs.shape[-1] :] = 0.0
         self._prev = obs.copy()
         return out, rew, done, infos
