@@ -1,17 +1,24 @@
 #!/usr/bin/env bash
-# Create .venv (when missing) and install quatsync with its training and development extras.
+# Create .venv (when missing) and install quatsync with its training, development and MARL-library extras.
+# `bash scripts/setup.sh rllib` creates .venv-rllib instead: Ray RLlib pins gymnasium 1.2.x, so it gets a
+# virtual environment of its own (quatsync with the rllib, train and dev extras).
 # torch is pinned by constraints.txt to the CPU build that lies on this machine's disk.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3.11}
 command -v "$PY" >/dev/null 2>&1 || PY=python3
-if [ ! -x .venv/bin/python ]; then
-    "$PY" -m venv .venv
+case "${1:-main}" in
+    main) venv=.venv; extras="train,dev,torchrl,benchmarl" ;;
+    rllib) venv=.venv-rllib; extras="rllib,train,dev" ;;
+    *) echo "usage: $0 [main|rllib]" >&2; exit 2 ;;
+esac
+if [ ! -x "$venv/bin/python" ]; then
+    "$PY" -m venv "$venv"
 fi
-stamp=.venv/.quatsync-installed
+stamp=$venv/.quatsync-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ constraints.txt -nt "$stamp" ]; then
-    .venv/bin/python -m pip install -q --upgrade pip
-    .venv/bin/python -m pip install -q -c constraints.txt torch==2.13.0
-    .venv/bin/python -m pip install -q -c constraints.txt -e ".[train,dev]"
+    "$venv/bin/python" -m pip install -q --upgrade pip
+    "$venv/bin/python" -m pip install -q -c constraints.txt torch==2.13.0
+    "$venv/bin/python" -m pip install -q -c constraints.txt -e ".[$extras]"
     touch "$stamp"
 fi

@@ -1,0 +1,110 @@
+"""Ray RLlib training (the ``rllib`` extra, in .venv-rllib; skipped only when Ray RLlib is not installed)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("ray.rllib")
+import ray  # noqa: E402
+
+from quatsync_env.core import Simulator  # noqa: E402
+from train import rllib  # noqa: E402
+from train.common import make_config  # noqa: E402
+
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
+
+TINY = [
+    "--override",
+    "max_steps=50",
+    "n_agents=3",
+    "graph=path",
+    "--num-envs-per-env-runner",
+    "1",
+    "--train-batch-size",
+    "300",
+    "--minibatch-size",
+    "150",
+    "--num-epochs",
+    "1",
+    "--checkpoint-freq",
+    "300",
+    "--verbose",
+    "0",
+]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def ray_session():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def test_multi_agent_env_follows_the_simulator():
+    """The RLlib env: the Simulator's observations plus the frame difference, per-agent rewards, truncation
+    at the horizon; RLlib's own checker accepts it."""
+    from ray.rllib.utils.pre_checks.env import check_multiagent_environments
+
+    config = make_config("default", ["max_steps=5"])
+    env = rllib.QuatSyncMultiAgentEnv({"sync_config": config.to_dict(), "frame_diff": True})
+    check_multiagent_environments(env)
+    sim = Simulator(config, 1)
+    o_sim = sim.reset(seed=4)[0].astype(np.float32)
+    obs, _ = env.reset(seed=4)
+    d = sim.obs_dim
+    np.testing.assert_array_equal(obs["agent_1"][:d], o_sim[1])
+    np.testing.assert_array_equal(obs["agent_1"][d:], 0.0)
+    assert env.observation_spaces["agent_1"].contains(obs["agent_1"])
+    act = np.full((config.n_agents, 3), 0.3)
+    for k in range(5):
+        obs, rew, term, trunc, _ = env.step({a: act[i] for i, a in enumerate(env.possible_agents)})
+        o_new, r_sim, _, _ = sim.step(act[None])
+        o_new = o_new[0].astype(np.float32)
+        np.testing.assert_allclose(obs["agent_2"][d:], (o_new[2] - o_sim[2]) / np.float32(config.dt), rtol=1e-5)
+        o_sim = o_new
+        assert rew["agent_2"] == pytest.approx(r_sim[0, 2])
+        assert trunc["__all__"] == (k == 4) and not term["__all__"]
+    with pytest.raises(ValueError, match="agent_0"):
+        env.step({"agent_1": act[1]})
+
+
+def test_train_checkpoint_resume_and_policy(tmp_path):
+    """Train in the driver, resume in a new folder on one remote env runner, then load the policy."""
+    run = rllib.main([*TINY, "--total-timesteps", "600", "--num-env-runners", "0", "--runs-root", str(tmp_path)])
+    meta = json.loads((run / "config.json").read_text())
+    assert meta["algo"] == rllib.ALGO and meta["sync_config"]["n_agents"] == 3
+    ckpt, n = rllib.latest_rllib_checkpoint(run)
+    assert n >= 600 and (run / "final").is_dir()
+    with pytest.raises(FileExistsError):
+        rllib.main([*TINY, "--total-timesteps", "300", "--run-dir", str(run)])
+
+    run2 = rllib.main(["--resume", str(run), "--total-timesteps", str(n + 300), "--num-env-runners", "1",
+                       "--runs-root", str(tmp_path), "--verbose", "0"])  # fmt: skip
+    assert run2 != run and (run / "final").is_dir()
+    meta2 = json.loads((run2 / "config.json").read_text())
+    assert meta2["resumed_from"]["timesteps"] == n and meta2["args"]["num_env_runners"] == 1
+    assert rllib.latest_rllib_checkpoint(run2)[1] >= n + 300
+
+    pol = rllib.RLlibPolicy(run2, n_envs=2)
+    sim = Simulator(pol.config, 2)
+    obs = sim.reset(seed=0)
+    pol.reset()
+    a1 = pol.act_batch(obs)
+    assert a1.shape == (2, 3, 3) and np.all(np.abs(a1) <= 1.0)
+    pol.reset()
+    np.testing.assert_array_equal(pol.act_batch(obs), a1)  # deterministic, and reset clears the delta
+    obs2, *_ = sim.step(a1)
+    assert not np.array_equal(pol.act_batch(obs2), a1)
+    with pytest.raises(ValueError, match="shape"):
+        pol.act_batch(obs[:1])
+    summary = rllib.evaluate(run2, episodes=2, seed=5)
+    assert summary["horizon_s"] == pytest.approx(40.0) and len(summary["final_max_edge_deg"]) == 2
+
+
+def test_resume_rejects_another_algo(tmp_path):
+    (tmp_path / "config.json").write_text(json.dumps({"algo": "ppo", "args": {}, "sync_config": {}}))
+    with pytest.raises(ValueError, match="is a ppo run"):
+        rllib.main(["--resume", str(tmp_path)])

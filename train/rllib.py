@@ -1,0 +1,436 @@
+"""Ray RLlib PPO (new API stack) with one shared policy over every agent, on any scenario.
+
+``python -m train.rllib --help``. Needs the ``rllib`` extra, which pins gymnasium 1.2.x, so it lives in its
+own virtual environment (``scripts/setup.sh`` makes ``.venv-rllib``); see docs/libraries.md.
+
+- ``--num-env-runners K`` samples with K Ray actors (0 = sample in the driver process); each runner steps
+  ``--num-envs-per-env-runner`` copies of the environment. ``--address`` joins an existing Ray cluster
+  (``ray start --head`` on one machine, ``ray start --address=HEAD:6379`` on the others); without it
+  Ray starts locally.
+- The run folder is the one of :mod:`train.common` (never overwritten): ``config.json``,
+  ``checkpoints/ckpt_<n>_steps/`` (RLlib algorithm checkpoints, n = agent-steps), ``final/`` and
+  ``timing.txt``. ``--resume RUN`` continues from RUN's latest checkpoint in a new folder, with RUN's
+  settings (only the budget, runner count and address may change).
+- Timesteps count agent-steps, as in :mod:`train.ppo`. Observations get the frame difference
+  ``(o_t - o_{t-1}) / dt`` like ``train.ppo --frame-diff`` (the default).
+
+:class:`RLlibPolicy` loads a run's policy (no Ray cluster needed) with ``reset()`` /
+``act_batch(obs (B, N, obs_dim)) -> (B, N, 3)``, the interface of :func:`train.compare.rollout`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium
+import numpy as np
+from numpy.typing import NDArray
+
+try:
+    from ray.rllib.env.multi_agent_env import MultiAgentEnv
+except ImportError as e:  # pragma: no cover - depends on the venv
+    raise ImportError(
+        "train.rllib needs Ray RLlib, which pins gymnasium 1.2.x: use the .venv-rllib that scripts/setup.sh "
+        "creates, or `pip install -c constraints.txt -e '.[rllib]'` in a venv of its own"
+    ) from e
+
+from quatsync_env.config import SyncConfig
+from quatsync_env.core import Simulator, agent_name
+from quatsync_env.parallel_env import observation_space_for
+
+from . import common
+
+ALGO = "rllib_ppo"
+POLICY_ID = "shared"
+
+
+@dataclass
+class Args:
+    scenario: str = field(default="default", metadata={"help": "scenario name (quatsync_env.scenarios)"})
+    override: list[str] = field(
+        default_factory=list, metadata={"help": "SyncConfig overrides key=value (JSON values), e.g. max_steps=1000"}
+    )
+    total_timesteps: int = field(default=2_000_000, metadata={"help": "agent-steps (agents x control periods)"})
+    num_env_runners: int = field(default=2, metadata={"help": "Ray env-runner actors (0 = sample in the driver)"})
+    num_envs_per_env_runner: int = field(default=4, metadata={"help": "environment copies per env runner"})
+    address: str | None = field(
+        default=None, metadata={"help": "Ray cluster address (e.g. 'auto' or HEAD:6379); default: start Ray locally"}
+    )
+    seed: int = field(default=1, metadata={"help": "seed of RLlib, torch and the environments"})
+    frame_diff: bool = field(default=True, metadata={"help": "append (o_t - o_{t-1}) / dt to each observation"})
+    train_batch_size: int = field(
+        default=10_240, metadata={"help": "agent-steps per PPO iteration (train.ppo: n_steps x slots = 10,240)"}
+    )
+    minibatch_size: int = field(default=1024, metadata={"help": "minibatch size [agent-steps]"})
+    num_epochs: int = field(default=5, metadata={"help": "PPO epochs per iteration"})
+    learning_rate: float = field(default=1e-4, metadata={"help": "Adam learning rate"})
+    gamma: float = field(default=0.99, metadata={"help": "discount per control period"})
+    gae_lambda: float = field(default=0.95, metadata={"help": "GAE lambda"})
+    clip_range: float = field(default=0.2, metadata={"help": "PPO clip range"})
+    ent_coef: float = field(default=0.0, metadata={"help": "entropy bonus"})
+    net_arch: list[str] = field(default_factory=lambda: ["128", "128"], metadata={"help": "hidden layer sizes"})
+    checkpoint_freq: int = field(default=500_000, metadata={"help": "checkpoint every this many agent-steps"})
+    run_dir: str | None = field(default=None, metadata={"help": "explicit run folder (must not exist)"})
+    runs_root: str = field(default="runs", metadata={"help": "parent of auto-named run folders"})
+    resume: str | None = field(default=None, metadata={"help": "run folder to continue from its latest checkpoint"})
+    max_minutes: float = field(default=0.0, metadata={"help": "stop training after this wall time (0 = no limit)"})
+    eval_episodes: int = field(
+        default=0, metadata={"help": "at the end, evaluate the final policy on this many full-length episodes"}
+    )
+    torch_threads: int = field(default=1, metadata={"help": "torch.set_num_threads in the driver (learner)"})
+    verbose: int = field(default=1, metadata={"help": "0: quiet, 1: one line per iteration"})
+
+
+# ----------------------------------------------------------------------------------------------
+# the environment as an RLlib MultiAgentEnv
+
+
+class QuatSyncMultiAgentEnv(MultiAgentEnv):
+    """The RLlib ``MultiAgentEnv`` over one :class:`Simulator` copy (``env_config``: ``sync_config``, a
+    ``SyncConfig.to_dict()``, and ``frame_diff``).
+
+    Agents ``agent_0 ... agent_{N-1}``; observations float32 (with the frame difference when
+    ``frame_diff``), actions ``Box(-1, 1, (3,))``; truncation after ``config.horizon`` control periods,
+    never termination (as the PettingZoo env).
+    """
+
+    def __init__(self, env_config: dict[str, Any] | None = None):
+        super().__init__()
+        env_config = dict(env_config or {})
+        cfg = env_config.get("sync_config")
+        self.config = SyncConfig.from_dict(cfg) if isinstance(cfg, dict) else (cfg or SyncConfig())
+        self.frame_diff = bool(env_config.get("frame_diff", True))
+        self.sim = Simulator(self.config, n_envs=1)
+        base = observation_space_for(self.sim)
+        space = common.frame_delta_space(base, self.config.dt) if self.frame_diff else base
+        self.possible_agents = [agent_name(i) for i in range(self.config.n_agents)]
+        self.agents = list(self.possible_agents)
+        self.observation_spaces = dict.fromkeys(self.possible_agents, space)
+        self.action_spaces = dict.fromkeys(
+            self.possible_agents, gymnasium.spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
+        )
+        self._prev: NDArray | None = None
+
+    def _obs(self, obs: NDArray) -> dict[str, NDArray]:
+        o = obs[0].astype(np.float32)
+        if self.frame_diff:
+            prev = o if self._prev is None else self._prev
+            self._prev = o
+            o = common.with_frame_delta(o, prev, self.config.dt)
+        return dict(zip(self.possible_agents, o, strict=True))
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        obs = self.sim.reset(seed=seed, options=options)
+        self._prev = None
+        self.agents = list(self.possible_agents)
+        return self._obs(obs), {}
+
+    def step(self, action_dict: dict[str, Any]):
+        missing = [a for a in self.possible_agents if a not in action_dict]
+        if missing:
+            raise ValueError(f"actions missing for agent(s) {missing}")
+        act = np.stack([np.asarray(action_dict[a], dtype=np.float64) for a in self.possible_agents])[None]
+        obs, reward, truncated, _info = self.sim.step(act)
+        trunc = bool(truncated[0])
+        observations = self._obs(obs)
+        rewards = dict(zip(self.possible_agents, reward[0].tolist(), strict=True))
+        terminateds = {"__all__": False}
+        truncateds = {"__all__": trunc}
+        return observations, rewards, terminateds, truncateds, {}
+
+
+# ----------------------------------------------------------------------------------------------
+# algorithm
+
+
+def build_algo_config(args: Args, config: SyncConfig):
+    """The ``PPOConfig``: one RLModule ``shared`` that every agent maps to (parameter sharing)."""
+    from ray.rllib.algorithms.ppo import PPOConfig
+    from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
+    from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+
+    if args.num_env_runners < 0 or args.num_envs_per_env_runner < 1:
+        raise ValueError(
+            f"need num_env_runners >= 0 and num_envs_per_env_runner >= 1, got {args.num_env_runners} and "
+            f"{args.num_envs_per_env_runner}"
+        )
+    hidden = [int(x) for x in args.net_arch]
+    return (
+        PPOConfig()
+        .environment(
+            QuatSyncMultiAgentEnv,
+            env_config={"sync_config": config.to_dict(), "frame_diff": args.frame_diff},
+        )
+        .env_runners(
+            num_env_runners=args.num_env_runners,
+            num_envs_per_env_runner=args.num_envs_per_env_runner,
+            num_cpus_per_env_runner=1,
+        )
+        .multi_agent(policies={POLICY_ID}, policy_mapping_fn=_map_to_shared, count_steps_by="agent_steps")
+        .rl_module(
+            rl_module_spec=MultiRLModuleSpec(
+                rl_module_specs={
+                    POLICY_ID: RLModuleSpec(model_config={"fcnet_hiddens": hidden, "fcnet_activation": "tanh"})
+                }
+            )
+        )
+        .training(
+            train_batch_size_per_learner=args.train_batch_size,
+            minibatch_size=args.minibatch_size,
+            num_epochs=args.num_epochs,
+            lr=args.learning_rate,
+            gamma=args.gamma,
+            lambda_=args.gae_lambda,
+            clip_param=args.clip_range,
+            entropy_coeff=args.ent_coef,
+        )
+        .debugging(seed=args.seed)
+    )
+
+
+def _map_to_shared(agent_id: Any, episode: Any = None, **kwargs: Any) -> str:
+    return POLICY_ID
+
+
+def _ray_init(address: str | None) -> None:
+    import ray
+
+    if ray.is_initialized():
+        return
+    if address:
+        ray.init(address=address)
+    else:
+        ray.init(include_dashboard=False, log_to_driver=False)
+
+
+def latest_rllib_checkpoint(run_dir: str | os.PathLike) -> tuple[Path, int]:
+    """The newest ``checkpoints/ckpt_<n>_steps/`` folder of a run: (path, n)."""
+    ck = Path(run_dir) / "checkpoints"
+    found = []
+    for p in ck.glob("ckpt_*_steps") if ck.is_dir() else []:
+        m = re.fullmatch(r"ckpt_(\d+)_steps", p.name)
+        if m and p.is_dir():
+            found.append((int(m.group(1)), p))
+    if not found:
+        raise ValueError(f"no checkpoint in {str(ck)!r}; nothing to resume")
+    n, path = max(found)
+    return path, n
+
+
+def _agent_steps(result: dict[str, Any]) -> int:
+    """Agent-steps sampled so far, from an ``Algorithm.train()`` result."""
+    from ray.rllib.utils.metrics import ENV_RUNNER_RESULTS, NUM_AGENT_STEPS_SAMPLED_LIFETIME
+
+    v = result[ENV_RUNNER_RESULTS][NUM_AGENT_STEPS_SAMPLED_LIFETIME]
+    return int(sum(v.values()) if isinstance(v, dict) else v)
+
+
+def _versions() -> dict[str, str]:
+    import ray
+    import torch
+
+    return {"ray": ray.__version__, "torch": torch.__version__}
+
+
+def _prepare(args: Args) -> tuple[Args, SyncConfig, Path, Path | None, int]:
+    ckpt, n_done = None, 0
+    resumed_from = None
+    if args.resume is not None:
+        keep = {
+            "total_timesteps",
+            "num_env_runners",
+            "address",
+            "run_dir",
+            "runs_root",
+            "resume",
+            "max_minutes",
+            "eval_episodes",
+            "torch_threads",
+            "verbose",
+        }
+        args, config = common.resumed_args(args, ALGO, keep)
+        ckpt, n_done = latest_rllib_checkpoint(args.resume)
+        resumed_from = {"run_dir": str(args.resume), "checkpoint": str(ckpt), "timesteps": n_done}
+    else:
+        config = common.make_config(args.scenario, args.override)
+    run_dir = common.new_run_dir(args.runs_root, ALGO, args.scenario, args.seed, args.run_dir)
+    payload = {
+        "algo": ALGO,
+        "args": dataclasses.asdict(args),
+        "sync_config": config.to_dict(),
+        "versions": _versions(),
+        "resumed_from": resumed_from,
+    }
+    with open(run_dir / "config.json", "x") as fh:  # "x": never overwrite
+        json.dump(payload, fh, indent=2)
+    return args, config, run_dir, ckpt, n_done
+
+
+def train(args: Args) -> Path:
+    """Train; returns the run folder."""
+    t0 = time.time()
+    args, config, run_dir, ckpt, steps_before = _prepare(args)
+    common.set_torch_threads(args.torch_threads)
+    _ray_init(args.address)
+    algo = build_algo_config(args, config).build_algo()
+    if ckpt is not None:
+        algo.restore_from_path(str(ckpt))
+    deadline = t0 + 60.0 * args.max_minutes if args.max_minutes > 0 else float("inf")
+    # lifetime counters restart in a new process; count this run's steps ourselves
+    done = steps_before
+    base = None
+    next_ckpt = (steps_before // args.checkpoint_freq + 1) * args.checkpoint_freq if args.checkpoint_freq > 0 else None
+    it = 0
+    with open(run_dir / "progress.csv", "x") as log:
+        log.write("iteration,agent_steps,wall_s,episode_return_mean,agent_steps_per_s\n")
+        while done < args.total_timesteps and time.time() < deadline:
+            t_it = time.time()
+            result = algo.train()
+            it += 1
+            life = _agent_steps(result)
+            if base is None:
+                # restore_from_path may bring the old run's lifetime counters back: use the first delta
+                base = life - _iteration_agent_steps(result)
+            done = steps_before + life - base
+            from ray.rllib.utils.metrics import ENV_RUNNER_RESULTS, EPISODE_RETURN_MEAN
+
+            ret = result.get(ENV_RUNNER_RESULTS, {}).get(EPISODE_RETURN_MEAN, float("nan"))
+            rate = _iteration_agent_steps(result) / max(time.time() - t_it, 1e-9)
+            log.write(f"{it},{done},{time.time() - t0:.1f},{ret},{rate:.0f}\n")
+            log.flush()
+            if args.verbose:
+                print(f"[rllib] it {it}: {done} agent-steps, return {ret:.3f}, {rate:.0f} agent-steps/s", flush=True)
+            if next_ckpt is not None and done >= next_ckpt:
+                algo.save_to_path(str(run_dir / "checkpoints" / f"ckpt_{done}_steps"))
+                next_ckpt = (done // args.checkpoint_freq + 1) * args.checkpoint_freq
+    algo.save_to_path(str(run_dir / "checkpoints" / f"ckpt_{done}_steps"))
+    algo.save_to_path(str(run_dir / "final"))
+    wall = time.time() - t0
+    n = done - steps_before
+    with open(run_dir / "timing.txt", "x") as fh:
+        fh.write(f"wall_s {wall:.1f}\nagent_steps {n}\nagent_steps_per_s {n / max(wall, 1e-9):.0f}\n")
+    algo.stop()
+    print(f"[rllib] run folder: {run_dir} ({n} agent-steps in {wall:.0f} s)")
+    if args.eval_episodes > 0:
+        evaluate(run_dir, args.eval_episodes, seed=args.seed + 1_000_003)
+    return run_dir
+
+
+def _iteration_agent_steps(result: dict[str, Any]) -> int:
+    from ray.rllib.utils.metrics import ENV_RUNNER_RESULTS, NUM_AGENT_STEPS_SAMPLED
+
+    v = result[ENV_RUNNER_RESULTS][NUM_AGENT_STEPS_SAMPLED]
+    return int(sum(v.values()) if isinstance(v, dict) else v)
+
+
+# ----------------------------------------------------------------------------------------------
+# loading a trained policy for batched evaluation
+
+
+class RLlibPolicy:
+    """A trained :mod:`train.rllib` policy from a run folder, acting on raw simulator observations.
+
+    ``act_batch(obs (B, N, obs_dim)) -> (B, N, 3)``: the Gaussian mean of the shared RLModule, clipped
+    to [-1, 1], with the run's frame difference applied per copy (zero delta after ``reset``).
+    ``which="final"`` (the end of training) or ``"latest"`` (the newest checkpoint); ``"final"`` falls
+    back to the newest checkpoint when the run was interrupted. Loads only the RLModule (torch), no Ray
+    cluster.
+    """
+
+    def __init__(self, run_dir: str | os.PathLike, which: str = "final", n_envs: int = 1, n_agents: int | None = None):
+        if which not in ("final", "latest"):
+            raise ValueError(f"which must be 'final' or 'latest', got {which!r}")
+        self.run_dir = Path(run_dir)
+        self.meta = common.read_config_json(self.run_dir)
+        if self.meta["algo"] != ALGO:
+            raise ValueError(f"{str(run_dir)!r} is a {self.meta['algo']} run, not {ALGO}")
+        self.algo = ALGO
+        self.config = SyncConfig.from_dict(self.meta["sync_config"])
+        self.frame_diff = bool(self.meta["args"].get("frame_diff", True))
+        self.n_agents = self.config.n_agents if n_agents is None else int(n_agents)
+        self.n_envs = int(n_envs)
+        final = self.run_dir / "final"
+        ckpt = final if which == "final" and final.is_dir() else latest_rllib_checkpoint(self.run_dir)[0]
+        self.model_path = ckpt
+        from ray.rllib.core import COMPONENT_LEARNER, COMPONENT_LEARNER_GROUP, COMPONENT_RL_MODULE
+        from ray.rllib.core.rl_module.rl_module import RLModule
+
+        module_dir = ckpt / COMPONENT_LEARNER_GROUP / COMPONENT_LEARNER / COMPONENT_RL_MODULE / POLICY_ID
+        if not module_dir.is_dir():
+            raise ValueError(f"{str(ckpt)!r} holds no RLModule {POLICY_ID!r} ({module_dir} is missing)")
+        self.module = RLModule.from_checkpoint(str(module_dir))
+        self.obs_dim = Simulator(self.config, 1).obs_dim
+        self.reset()
+
+    def reset(self, env_indices: NDArray | None = None) -> None:
+        """Start new episodes (all copies by default): the next frame difference is zero."""
+        if env_indices is None or not hasattr(self, "_starts"):
+            self._prev = np.zeros((self.n_envs, self.n_agents, self.obs_dim), dtype=np.float32)
+            self._starts = np.ones(self.n_envs, dtype=bool)
+        else:
+            self._starts[np.asarray(env_indices)] = True
+
+    def act_batch(self, obs: NDArray) -> NDArray:
+        """(B, N, obs_dim) raw observations -> (B, N, 3) actions in [-1, 1]."""
+        import torch
+        from ray.rllib.core.columns import Columns
+
+        B, N, d = obs.shape
+        if B != self.n_envs or N != self.n_agents or d != self.obs_dim:
+            raise ValueError(f"obs must have shape ({self.n_envs}, {self.n_agents}, {self.obs_dim}), got {obs.shape}")
+        x = obs.astype(np.float32)
+        if self.frame_diff:
+            prev = np.where(self._starts[:, None, None], x, self._prev)
+            self._prev = x
+            x = common.with_frame_delta(x, prev, self.config.dt)
+        self._starts[:] = False
+        with torch.no_grad():
+            out = self.module.forward_inference({Columns.OBS: torch.from_numpy(x.reshape(B * N, -1))})
+        mean = out[Columns.ACTION_DIST_INPUTS][:, :3].numpy()  # diagonal Gaussian: [mean, log_std]
+        return np.clip(mean, -1.0, 1.0).reshape(B, N, 3).astype(np.float64)
+
+
+def evaluate(run_dir: str | os.PathLike, episodes: int, seed: int, which: str = "final") -> dict[str, Any]:
+    """Roll the run's policy out on ``episodes`` full-length episodes of its scenario (40 s unless the
+    horizon is overridden at evaluation: the run's ``max_steps`` override is dropped); writes ``eval.json``."""
+    from .compare import rollout
+
+    common.set_torch_threads(1)  # one thread is several times faster at these batch sizes
+    pol = RLlibPolicy(run_dir, which=which, n_envs=episodes)
+    config = pol.config.replace(max_steps=None)
+    res = rollout(pol, config, episodes, seed)
+    t1 = res["time_to_1deg_s"]
+    summary = {
+        "checkpoint": str(pol.model_path),
+        "episodes": episodes,
+        "seed": seed,
+        "horizon_s": config.horizon * config.dt,
+        "return_mean": float(res["return"].mean()),
+        "final_max_edge_deg_mean": float(res["final_max_edge_deg"].mean()),
+        "final_max_edge_deg": res["final_max_edge_deg"].tolist(),
+        "reached_1deg": int(np.isfinite(t1).sum()),
+    }
+    with open(Path(run_dir) / f"eval_{which}_{episodes}x_seed{seed}.json", "x") as fh:
+        json.dump(summary, fh, indent=2)
+    print(
+        f"[rllib] eval {which}: return {summary['return_mean']:.3f}, final max edge "
+        f"{summary['final_max_edge_deg_mean']:.2f} deg, reached 1 deg {summary['reached_1deg']}/{episodes}"
+    )
+    return summary
+
+
+def main(argv: list[str] | None = None) -> Path:
+    args = common.parse_args(Args, argv, __doc__.splitlines()[0])
+    return train(args)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
