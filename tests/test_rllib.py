@@ -100,8 +100,11 @@ def test_train_checkpoint_resume_and_policy(tmp_path):
     assert not np.array_equal(pol.act_batch(obs2), a1)
     with pytest.raises(ValueError, match="shape"):
         pol.act_batch(obs[:1])
-    summary = rllib.evaluate(run2, episodes=2, seed=5)
-    assert summary["horizon_s"] == pytest.approx(40.0) and len(summary["final_max_edge_deg"]) == 2
+    rows = rllib.evaluate(run2, episodes=2, seed=5)
+    assert [r["episodes"] for r in rows] == [2, 2, 2] and rows[0]["score"] == pytest.approx(1.0)
+    assert (run2 / "eval_final_2x_seed5.md").is_file()
+    with pytest.raises(FileExistsError):
+        rllib.main(["--evaluate", str(run2), "--eval-episodes", "2", "--eval-seed", "5"])
 
 
 def test_resume_rejects_another_algo(tmp_path):

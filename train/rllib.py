@@ -35,6 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 try:
+    from ray.rllib.algorithms.ppo.torch.default_ppo_torch_rl_module import DefaultPPOTorchRLModule
     from ray.rllib.env.multi_agent_env import MultiAgentEnv
 except ImportError as e:  # pragma: no cover - depends on the venv
     raise ImportError(
@@ -60,7 +61,7 @@ class Args:
     )
     total_timesteps: int = field(default=2_000_000, metadata={"help": "agent-steps (agents x control periods)"})
     num_env_runners: int = field(default=2, metadata={"help": "Ray env-runner actors (0 = sample in the driver)"})
-    num_envs_per_env_runner: int = field(default=4, metadata={"help": "environment copies per env runner"})
+    num_envs_per_env_runner: int = field(default=16, metadata={"help": "environment copies per env runner"})
     address: str | None = field(
         default=None, metadata={"help": "Ray cluster address (e.g. 'auto' or HEAD:6379); default: start Ray locally"}
     )
@@ -76,6 +77,9 @@ class Args:
     gae_lambda: float = field(default=0.95, metadata={"help": "GAE lambda"})
     clip_range: float = field(default=0.2, metadata={"help": "PPO clip range"})
     ent_coef: float = field(default=0.0, metadata={"help": "entropy bonus"})
+    log_std_init: float = field(
+        default=-1.5, metadata={"help": "initial log std of the state-independent Gaussian std (as train.ppo)"}
+    )
     net_arch: list[str] = field(default_factory=lambda: ["128", "128"], metadata={"help": "hidden layer sizes"})
     checkpoint_freq: int = field(default=500_000, metadata={"help": "checkpoint every this many agent-steps"})
     run_dir: str | None = field(default=None, metadata={"help": "explicit run folder (must not exist)"})
@@ -84,6 +88,12 @@ class Args:
     max_minutes: float = field(default=0.0, metadata={"help": "stop training after this wall time (0 = no limit)"})
     eval_episodes: int = field(
         default=0, metadata={"help": "at the end, evaluate the final policy on this many full-length episodes"}
+    )
+    eval_seed: int = field(
+        default=12345, metadata={"help": "seed of the evaluation's initial conditions (train.compare's default)"}
+    )
+    evaluate: str | None = field(
+        default=None, metadata={"help": "only evaluate this run folder (--eval-episodes, default 20), no training"}
     )
     torch_threads: int = field(default=1, metadata={"help": "torch.set_num_threads in the driver (learner)"})
     verbose: int = field(default=1, metadata={"help": "0: quiet, 1: one line per iteration"})
@@ -147,6 +157,21 @@ class QuatSyncMultiAgentEnv(MultiAgentEnv):
         return observations, rewards, terminateds, truncateds, {}
 
 
+class SharedPPOModule(DefaultPPOTorchRLModule):
+    """RLlib's default PPO module with a state-independent log std (``free_log_std``) starting at
+    ``model_config["log_std_init"]``, like SB3's ``MlpPolicy`` (RLlib's default starts at std 1, which
+    saturates the [-1, 1] torques most of the time)."""
+
+    def setup(self):
+        super().setup()
+        init = self.model_config.get("log_std_init") if isinstance(self.model_config, dict) else None
+        if init is not None:
+            import torch
+
+            with torch.no_grad():
+                self.pi.log_std.fill_(float(init))
+
+
 # ----------------------------------------------------------------------------------------------
 # algorithm
 
@@ -178,7 +203,15 @@ def build_algo_config(args: Args, config: SyncConfig):
         .rl_module(
             rl_module_spec=MultiRLModuleSpec(
                 rl_module_specs={
-                    POLICY_ID: RLModuleSpec(model_config={"fcnet_hiddens": hidden, "fcnet_activation": "tanh"})
+                    POLICY_ID: RLModuleSpec(
+                        module_class=SharedPPOModule,
+                        model_config={
+                            "fcnet_hiddens": hidden,
+                            "fcnet_activation": "tanh",
+                            "free_log_std": True,
+                            "log_std_init": args.log_std_init,
+                        },
+                    )
                 }
             )
         )
@@ -191,6 +224,12 @@ def build_algo_config(args: Args, config: SyncConfig):
             lambda_=args.gae_lambda,
             clip_param=args.clip_range,
             entropy_coeff=args.ent_coef,
+            # as SB3's PPO (train.ppo): no KL penalty beside the clipped objective, value loss weight 0.5,
+            # gradient norm clipped at 0.5
+            use_kl_loss=False,
+            vf_loss_coeff=0.5,
+            grad_clip=0.5,
+            grad_clip_by="global_norm",
         )
         .debugging(seed=args.seed)
     )
@@ -253,6 +292,8 @@ def _prepare(args: Args) -> tuple[Args, SyncConfig, Path, Path | None, int]:
             "resume",
             "max_minutes",
             "eval_episodes",
+            "eval_seed",
+            "evaluate",
             "torch_threads",
             "verbose",
         }
@@ -320,7 +361,7 @@ def train(args: Args) -> Path:
     algo.stop()
     print(f"[rllib] run folder: {run_dir} ({n} agent-steps in {wall:.0f} s)")
     if args.eval_episodes > 0:
-        evaluate(run_dir, args.eval_episodes, seed=args.seed + 1_000_003)
+        evaluate(run_dir, args.eval_episodes, seed=args.eval_seed)
     return run_dir
 
 
@@ -398,37 +439,34 @@ class RLlibPolicy:
         return np.clip(mean, -1.0, 1.0).reshape(B, N, 3).astype(np.float64)
 
 
-def evaluate(run_dir: str | os.PathLike, episodes: int, seed: int, which: str = "final") -> dict[str, Any]:
-    """Roll the run's policy out on ``episodes`` full-length episodes of its scenario (40 s unless the
-    horizon is overridden at evaluation: the run's ``max_steps`` override is dropped); writes ``eval.json``."""
-    from .compare import rollout
+def evaluate(run_dir: str | os.PathLike, episodes: int, seed: int, which: str = "final") -> list[dict[str, Any]]:
+    """The run's policy, the paper's controller and zero torque on the same ``episodes`` full-length
+    episodes (40 s unless the scenario says otherwise: the run's ``max_steps`` override is dropped), with
+    the metrics of :mod:`train.compare`. Prints its table; writes ``eval_<which>_<episodes>x_seed<seed>.md``
+    and ``.json`` into the run folder (never overwritten)."""
+    from .compare import _baseline_policies, markdown_table, rollout, summarize
 
     common.set_torch_threads(1)  # one thread is several times faster at these batch sizes
     pol = RLlibPolicy(run_dir, which=which, n_envs=episodes)
     config = pol.config.replace(max_steps=None)
-    res = rollout(pol, config, episodes, seed)
-    t1 = res["time_to_1deg_s"]
-    summary = {
-        "checkpoint": str(pol.model_path),
-        "episodes": episodes,
-        "seed": seed,
-        "horizon_s": config.horizon * config.dt,
-        "return_mean": float(res["return"].mean()),
-        "final_max_edge_deg_mean": float(res["final_max_edge_deg"].mean()),
-        "final_max_edge_deg": res["final_max_edge_deg"].tolist(),
-        "reached_1deg": int(np.isfinite(t1).sum()),
-    }
-    with open(Path(run_dir) / f"eval_{which}_{episodes}x_seed{seed}.json", "x") as fh:
-        json.dump(summary, fh, indent=2)
-    print(
-        f"[rllib] eval {which}: return {summary['return_mean']:.3f}, final max edge "
-        f"{summary['final_max_edge_deg_mean']:.2f} deg, reached 1 deg {summary['reached_1deg']}/{episodes}"
-    )
-    return summary
+    results = {name: rollout(p, cfg, episodes, seed) for name, (p, cfg) in _baseline_policies(config, episodes).items()}
+    results[f"{pol.run_dir.name} [{pol.model_path.name}]"] = rollout(pol, config, episodes, seed)
+    rows = summarize(results)
+    stem = Path(run_dir) / f"eval_{which}_{episodes}x_seed{seed}"
+    table = markdown_table(rows)
+    with open(stem.with_suffix(".md"), "x") as fh:
+        fh.write(f"{episodes} episodes of {config.horizon * config.dt:g} s, seed {seed}, {pol.model_path}\n\n{table}\n")
+    with open(stem.with_suffix(".json"), "x") as fh:
+        json.dump({"checkpoint": str(pol.model_path), "episodes": episodes, "seed": seed, "rows": rows}, fh, indent=2)
+    print(table)
+    return rows
 
 
 def main(argv: list[str] | None = None) -> Path:
     args = common.parse_args(Args, argv, __doc__.splitlines()[0])
+    if args.evaluate is not None:
+        evaluate(args.evaluate, args.eval_episodes or 20, seed=args.eval_seed)
+        return Path(args.evaluate)
     return train(args)
 
 
