@@ -247,7 +247,8 @@ def _ray_init(address: str | None) -> None:
     if address:
         ray.init(address=address)
     else:
-        ray.init(include_dashboard=False, log_to_driver=False)
+        # "local": always a new local instance (never a cluster that a stale address file points to)
+        ray.init(address="local", include_dashboard=False, log_to_driver=False)
 
 
 def latest_rllib_checkpoint(run_dir: str | os.PathLike) -> tuple[Path, int]:
