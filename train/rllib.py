@@ -353,7 +353,9 @@ def train(args: Args) -> Path:
             if next_ckpt is not None and done >= next_ckpt:
                 algo.save_to_path(str(run_dir / "checkpoints" / f"ckpt_{done}_steps"))
                 next_ckpt = (done // args.checkpoint_freq + 1) * args.checkpoint_freq
-    algo.save_to_path(str(run_dir / "checkpoints" / f"ckpt_{done}_steps"))
+    last = run_dir / "checkpoints" / f"ckpt_{done}_steps"
+    if not last.exists():  # not saved by the periodic checkpoint of the last iteration
+        algo.save_to_path(str(last))
     algo.save_to_path(str(run_dir / "final"))
     wall = time.time() - t0
     n = done - steps_before
