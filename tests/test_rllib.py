@@ -88,7 +88,11 @@ def test_train_checkpoint_resume_and_policy(tmp_path):
     assert meta2["resumed_from"]["timesteps"] == n and meta2["args"]["num_env_runners"] == 1
     assert rllib.latest_rllib_checkpoint(run2)[1] >= n + 300
 
+    assert rllib.RLlibPolicy(run2, which="latest").model_path == rllib.latest_rllib_checkpoint(run2)[0]
+    with pytest.raises(ValueError, match="'worst'"):
+        rllib.RLlibPolicy(run2, which="worst")
     pol = rllib.RLlibPolicy(run2, n_envs=2)
+    assert pol.model_path == run2 / "final"
     sim = Simulator(pol.config, 2)
     obs = sim.reset(seed=0)
     pol.reset()

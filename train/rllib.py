@@ -385,13 +385,15 @@ class RLlibPolicy:
     ``act_batch(obs (B, N, obs_dim)) -> (B, N, 3)``: the Gaussian mean of the shared RLModule, clipped
     to [-1, 1], with the run's frame difference applied per copy (zero delta after ``reset``).
     ``which="final"`` (the end of training) or ``"latest"`` (the newest checkpoint); ``"final"`` falls
-    back to the newest checkpoint when the run was interrupted. Loads only the RLModule (torch), no Ray
-    cluster.
+    back to the newest checkpoint when the run was interrupted. ``"best"`` (``train.compare``'s default)
+    means ``"final"``: RLlib runs have no periodic evaluation to pick a best model from. The attributes
+    ``frame_stack``, ``recurrent`` and ``action_scale`` mirror :class:`train.common.LoadedPolicy`'s.
+    Loads only the RLModule (torch), no Ray cluster.
     """
 
     def __init__(self, run_dir: str | os.PathLike, which: str = "final", n_envs: int = 1, n_agents: int | None = None):
-        if which not in ("final", "latest"):
-            raise ValueError(f"which must be 'final' or 'latest', got {which!r}")
+        if which not in ("final", "latest", "best"):
+            raise ValueError(f"which must be 'final', 'latest' or 'best', got {which!r}")
         self.run_dir = Path(run_dir)
         self.meta = common.read_config_json(self.run_dir)
         if self.meta["algo"] != ALGO:
@@ -399,10 +401,11 @@ class RLlibPolicy:
         self.algo = ALGO
         self.config = SyncConfig.from_dict(self.meta["sync_config"])
         self.frame_diff = bool(self.meta["args"].get("frame_diff", True))
+        self.frame_stack, self.recurrent, self.action_scale = 1, False, 1.0
         self.n_agents = self.config.n_agents if n_agents is None else int(n_agents)
         self.n_envs = int(n_envs)
         final = self.run_dir / "final"
-        ckpt = final if which == "final" and final.is_dir() else latest_rllib_checkpoint(self.run_dir)[0]
+        ckpt = final if which != "latest" and final.is_dir() else latest_rllib_checkpoint(self.run_dir)[0]
         self.model_path = ckpt
         from ray.rllib.core import COMPONENT_LEARNER, COMPONENT_LEARNER_GROUP, COMPONENT_RL_MODULE
         from ray.rllib.core.rl_module.rl_module import RLModule
