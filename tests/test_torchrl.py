@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torchrl") and pytest.importorskip("torch")
+pytest.importorskip("torchrl")
+import torch  # noqa: E402
 
 import quatsync_env as qs  # noqa: E402
 from train import torchrl_mappo  # noqa: E402
