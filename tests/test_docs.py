@@ -39,7 +39,9 @@ def _modules() -> list[str]:
 
 @pytest.mark.parametrize("module", _modules())
 def test_named_commands_have_help(module):
-    out = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    out = subprocess.run(
+        [sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=120, cwd=ROOT
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     assert "usage" in out.stdout.lower()
 
@@ -81,4 +83,6 @@ def test_api_reference_builds(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     page = (tmp_path / "quatsync_env" / "config.html").read_text()
     assert "SyncConfig" in page and "w_precision" in page
-    assert (tmp_path / "train" / "evaluate.html").is_file() and (tmp_path / "baselines" / "differentiated.html").is_file()
+    assert (tmp_path / "train" / "evaluate.html").is_file() and (
+        tmp_path / "baselines" / "differentiated.html"
+    ).is_file()
