@@ -85,3 +85,10 @@ def test_end_to_end_without_models(tmp_path):
     assert list(tables) == ["default n_agents=3 max_steps=20"]
     with pytest.raises(FileExistsError):
         compare.main(["--episodes", "2", "--out-dir", str(out)])
+
+
+def test_model_specs():
+    assert compare.model_spec("runs/a", "best") == ("runs/a", "best")
+    assert compare.model_spec("runs/a::pretrained", "best") == ("runs/a", "pretrained")
+    with pytest.raises(ValueError, match="must be one of"):
+        compare.model_spec("runs/a::worst", "best")

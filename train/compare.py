@@ -68,7 +68,10 @@ class Args:
         default_factory=list, metadata={"help": "scenario names (default: each model's own training scenario)"}
     )
     override: list[str] = field(default_factory=list, metadata={"help": "SyncConfig overrides key=value (JSON)"})
-    models: list[str] = field(default_factory=list, metadata={"help": "run folders of trained models"})
+    models: list[str] = field(
+        default_factory=list,
+        metadata={"help": "run folders of trained models, RUN or RUN::best|final|pretrained (default --which)"},
+    )
     which: str = field(default="best", metadata={"help": "model of each run folder: best, final or pretrained"})
     episodes: int = field(default=100, metadata={"help": "held-out episodes (initial conditions) per policy"})
     seed: int = field(default=ev.EVAL_SEED, metadata={"help": "seed of the initial conditions (copy b: seed + b)"})
@@ -91,14 +94,20 @@ def evaluation_config(meta: dict[str, Any]) -> tuple[str, list[str]]:
     return args.get("scenario", "default"), keep
 
 
-def recipe_key(meta: dict[str, Any]) -> str:
+PPO_PHASE_ARGS = {"total_timesteps", "max_minutes"}
+"""Budget of the PPO phase: irrelevant to a run's ``pretrained_model.zip`` (``--which pretrained``)."""
+
+
+def recipe_key(meta: dict[str, Any], which: str = "best") -> str:
     """Runs with the same key differ only in their seed (and bookkeeping): one policy, seeds pooled."""
-    args = {k: v for k, v in meta["args"].items() if k not in BOOKKEEPING_ARGS}
+    skip = BOOKKEEPING_ARGS | (PPO_PHASE_ARGS if which == "pretrained" else set())
+    args = {k: v for k, v in meta["args"].items() if k not in skip}
     return json.dumps({"algo": meta["algo"], "args": args}, sort_keys=True, default=str)
 
 
-def recipe_label(meta: dict[str, Any]) -> str:
-    """``ppo (error_scaling, w_precision=1, ...)``: the algorithm and the settings that differ from its defaults."""
+def recipe_label(meta: dict[str, Any], which: str = "best") -> str:
+    """``ppo (error_scaling, w_precision=1, ...)``: the algorithm and the settings that differ from its defaults
+    (``[pretrained]``: the behaviour-cloned model before PPO, ``--which pretrained``)."""
     from . import ppo, sac
 
     algo = meta["algo"]
@@ -115,7 +124,10 @@ def recipe_label(meta: dict[str, Any]) -> str:
                 parts.append(k if v else f"no {k}")
             else:
                 parts.append(f"{k}={v}")
-    return f"{algo} ({', '.join(parts)})" if parts else algo
+    if which == "pretrained":
+        parts = [p for p in parts if p.split("=", 1)[0] not in PPO_PHASE_ARGS]
+    label = f"{algo} ({', '.join(parts)})" if parts else algo
+    return label + (" [pretrained]" if which == "pretrained" else "")
 
 
 def check_held_out(meta: dict[str, Any], seed: int, episodes: int, path: str) -> None:
@@ -188,8 +200,9 @@ def evaluate_scenario(
     for key, paths in groups.items():
         name = labels[key]
         results = []
-        for path in paths:
-            pol = LoadedPolicy(path, which=args.which, n_envs=args.episodes, n_agents=config.n_agents)
+        for spec in paths:
+            path, which = model_spec(spec, args.which)
+            pol = LoadedPolicy(path, which=which, n_envs=args.episodes, n_agents=config.n_agents)
             _check_layout(pol, config, path)
             t0 = time.time()
             results.append(ev.rollout(pol, config, args.episodes, args.seed))
@@ -197,7 +210,7 @@ def evaluate_scenario(
         pooled[name] = ev.pool(results)
         series[name] = results[0]
         per_seed[name] = [float(r["success_1deg"].mean()) for r in results]
-        notes[name] = f"{len(paths)} seed(s): " + ", ".join(Path(p).name for p in paths)
+        notes[name] = f"{len(paths)} seed(s): " + ", ".join(Path(model_spec(p, "best")[0]).name for p in paths)
     r_base = float(pooled[BASELINE]["return"].mean())
     r_zero = float(pooled[ZERO]["return"].mean())
     for name, p in pooled.items():
@@ -334,7 +347,7 @@ def learning_curves(run_dirs: list[str]) -> list[dict[str, Any]]:
     for d in run_dirs:
         path = Path(d) / "eval" / "evaluations.npz"
         if not path.is_file():
-            continue
+            continue  # no periodic evaluation (--eval-freq 0, or an RLlib run)
         data = np.load(path)
         curves.append(
             {
@@ -412,16 +425,32 @@ def write_outputs(out: Path, args: Args, tables: dict[str, list[dict[str, Any]]]
 # ----------------------------------------------------------------------------------------------
 
 
+WHICH = ("best", "final", "pretrained")
+SPEC_SEP = "::"
+
+
+def model_spec(spec: str, default_which: str) -> tuple[str, str]:
+    """``RUN`` or ``RUN::which`` (``best``, ``final``, ``pretrained``) -> ``(RUN, which)``."""
+    path, sep, which = spec.rpartition(SPEC_SEP)
+    if not sep:
+        path, which = spec, default_which
+    if which not in WHICH:
+        raise ValueError(f"model {spec!r}: the model after {SPEC_SEP!r} must be one of {WHICH}, got {which!r}")
+    return path, which
+
+
 def plan(args: Args) -> tuple[dict[str, SyncConfig], dict[str, dict[str, list[str]]], dict[str, str]]:
     """Scenarios to run, the model groups on each, and the groups' labels (validates before any rollout)."""
-    metas = {p: common.read_config_json(p) for p in args.models}
+    specs = [model_spec(m, args.which) for m in args.models]
+    metas = {p: common.read_config_json(p) for p, _ in specs}
     groups: dict[str, list[str]] = {}
     labels: dict[str, str] = {}
-    for p, meta in metas.items():
+    for p, which in specs:
+        meta = metas[p]
         check_held_out(meta, args.seed, args.episodes, p)
-        key = recipe_key(meta)
-        groups.setdefault(key, []).append(p)
-        labels[key] = recipe_label(meta)
+        key = recipe_key(meta, which) + "|" + which
+        groups.setdefault(key, []).append(f"{p}{SPEC_SEP}{which}")
+        labels[key] = recipe_label(meta, which)
     configs: dict[str, SyncConfig] = {}
     per_scenario: dict[str, dict[str, list[str]]] = {}
     if args.scenario:
@@ -431,7 +460,7 @@ def plan(args: Args) -> tuple[dict[str, SyncConfig], dict[str, dict[str, list[st
             per_scenario[title] = groups
     elif groups:
         for key, paths in groups.items():
-            name, ov = evaluation_config(metas[paths[0]])
+            name, ov = evaluation_config(metas[model_spec(paths[0], args.which)[0]])
             title = " ".join([name, *ov, *args.override])
             configs[title] = common.make_config(name, ov + list(args.override))
             per_scenario.setdefault(title, {})[key] = paths
@@ -447,7 +476,7 @@ def run(args: Args) -> tuple[Path, dict[str, list[dict[str, Any]]]]:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     if args.reps < 1:
         raise ValueError(f"--reps must be >= 1, got {args.reps}")
-    if args.which not in ("best", "final", "pretrained"):
+    if args.which not in WHICH:
         raise ValueError(f"--which must be 'best', 'final' or 'pretrained', got {args.which!r}")
     if args.out_dir is not None and Path(args.out_dir).exists():
         raise FileExistsError(f"results folder {args.out_dir!r} already exists; refusing to overwrite it")
@@ -460,7 +489,7 @@ def run(args: Args) -> tuple[Path, dict[str, list[dict[str, Any]]]]:
         )
         tables[title], all_series[title] = evaluate_scenario(cfg, per_scenario[title], labels, args)
     out = common.new_results_dir(args.out_root, args.out_dir)
-    curves = learning_curves(args.models)
+    curves = learning_curves(list(dict.fromkeys(model_spec(m, args.which)[0] for m in args.models)))
     write_outputs(out, args, tables, configs, curves)
     if args.plots:
         plot_trajectories(all_series, out / "trajectories.png")
