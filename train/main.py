@@ -5,7 +5,8 @@ zero torque and the rate-feedback reference.
 ``python -m train.main [--minutes 5] [--episodes 100] [--seed 1]``: prints the ranked table and where the
 run folder (``runs/``) and the results folder (``results/``) went. The recipe (see docs/training.md for
 the ablations behind it): ``train.ppo --error-scaling --override w_precision=1 --log-std-init -2`` on 10 s
-training episodes; the comparison runs the scenario's full 40 s episodes with the paper's quadratic reward.
+training episodes, 2.5 M agent-steps (about 4 minutes on 2 free cores) or ``--minutes``, whichever comes
+first; the comparison runs the scenario's full 40 s episodes with the paper's quadratic reward.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ RECIPE = ["--error-scaling", "--log-std-init", "-2"]
 def main(argv: list[str] | None = None) -> tuple[Path, Path]:
     p = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     p.add_argument("--minutes", type=float, default=5.0, help="training wall-time budget [min]")
-    p.add_argument("--total-timesteps", type=float, default=10_000_000, help="agent-step cap of the training")
+    p.add_argument("--total-timesteps", type=float, default=2_500_000, help="agent-step cap of the training")
     p.add_argument("--episodes", type=int, default=100, help="held-out comparison episodes")
     p.add_argument("--seed", type=int, default=1, help="training seed")
     p.add_argument("--train-max-steps", type=int, default=1000, help="training episode length [control periods]")
