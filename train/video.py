@@ -63,7 +63,10 @@ def _policies(args: argparse.Namespace) -> tuple[SyncConfig, list[tuple[str, Any
             raise FileNotFoundError(f"--policy {args.policy!r} is not a run folder (no config.json in it)")
         loaded = common.LoadedPolicy(args.policy, which=args.which, n_envs=1)
     if args.scenario is None and loaded is not None:
-        config = loaded.config.replace(**common.parse_overrides(args.override)) if args.override else loaded.config
+        from .compare import evaluation_config  # the run's scenario less its training-only keys (max_steps, ...)
+
+        name, ov = evaluation_config(loaded.meta)
+        config = common.make_config(name, ov + list(args.override))
     else:
         config = common.make_config(args.scenario or DEFAULT_SCENARIO, args.override)
     if loaded is not None:
