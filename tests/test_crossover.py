@@ -20,11 +20,13 @@ def test_crossover_brackets_the_first_significant_win():
     assert xo.crossover(never, xo.RAW) == {"paper_wins_from": None, "other_wins_up_to": 0.1}
 
 
-def test_bad_values_are_refused_before_any_rollout(tmp_path):
-    with pytest.raises(ValueError, match="--noise values must be numbers"):
-        xo.main(["--noise", "abc", "--out-dir", str(tmp_path / "x")])
-    with pytest.raises(ValueError, match="--dts values must be finite and > 0"):
-        xo.main(["--dts", "0", "--out-dir", str(tmp_path / "x")])
+def test_bad_values_are_usage_errors_before_any_rollout(tmp_path, capsys):
+    for argv, msg in ((["--noise", "abc"], "--noise values must be numbers"), (["--dts", "0"], "finite and > 0")):
+        with pytest.raises(SystemExit) as e:
+            xo.main([*argv, "--out-dir", str(tmp_path / "x")])
+        assert e.value.code == 2 and msg in capsys.readouterr().err
+    with pytest.raises(ValueError, match="--episodes must be >= 2"):
+        xo.run(xo.Args(episodes=1))
     assert not (tmp_path / "x").exists()
 
 

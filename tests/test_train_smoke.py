@@ -323,7 +323,7 @@ def test_residual_model_drives_the_same_trajectory_as_its_training_stack(tmp_pat
         common.residual_base("nope", cfg, 1)
 
 
-def test_pretrain_clones_the_expert_and_keeps_the_clone(tmp_path):
+def test_pretrain_clones_the_expert_and_keeps_the_clone(tmp_path, capsys):
     run = ppo.main(
         [
             *OV,
@@ -354,10 +354,15 @@ def test_pretrain_clones_the_expert_and_keeps_the_clone(tmp_path):
         (["--pretrain", "diff"], "needs --error-scaling"),
         (["--error-scaling", "--pretrain", "expert"], "--pretrain must be one of"),
         (["--residual", "lqr"], "--residual must be one of"),
+        (["--total-timesteps", "2.5"], "expected an integer, got '2.5'"),
     ):
-        with pytest.raises(ValueError, match=msg):
+        with pytest.raises(SystemExit) as e:  # a usage error: the usage line and the message, exit status 2
             ppo.main([*OV, *TINY_PPO, *bad, "--run-dir", str(tmp_path / "bad")])
+        assert e.value.code == 2 and msg in capsys.readouterr().err
         assert not (tmp_path / "bad").exists()
+    args = ppo.Args(pretrain="diff")
+    with pytest.raises(ValueError, match="needs --error-scaling"):  # the same check for a programmatic train()
+        ppo.train(args)
 
 
 def _no_pretrain_run(tmp_path):
@@ -434,3 +439,17 @@ def test_video_of_a_trained_policy_on_its_own_scenario(ppo_run, tmp_path, capsys
     with pytest.raises(ValueError, match="observations of size"):
         video.main(["--policy", str(ppo_run), "--scenario", "default", "--out", str(tmp_path / "w.gif")])
     assert not (tmp_path / "w.gif").exists()
+
+
+def test_integer_flags_take_scientific_notation_and_scenarios_are_listed(capsys):
+    args = common.parse_args(ppo.Args, ["--total-timesteps", "2e6", "--n-copies", "1_6"], "x")
+    assert args.total_timesteps == 2_000_000 and args.n_copies == 16
+    with pytest.raises(SystemExit) as e:
+        common.parse_args(ppo.Args, ["--list-scenarios"], "x")
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    for name in common.SCENARIOS:
+        assert f"  {name}: " in out
+    with pytest.raises(SystemExit):
+        common.parse_args(ppo.Args, ["--help"], "x")
+    assert "default_leader_follower" in capsys.readouterr().out

@@ -471,13 +471,22 @@ def plan(args: Args) -> tuple[dict[str, SyncConfig], dict[str, dict[str, list[st
     return configs, per_scenario, labels
 
 
-def run(args: Args) -> tuple[Path, dict[str, list[dict[str, Any]]]]:
+def check_args(args: Args) -> None:
+    """``ValueError`` naming the flag for a bad argument (a usage error on the command line)."""
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     if args.reps < 1:
         raise ValueError(f"--reps must be >= 1, got {args.reps}")
     if args.which not in WHICH:
         raise ValueError(f"--which must be 'best', 'final' or 'pretrained', got {args.which!r}")
+    for name in args.scenario or ["default"]:
+        common.make_config(name, args.override)
+    for m in args.models:
+        common.read_config_json(model_spec(m, args.which)[0])
+
+
+def run(args: Args) -> tuple[Path, dict[str, list[dict[str, Any]]]]:
+    check_args(args)
     if args.out_dir is not None and Path(args.out_dir).exists():
         raise FileExistsError(f"results folder {args.out_dir!r} already exists; refusing to overwrite it")
     configs, per_scenario, labels = plan(args)
@@ -502,7 +511,7 @@ def run(args: Args) -> tuple[Path, dict[str, list[dict[str, Any]]]]:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    args = common.parse_args(Args, argv, __doc__.splitlines()[0])
+    args = common.parse_args(Args, argv, __doc__, validate=check_args)
     return run(args)[0]
 
 

@@ -228,15 +228,22 @@ def plot(results: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
-def run(args: Args) -> tuple[Path, dict[str, Any]]:
-    noise = _floats("noise", args.noise, positive=False)
-    dts = _floats("dts", args.dts, positive=True)
+def check_args(args: Args) -> None:
+    """``ValueError`` naming the flag for a bad argument (a usage error on the command line)."""
+    _floats("noise", args.noise, positive=False)
+    _floats("dts", args.dts, positive=True)
     if args.episodes < 2:
         raise ValueError(f"--episodes must be >= 2 (intervals), got {args.episodes}")
+    for name in args.scenario:
+        common.make_config(name, args.override)
+
+
+def run(args: Args) -> tuple[Path, dict[str, Any]]:
+    check_args(args)
+    noise = _floats("noise", args.noise, positive=False)
+    dts = _floats("dts", args.dts, positive=True)
     if args.out_dir is not None and Path(args.out_dir).exists():
         raise FileExistsError(f"results folder {args.out_dir!r} already exists; refusing to overwrite it")
-    for name in args.scenario:
-        common.make_config(name, args.override)  # validate before any rollout
     results: dict[str, Any] = {}
     for scen in args.scenario:
         print(f"[crossover] {scen}: {args.episodes} held-out episodes per point", flush=True)
@@ -262,7 +269,7 @@ def run(args: Args) -> tuple[Path, dict[str, Any]]:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    return run(common.parse_args(Args, argv, __doc__))[0]
+    return run(common.parse_args(Args, argv, __doc__, validate=check_args))[0]
 
 
 if __name__ == "__main__":

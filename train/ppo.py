@@ -97,11 +97,13 @@ class Args:
     verbose: int = field(default=0, metadata={"help": "SB3 verbosity"})
 
 
-def _prepare(args, algo: str):
-    """Config, run folder, train and eval envs (shared by PPO and SAC)."""
+def check_args(args) -> None:
+    """Argument checks that need no environment (``ValueError`` naming the flag); a usage error on the CLI."""
     from .evaluate import check_training_seed
 
     check_training_seed(args.seed)
+    if getattr(args, "resume", None) is None:
+        common.make_config(args.scenario, args.override)  # unknown scenario, bad override values
     if getattr(args, "pretrain", None) is not None:
         from .pretrain import EXPERTS
 
@@ -114,6 +116,11 @@ def _prepare(args, algo: str):
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if getattr(args, "residual", None) not in (None, *common.RESIDUAL_BASES):
         raise ValueError(f"--residual must be one of {common.RESIDUAL_BASES} (or omitted), got {args.residual!r}")
+
+
+def _prepare(args, algo: str):
+    """Config, run folder, train and eval envs (shared by PPO and SAC)."""
+    check_args(args)
     resumed_from = None
     if args.resume is not None:
         # the resumed run keeps the original settings; only the budget and bookkeeping change
@@ -317,7 +324,7 @@ def train(args: Args) -> Path:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    args = common.parse_args(Args, argv, __doc__)
+    args = common.parse_args(Args, argv, __doc__, validate=check_args)
     return train(args)
 
 
