@@ -257,7 +257,8 @@ def run(args: Args) -> tuple[Path, dict[str, Any]]:
     out = common.fresh_dir(args.out_root, "crossover", args.out_dir, what="results")
     text = markdown(results)
     with open(out / "crossover.md", "x") as fh:
-        fh.write("# The paper's law against differentiated measurements\n\n" + __doc__.split("\n\n")[2] + "\n\n")
+        intro = "\n\n".join(__doc__.split("\n\n")[1:-1]).replace("``python -m train.crossover --help``. ", "")
+        fh.write("# The paper's law against differentiated measurements\n\n" + intro + "\n\n")
         fh.write(text)
     with open(out / "crossover.json", "x") as fh:
         json.dump({"args": vars(args), "results": results}, fh, indent=2, default=str)
