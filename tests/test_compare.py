@@ -92,3 +92,20 @@ def test_model_specs():
     assert compare.model_spec("runs/a::pretrained", "best") == ("runs/a", "pretrained")
     with pytest.raises(ValueError, match="must be one of"):
         compare.model_spec("runs/a::worst", "best")
+
+
+def test_runs_saved_before_an_option_existed_pool_with_runs_at_its_default():
+    old = {"algo": "ppo", "args": {"seed": 1, "gamma": 0.99}}  # no "pretrain" key: saved before it existed
+    new = {"algo": "ppo", "args": {"seed": 2, "gamma": 0.99, "pretrain": None}}
+    assert compare.recipe_key(old) == compare.recipe_key(new)
+
+
+def test_two_recipes_with_one_label_stay_two_rows(tmp_path):
+    import json as js
+
+    for name, extra in (("a", {}), ("b", {"eval_override": ["x=1"]})):  # eval_override is not in the label
+        d = tmp_path / name
+        d.mkdir()
+        (d / "config.json").write_text(js.dumps({"algo": "ppo", "args": {"seed": 1, **extra}, "sync_config": {}}))
+    _, per, labels = compare.plan(compare.Args(models=[str(tmp_path / "a"), str(tmp_path / "b")], scenario=["default"]))
+    assert len(set(labels.values())) == 2

@@ -101,8 +101,19 @@ PPO_PHASE_ARGS = {"total_timesteps", "max_minutes"}
 def recipe_key(meta: dict[str, Any], which: str = "best") -> str:
     """Runs with the same key differ only in their seed (and bookkeeping): one policy, seeds pooled."""
     skip = BOOKKEEPING_ARGS | (PPO_PHASE_ARGS if which == "pretrained" else set())
-    args = {k: v for k, v in meta["args"].items() if k not in skip}
+    # a run saved before an option existed ran with that option's default
+    merged = {**_default_args(meta["algo"]), **meta["args"]}
+    args = {k: v for k, v in merged.items() if k not in skip}
     return json.dumps({"algo": meta["algo"], "args": args}, sort_keys=True, default=str)
+
+
+def _default_args(algo: str) -> dict[str, Any]:
+    import dataclasses
+
+    from . import ppo, sac
+
+    cls = {"ppo": ppo.Args, "sac": sac.Args}.get(algo)
+    return json.loads(json.dumps(dataclasses.asdict(cls()), default=str)) if cls is not None else {}
 
 
 def recipe_label(meta: dict[str, Any], which: str = "best") -> str:
@@ -450,7 +461,10 @@ def plan(args: Args) -> tuple[dict[str, SyncConfig], dict[str, dict[str, list[st
         check_held_out(meta, args.seed, args.episodes, p)
         key = recipe_key(meta, which) + "|" + which
         groups.setdefault(key, []).append(f"{p}{SPEC_SEP}{which}")
-        labels[key] = recipe_label(meta, which)
+        if key not in labels:
+            label = recipe_label(meta, which)
+            n = sum(1 for v in labels.values() if v == label or v.startswith(label + " #"))
+            labels[key] = label if n == 0 else f"{label} #{n + 1}"  # two recipes alike but for hidden settings
     configs: dict[str, SyncConfig] = {}
     per_scenario: dict[str, dict[str, list[str]]] = {}
     if args.scenario:
