@@ -37,7 +37,12 @@ def _modules() -> list[str]:
     return sorted(mods)
 
 
-@pytest.mark.parametrize("module", _modules())
+RAY_MODULES = ("train.rllib", "train.rllib_bench")
+"""Need the ``rllib`` extra, which lives in its own venv (Ray pins gymnasium 1.2): tests/test_rllib.py checks
+their ``--help`` there."""
+
+
+@pytest.mark.parametrize("module", [m for m in _modules() if m not in RAY_MODULES])
 def test_named_commands_have_help(module):
     out = subprocess.run(
         [sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=120, cwd=ROOT
@@ -72,9 +77,9 @@ def test_documented_config_defaults_are_the_codes():
 
 @pytest.mark.slow
 def test_api_reference_builds(tmp_path):
-    """``python -m pdoc -o DIR quatsync_env baselines train`` (the API reference of docs/README.md)."""
+    """``python scripts/api_docs.py DIR``: the API reference of every module (the README links it)."""
     out = subprocess.run(
-        [sys.executable, "-m", "pdoc", "-o", str(tmp_path), "quatsync_env", "baselines", "train"],
+        [sys.executable, str(ROOT / "scripts" / "api_docs.py"), str(tmp_path)],
         capture_output=True,
         text=True,
         timeout=600,
@@ -83,6 +88,5 @@ def test_api_reference_builds(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     page = (tmp_path / "quatsync_env" / "config.html").read_text()
     assert "SyncConfig" in page and "w_precision" in page
-    assert (tmp_path / "train" / "evaluate.html").is_file() and (
-        tmp_path / "baselines" / "differentiated.html"
-    ).is_file()
+    for mod in ("train/evaluate.html", "baselines/differentiated.html", "quatsync_env/core.html"):
+        assert (tmp_path / mod).is_file(), mod

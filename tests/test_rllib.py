@@ -115,3 +115,13 @@ def test_resume_rejects_another_algo(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps({"algo": "ppo", "args": {}, "sync_config": {}}))
     with pytest.raises(ValueError, match="is a ppo run"):
         rllib.main(["--resume", str(tmp_path)])
+
+
+@pytest.mark.parametrize("module", ["train.rllib", "train.rllib_bench"])
+def test_rllib_commands_have_help(module):
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "usage" in out.stdout.lower()

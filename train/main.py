@@ -5,8 +5,9 @@ zero torque and the rate-feedback reference.
 ``python -m train.main [--minutes 5] [--episodes 100] [--seed 1]``: prints the ranked table and where the
 run folder (``runs/``) and the results folder (``results/``) went. The recipe (see docs/training.md for
 the ablations behind it): ``train.ppo --error-scaling --override w_precision=1 --log-std-init -2`` on 10 s
-training episodes, 2.5 M agent-steps (about 4 minutes on 2 free cores) or ``--minutes``, whichever comes
-first; the comparison runs the scenario's full 40 s episodes with the paper's quadratic reward.
+training episodes, 2.5 M agent-steps (about 2 minutes of CPU; the result is the same on any machine, since
+the step cap, not the wall-time cap ``--minutes``, ends it); the comparison runs the scenario's full 40 s
+episodes with the paper's quadratic reward.
 """
 
 from __future__ import annotations
@@ -24,7 +25,12 @@ RECIPE = ["--error-scaling", "--log-std-init", "-2"]
 
 def main(argv: list[str] | None = None) -> tuple[Path, Path]:
     p = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()))
-    p.add_argument("--minutes", type=float, default=5.0, help="training wall-time budget [min]")
+    p.add_argument(
+        "--minutes",
+        type=float,
+        default=10.0,
+        help="wall-time cap of the training [min] (a safety net: the budget is the step cap)",
+    )
     p.add_argument("--total-timesteps", type=float, default=2_500_000, help="agent-step cap of the training")
     p.add_argument("--episodes", type=int, default=100, help="held-out comparison episodes")
     p.add_argument("--seed", type=int, default=1, help="training seed")
@@ -38,7 +44,7 @@ def main(argv: list[str] | None = None) -> tuple[Path, Path]:
     if a.episodes < 1:
         p.error(f"--episodes must be >= 1, got {a.episodes}")
     t0 = time.time()
-    print(f"[main] training PPO on the default scenario for up to {a.minutes:g} min ...", flush=True)
+    print(f"[main] training PPO on the default scenario: {int(a.total_timesteps):,} agent-steps ...", flush=True)
     run = ppo.main(
         [
             "--scenario",
