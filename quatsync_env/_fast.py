@@ -19,6 +19,8 @@ import math
 
 import numpy as np
 
+from . import dynamics
+
 try:  # numba is a declared dependency, but the plain path must keep working without it
     from numba import njit
 
@@ -35,8 +37,9 @@ except ImportError:  # pragma: no cover - exercised only in environments without
 
 # indices into the float parameter vector passed to the kernel
 P_H, P_SUBSTEPS, P_MAX_TORQUE, P_DT, P_W_ATT, P_W_LEAD, P_W_KIN, P_W_EFF, P_OMEGA_BOUND = range(9)
-P_SHARED, P_LEADER, P_OMEGA_OBS = range(9, 12)
-N_PARAMS = 12
+P_SHARED, P_LEADER, P_OMEGA_OBS, P_RATE_K, P_RATE_DW, P_RATE_FIXED2 = range(9, 15)
+N_PARAMS = 15
+MAX_SUBSTEPS = dynamics.MAX_SUBSTEPS
 
 # rows of the per-agent (6, B, N) float output
 A_REWARD, A_ATT, A_LEAD, A_KIN, A_EFF = range(5)
@@ -61,6 +64,7 @@ def params_vector(config) -> np.ndarray:
     p[P_SHARED] = 1.0 if config.shared_reward else 0.0
     p[P_LEADER] = 1.0 if config.leader_follower else 0.0
     p[P_OMEGA_OBS] = 1.0 if config.include_angular_velocity else 0.0
+    p[P_RATE_K], p[P_RATE_DW], p[P_RATE_FIXED2] = config.substep_rule
     return p
 
 
@@ -162,7 +166,7 @@ def step_kernel(
         quat (B, N, 4), omega (B, N, 3) [rad/s]: state before the step.
         action (B, N, 3): normalised torques; entries outside [-1, 1] are clipped and counted.
         inertia, inertia_inv (N, 3, 3): ``J_i`` [kg m^2] and its inverse.
-        params (12,): see :func:`params_vector`.
+        params (15,): see :func:`params_vector`.
         edges (M, 2) int64: ``(src, dst)``; nbr_index (N, D) int64 (-1 padded); nbr_mask (N, D);
         slot_edge (N, D) int64: the edge behind each neighbour slot (-1 padded), see :func:`slot_edges`.
         leader_flag (N,); ref_vectors (m, 3) the ``a_l``; weights (m,) the ``c_l``; quat_d (B, 4).
@@ -171,13 +175,19 @@ def step_kernel(
         measurements eq. (3); obs (B, N, obs_dim); agent_out (5, B, N): reward and its four terms;
         copy_out (4, B): max edge angle [deg], max |omega| [rad/s], leader angle [deg], max angle to
         the reference [deg] (the last two only in leader-follower mode); clipped (B, N) int64.
+    Returns:
+        the largest body rate [rad/s] after the step over all copies (for the termination check).
     """
     B, N = quat.shape[0], quat.shape[1]
     m = ref_vectors.shape[0]
     D = nbr_index.shape[1]
     M = edges.shape[0]
-    h = params[P_H]
+    h_fixed = params[P_H]
+    dt = params[P_DT]
     substeps = int(params[P_SUBSTEPS])
+    rate_k = params[P_RATE_K]
+    rate_dw = params[P_RATE_DW]
+    rate_fixed2 = params[P_RATE_FIXED2]
     max_torque = params[P_MAX_TORQUE]
     s = -params[P_DT]
     k_att = s * params[P_W_ATT]
@@ -197,6 +207,7 @@ def step_kernel(
     deg = 180.0 / math.pi
     att = np.zeros(N)
     eterm = np.zeros(M)
+    peak = 0.0
     for b in range(B):
         # --- integrate every agent of copy b (eqs. 1-2, RK4, projection onto |Q| = 1)
         for i in range(N):
@@ -217,7 +228,17 @@ def step_kernel(
             t0, t1, t2 = max_torque * a0, max_torque * a1, max_torque * a2
             q0, q1, q2, q3 = quat[b, i, 0], quat[b, i, 1], quat[b, i, 2], quat[b, i, 3]
             w0, w1, w2 = omega[b, i, 0], omega[b, i, 1], omega[b, i, 2]
-            for _ in range(substeps):
+            # adaptive substeps (dynamics.substep_counts): more at high rates, `substeps` otherwise
+            n_sub = substeps
+            h = h_fixed
+            wsq = w0 * w0 + w1 * w1 + w2 * w2
+            if wsq > rate_fixed2:  # False for NaN
+                r = math.sqrt(wsq) + rate_dw
+                want = rate_k * r * math.sqrt(math.sqrt(r))
+                if want > substeps:
+                    n_sub = min(math.ceil(want), MAX_SUBSTEPS)
+                    h = dt / n_sub
+            for _ in range(n_sub):
                 k1 = _deriv(q0, q1, q2, q3, w0, w1, w2, t0, t1, t2, J, Ji)
                 hh = 0.5 * h
                 k2 = _deriv(
@@ -390,7 +411,10 @@ def step_kernel(
             nw = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
             max_w = _nanmax(max_w, nw, i == 0)
         copy_out[C_MAX_OMEGA, b] = max_w
+        if max_w > peak:
+            peak = max_w
         if shared:
             mean = total / N
             for i in range(N):
                 agent_out[A_REWARD, b, i] = mean
+    return peak

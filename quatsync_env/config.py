@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from . import dynamics
 from . import graph as graph_mod
 
 MODES = ("leaderless", "leader_follower")
@@ -31,16 +32,68 @@ def _readonly(a: NDArray) -> NDArray:
     return a
 
 
+MAX_AGENTS = 10_000
+"""Largest ``n_agents``: the simulator keeps a dense (edges x agents) matrix, 0.8 GB at 10^4."""
+MAX_STEPS = 10**12
+MIN_DT = 1e-6
+"""Smallest control period [s] (40 s episodes are then 4e7 steps long)."""
+MAX_OBS_BOUND = 1e30
+"""Largest ``omega_obs_bound`` (observations are float32)."""
+MAX_NOISE_STD = 100.0
+"""Largest ``measurement_noise_std`` (at 1 the measured unit vectors are mostly noise already)."""
+MAX_REWARD_TERM = 1e300
+
+
 def _is_real(v: Any) -> bool:
     """A real scalar, but not a bool (``dt=True`` would otherwise pass as 1.0)."""
     return isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, (bool, np.bool_))
 
 
-def _as_float_array(name: str, value: Any) -> NDArray:
+def _int_field(name: str, v: Any, lo: int, hi: int, what: str | None = None) -> int:
+    """``v`` as a Python int in [lo, hi]; ints and numpy integers only (no bool, no 3.0)."""
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+        raise ValueError(f"{name} must be {what or 'an integer'}, got {v!r}")
+    if v < lo:
+        raise ValueError(f"{name} must be {what or f'>= {lo}'}, got {v!r}")
+    if v > hi:
+        raise ValueError(f"{name} must be <= {hi}, got {v!r}")
+    return int(v)
+
+
+def _float_field(name: str, v: Any, lo: float, hi: float, positive: bool = False) -> float:
+    """``v`` as a finite Python float with ``lo <= v <= hi`` (``lo < v`` if ``positive``)."""
+    if positive or lo > 0:
+        what = "a positive finite number"
+    else:
+        what = "a non-negative finite number"
+    if math.isfinite(hi):
+        what += f" <= {hi:g}"
+    if not _is_real(v):
+        raise ValueError(f"{name} must be {what}, got {v!r}")
     try:
-        arr = np.array(value, dtype=np.float64)
+        x = float(v)
+    except OverflowError:
+        raise ValueError(f"{name} must be {what}, got {v!r}") from None
+    if not math.isfinite(x) or x < lo or (positive and x <= lo) or x > hi:
+        raise ValueError(f"{name} must be {what}, got {v!r}" + (f" (at least {lo:g})" if lo > 0 else ""))
+    return x
+
+
+def as_real_array(name: str, value: Any) -> NDArray:
+    """``value`` as a float64 array; bool, complex, string and object values (such as Python ints
+    beyond float range) raise ``ValueError`` naming ``name`` instead of being coerced."""
+    try:
+        raw = np.asarray(value)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be numeric, got {value!r}") from None
+        raise ValueError(f"{name} must be numeric (real numbers), got {value!r}") from None
+    if raw.dtype.kind not in "iuf":
+        raise ValueError(f"{name} must be numeric (real numbers), got {value!r} (dtype {raw.dtype})")
+    return raw if raw.dtype == np.float64 else raw.astype(np.float64)
+
+
+def _as_float_array(name: str, value: Any) -> NDArray:
+    """:func:`as_real_array`, a copy, finite."""
+    arr = np.array(as_real_array(name, value), dtype=np.float64)
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} must be finite, got {value!r}")
     return arr
@@ -67,10 +120,15 @@ def check_quaternions(name: str, value: Any, shape: tuple[int, ...], tol: float 
     return np.where(keep[..., None], arr, arr / norms[..., None])
 
 
-def check_omega(name: str, value: Any, n_agents: int) -> NDArray:
+def check_omega(name: str, value: Any, n_agents: int, max_rate: float) -> NDArray:
+    """Validate body rates (n_agents, 3) [rad/s]: finite, each ``|omega_i| <= max_rate``."""
     arr = _as_float_array(name, value)
     if arr.shape != (n_agents, 3):
         raise ValueError(f"{name} must have shape ({n_agents}, 3), got {arr.shape}")
+    rates = np.linalg.norm(arr, axis=-1)
+    if rates.size and rates.max() > max_rate:
+        i = int(np.argmax(rates))
+        raise ValueError(f"{name}: |omega| of agent {i} is {rates[i]:.6g} rad/s, above max_rate = {max_rate:g}")
     return arr
 
 
@@ -106,7 +164,13 @@ class SyncConfig:
     dt: float = 0.01
     """Control period [s]: the torque is held over it (zero-order hold)."""
     substeps: int = 1
-    """RK4 physics substeps per control period."""
+    """RK4 physics substeps per control period at ordinary rates (at most 10,000); a fast-spinning
+    body gets more, see ``max_rate`` and ``docs/reliability.md``."""
+    max_rate: float = 100.0
+    """Largest body rate [rad/s] the episode may reach: a copy in which some ``|omega_i|`` exceeds it
+    terminates (reason ``"max_rate"`` in the infos). At every rate, RK4 substeps adapted to each
+    body's rate keep the attitude error below 1e-6 rad per second of simulated time; ``max_rate``
+    bounds their number (a config needing more than 10,000 per control period is refused)."""
     max_steps: int | None = None
     """Episode length in control periods; None means 40 s of simulated time (``round(40 / dt)``)."""
 
@@ -154,54 +218,54 @@ class SyncConfig:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        # ints and flags
-        for name in ("n_agents", "substeps", "graph_seed"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-                raise ValueError(f"{name} must be an integer, got {v!r}")
-        if self.n_agents < 1:
-            raise ValueError(f"n_agents must be >= 1, got {self.n_agents}")
-        if self.substeps < 1:
-            raise ValueError(f"substeps must be >= 1, got {self.substeps}")
-        if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if self.init_attitude not in INIT_ATTITUDES:
-            raise ValueError(f"init_attitude must be one of {INIT_ATTITUDES}, got {self.init_attitude!r}")
-        for name in ("dt", "max_torque", "omega_obs_bound"):
-            v = getattr(self, name)
-            if not _is_real(v) or not math.isfinite(v) or v <= 0:
-                raise ValueError(f"{name} must be a positive finite number, got {v!r}")
-        for name in (
-            "measurement_noise_std",
-            "w_attitude",
-            "w_leader",
-            "w_kinetic",
-            "w_effort",
-            "init_max_rate",
-            "init_max_angle_deg",
+        # scalars: checked, then stored as plain Python int / float / bool (numpy scalars are accepted)
+        for name, lo, hi in (
+            ("n_agents", 1, MAX_AGENTS),
+            ("substeps", 1, dynamics.MAX_SUBSTEPS),
+            ("graph_seed", 0, 2**63 - 1),
         ):
+            set_(self, name, _int_field(name, getattr(self, name), lo, hi))
+        if self.max_steps is not None:
+            set_(self, "max_steps", _int_field("max_steps", self.max_steps, 1, MAX_STEPS, "a positive integer or None"))
+        for name, choices in (("mode", MODES), ("init_attitude", INIT_ATTITUDES), ("graph", graph_mod.GRAPH_KINDS)):
             v = getattr(self, name)
-            if not _is_real(v) or not math.isfinite(v) or v < 0:
-                raise ValueError(f"{name} must be a non-negative finite number, got {v!r}")
-        if self.max_steps is not None and (
-            isinstance(self.max_steps, bool) or not isinstance(self.max_steps, (int, np.integer)) or self.max_steps < 1
+            if not isinstance(v, str) or v not in choices:
+                if name == "graph" and isinstance(v, str):
+                    raise ValueError(f"unknown graph {v!r}; expected one of {choices} or explicit edges")
+                raise ValueError(f"{name} must be one of {choices}, got {v!r}")
+            set_(self, name, str(v))
+        set_(self, "dt", _float_field("dt", self.dt, MIN_DT, math.inf))
+        for name, hi in (("max_torque", math.inf), ("omega_obs_bound", MAX_OBS_BOUND), ("max_rate", math.inf)):
+            set_(self, name, _float_field(name, getattr(self, name), 0.0, hi, positive=True))
+        for name, hi in (
+            ("measurement_noise_std", MAX_NOISE_STD),
+            ("w_attitude", math.inf),
+            ("w_leader", math.inf),
+            ("w_kinetic", math.inf),
+            ("w_effort", math.inf),
+            ("init_max_rate", self.max_rate),
+            ("init_max_angle_deg", 180.0),
         ):
-            raise ValueError(f"max_steps must be a positive integer or None, got {self.max_steps!r}")
+            set_(self, name, _float_field(name, getattr(self, name), 0.0, hi))
+        if self.max_steps is None and round(40.0 / self.dt) < 1:
+            raise ValueError(
+                f"dt = {self.dt!r} leaves no control period in the default 40 s episode; pass max_steps or a smaller dt"
+            )
         for name in ("include_angular_velocity", "shared_reward"):
-            if not isinstance(getattr(self, name), (bool, np.bool_)):
-                raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
+            v = getattr(self, name)
+            if not isinstance(v, (bool, np.bool_)):
+                raise ValueError(f"{name} must be a bool, got {v!r}")
+            set_(self, name, bool(v))
 
-        # graph
+        # graph: explicit edges are kept as given (and survive replace()); otherwise derived from `graph`
         if self.edges is not None:
-            # passed on unconverted: Graph.from_edges rejects non-integer indices such as 0.5
-            # (int() here would silently truncate them)
-            try:
-                edges = tuple(self.edges)
-            except TypeError:
-                raise ValueError(f"edges must be a sequence of (src, dst) pairs, got {self.edges!r}") from None
+            if isinstance(self.edges, (str, bytes)) or not hasattr(self.edges, "__iter__"):
+                raise ValueError(f"edges must be a sequence of (src, dst) pairs, got {self.edges!r}")
+            edges = tuple(self.edges)
         else:
             edges = graph_mod.make_edges(self.graph, self.n_agents, self.graph_seed)
         g = graph_mod.Graph.from_edges(self.n_agents, edges)
+        set_(self, "_explicit_edges", self.edges is not None)
         set_(self, "edges", tuple(tuple(int(x) for x in e) for e in g.edges))
         set_(self, "_graph", g)
 
@@ -213,14 +277,27 @@ class SyncConfig:
         if j.shape != (n, 3, 3):
             raise ValueError(f"inertia must have shape (3, 3) or ({n}, 3, 3), got {j.shape}")
         for i in range(n):
-            if not np.allclose(j[i], j[i].T, rtol=0, atol=1e-12 * max(1.0, np.abs(j[i]).max())):
+            # relative tolerance: an inertia of 1e-12 kg m^2 may not be asymmetric by 1e-12
+            if not np.allclose(j[i], j[i].T, rtol=0, atol=1e-12 * np.abs(j[i]).max()):
                 raise ValueError(f"inertia of agent {i} is not symmetric: {j[i].tolist()}")
             ev = np.linalg.eigvalsh(j[i])
             if ev.min() <= 0:
                 raise ValueError(
                     f"inertia of agent {i} is not positive definite (eigenvalues {ev.tolist()}): {j[i].tolist()}"
                 )
+        j = 0.5 * (j + np.swapaxes(j, -1, -2))  # exactly symmetric (rounding-level asymmetry removed)
         set_(self, "inertia", _readonly(j))
+        rule = dynamics.adaptive_rule(j, self.dt, self.max_torque, self.substeps)
+        k, dw = rule[0], rule[1]
+        r = self.max_rate + dw
+        most = k * r * math.sqrt(math.sqrt(r))
+        if not most <= dynamics.MAX_SUBSTEPS:
+            raise ValueError(
+                f"max_rate = {self.max_rate!r} with dt = {self.dt!r}, max_torque = {self.max_torque!r} and this "
+                f"inertia needs {most:.3g} RK4 substeps per control period near max_rate; at most "
+                f"{dynamics.MAX_SUBSTEPS} are allowed: lower max_rate, dt or max_torque"
+            )
+        set_(self, "_substep_rule", rule)
 
         # reference vectors (Assumption 1)
         a = _as_float_array("ref_vectors", self.ref_vectors)
@@ -243,12 +320,27 @@ class SyncConfig:
                 f"reward_vector_weights must be {a.shape[0]} positive numbers (one per ref vector), got {c.tolist()}"
             )
         set_(self, "reward_vector_weights", _readonly(c))
+        # every reward term stays finite: |b_i - b_j|^2 <= 4, |omega| <= about max_rate, |tau|^2 <= 3 max_torque^2
+        lam = np.linalg.eigvalsh(j)
+        rate = (self.max_rate + dw) * math.sqrt(float((lam[:, 2] / lam[:, 0]).max()))
+        terms = {
+            "w_attitude": self.w_attitude * 4.0 * float(c.sum()) * g.max_degree,
+            "w_leader": self.w_leader * 4.0 * float(c.sum()),
+            "w_kinetic": self.w_kinetic * 0.5 * float(lam[:, 2].max()) * rate * rate,
+            "w_effort": self.w_effort * 3.0 * self.max_torque**2,
+        }
+        for name, bound in terms.items():
+            if not self.dt * bound < MAX_REWARD_TERM:
+                raise ValueError(
+                    f"{name} = {getattr(self, name)!r} lets its reward term reach {self.dt * bound:.3g} "
+                    f"(above {MAX_REWARD_TERM:g}): lower it or the scales it multiplies"
+                )
 
         # explicit initial conditions
         if self.init_quat is not None:
             set_(self, "init_quat", _readonly(check_quaternions("init_quat", self.init_quat, (n, 4))))
         if self.init_omega is not None:
-            set_(self, "init_omega", _readonly(check_omega("init_omega", self.init_omega, n)))
+            set_(self, "init_omega", _readonly(check_omega("init_omega", self.init_omega, n, self.max_rate)))
         if self.quat_d is not None:
             set_(self, "quat_d", _readonly(check_quaternions("quat_d", self.quat_d, (4,))))
         if self.aux_quat0 is not None:
@@ -265,6 +357,11 @@ class SyncConfig:
     def graph_obj(self) -> graph_mod.Graph:
         """The validated :class:`~quatsync_env.graph.Graph`."""
         return self._graph  # type: ignore[attr-defined]
+
+    @property
+    def substep_rule(self) -> tuple[float, float, float]:
+        """``(k, dw, w_fixed^2)`` of :func:`quatsync_env.dynamics.substep_counts` for this scenario."""
+        return self._substep_rule  # type: ignore[attr-defined]
 
     @property
     def n_vectors(self) -> int:
@@ -286,17 +383,7 @@ class SyncConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable dict of every field (arrays as nested lists)."""
-        out: dict[str, Any] = {}
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, np.ndarray):
-                v = v.tolist()
-            elif isinstance(v, tuple):
-                v = [list(x) if isinstance(x, tuple) else x for x in v]
-            elif isinstance(v, Mapping):
-                v = {k: (x.tolist() if isinstance(x, np.ndarray) else x) for k, x in v.items()}
-            out[f.name] = v
-        return out
+        return {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> SyncConfig:
@@ -307,27 +394,42 @@ class SyncConfig:
         return apply_overrides(None, d)
 
 
+def _plain(v: Any) -> Any:
+    """Arrays, numpy scalars, tuples and mappings as plain JSON-serialisable Python values."""
+    if isinstance(v, (np.ndarray, np.generic)):
+        return v.tolist()
+    if isinstance(v, (tuple, list)):
+        return [_plain(x) for x in v]
+    if isinstance(v, Mapping):
+        return {str(k): _plain(x) for k, x in v.items()}
+    return v
+
+
 _FIELD_NAMES = frozenset(f.name for f in dataclasses.fields(SyncConfig))
 
 
 def apply_overrides(config: SyncConfig | None, overrides: Mapping[str, Any]) -> SyncConfig:
     """Return ``config`` (default ``SyncConfig()``) with ``overrides`` applied.
 
-    Raises ``TypeError`` naming unknown keys, ``ValueError`` for bad values. Changing
-    ``n_agents`` without ``edges`` re-derives the graph from ``graph``.
+    Raises ``TypeError`` naming unknown keys, ``ValueError`` for bad values. Explicit ``edges``
+    survive every override except a new ``n_agents`` (edges of another size cannot carry over; the
+    graph is then derived from ``graph``); edges derived from ``graph`` are derived again.
     """
     base = SyncConfig() if config is None else config
     if not isinstance(base, SyncConfig):
         raise TypeError(f"config must be a SyncConfig or None, got {type(base).__name__}")
+    if not isinstance(overrides, Mapping) or not all(isinstance(k, str) for k in overrides):
+        raise TypeError(f"overrides must be a mapping with str keys, got {overrides!r}")
     unknown = sorted(set(overrides) - _FIELD_NAMES)
     if unknown:
         raise TypeError(f"unknown SyncConfig key(s) {unknown}; valid keys are {sorted(_FIELD_NAMES)}")
     if not overrides:
         return base
     overrides = dict(overrides)
-    if "edges" not in overrides and ({"n_agents", "graph", "graph_seed"} & set(overrides)):
-        overrides["edges"] = None
-    if "n_agents" in overrides and overrides["n_agents"] != base.n_agents:
+    explicit = base._explicit_edges  # type: ignore[attr-defined]
+    if "n_agents" in overrides and "edges" not in overrides and _differs(overrides["n_agents"], base.n_agents):
+        overrides["edges"] = None  # edges of another size cannot carry over: derive them from `graph`
+    if "n_agents" in overrides and _differs(overrides["n_agents"], base.n_agents):
         # per-agent arrays of the old size cannot carry over
         for name in ("init_quat", "init_omega", "aux_quat0"):
             overrides.setdefault(name, None)
@@ -335,4 +437,13 @@ def apply_overrides(config: SyncConfig | None, overrides: Mapping[str, Any]) -> 
             inertia = np.asarray(base.inertia)
             if np.allclose(inertia, inertia[0]):
                 overrides["inertia"] = inertia[0]
+    if not explicit and "edges" not in overrides:
+        overrides["edges"] = None  # stays derived from `graph` (base.edges holds the resolved ones)
     return dataclasses.replace(base, **overrides)
+
+
+def _differs(a: Any, b: Any) -> bool:
+    try:
+        return bool(a != b)
+    except Exception:  # noqa: BLE001 - an odd value: let validation name it
+        return True

@@ -21,13 +21,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import _fast, so3
-from .config import SyncConfig, check_omega, check_quaternions
-from .dynamics import integrate, kinetic_energy
+from .config import SyncConfig, as_real_array, check_omega, check_quaternions
+from .dynamics import integrate, integrate_adaptive, kinetic_energy, substep_counts
 from .measurements import add_noise, body_vectors
 from .rewards import angles_to_reference, edge_angles, edge_terms, leader_term
 
 RESET_OPTION_KEYS = ("quat", "omega", "quat_d")
+TERMINATION_REASON = "max_rate"
+"""``infos[...]["termination_reason"]`` of an episode ended because a body exceeded ``config.max_rate``."""
 BACKENDS = ("auto", "numba", "numpy")
+MAX_OBS_ENTRIES = 2**29
+"""Largest ``n_envs * n_agents * obs_dim``: each float64 observation array is then 4 GiB."""
 
 
 @dataclass(frozen=True)
@@ -115,6 +119,15 @@ class ResetNeededError(RuntimeError, ValueError):
     """
 
 
+def check_seed(seed: Any) -> int | None:
+    """A seed is None or a non-negative int (numpy integers too); 1.5, "7" and True are refused."""
+    if seed is None:
+        return None
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be None or a non-negative integer, got {seed!r}")
+    return int(seed)
+
+
 def agent_name(i: int) -> str:
     return f"agent_{i}"
 
@@ -134,8 +147,14 @@ class Simulator:
     def __init__(self, config: SyncConfig, n_envs: int = 1, backend: str = "auto") -> None:
         if not isinstance(config, SyncConfig):
             raise TypeError(f"config must be a SyncConfig, got {type(config).__name__}")
-        if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
+        if isinstance(n_envs, (bool, np.bool_)) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
             raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
+        size = int(n_envs) * config.n_agents * ObsLayout.from_config(config).dim
+        if size > MAX_OBS_ENTRIES:
+            raise ValueError(
+                f"n_envs = {n_envs} x {config.n_agents} agents x {ObsLayout.from_config(config).dim} observation "
+                f"entries = {size:.3g} exceeds {MAX_OBS_ENTRIES:.3g} ({8 * MAX_OBS_ENTRIES / 2**30:.0f} GiB per array)"
+            )
         self.config = config
         self.n_envs = int(n_envs)
         self.graph = config.graph_obj
@@ -167,6 +186,11 @@ class Simulator:
         self.omega = np.zeros((B, N, 3))
         self.quat_d = np.tile(so3.IDENTITY, (B, 1))
         self.steps = np.zeros(B, dtype=np.int64)
+        self.terminated = np.zeros(B, dtype=bool)
+        """(B,) True for a copy in which some body exceeded ``config.max_rate``; it coasts torque-free
+        (its actions are ignored) until it is reset."""
+        self._any_terminated = False
+        self._peak_rate = 0.0  # largest |omega_i| over all copies after the last step
         self.obs = np.zeros((B, N, self.obs_dim))
         self._rngs: list[np.random.Generator] | None = None
         self._has_reset = np.zeros(B, dtype=bool)
@@ -194,6 +218,7 @@ class Simulator:
     # seeding and reset
     def seed(self, seed: int | None) -> None:
         """Re-create every copy's generator: copy ``b`` gets ``seed + b`` (``None``: fresh entropy)."""
+        seed = check_seed(seed)
         if seed is None:
             self._rngs = [np.random.default_rng(s) for s in np.random.SeedSequence().spawn(self.n_envs)]
         else:
@@ -224,7 +249,8 @@ class Simulator:
             the observations of all copies, shape (B, N, obs_dim).
         """
         cfg = self.config
-        idx = np.arange(self.n_envs) if env_indices is None else np.asarray(env_indices, dtype=np.int64)
+        idx = self.check_env_indices(env_indices)
+        seed = check_seed(seed)
         if seed is not None:
             if env_indices is None:
                 self.seed(seed)
@@ -261,6 +287,8 @@ class Simulator:
             self.omega[b] = opts.get("omega", omega)
             self.quat_d[b] = opts.get("quat_d", quat_d)
         self.steps[idx] = 0
+        self.terminated[idx] = False
+        self._any_terminated = bool(self.terminated.any())
         self._has_reset[idx] = True
         self.obs[idx] = self._observe(idx)
         return self.obs
@@ -283,7 +311,7 @@ class Simulator:
         if options.get("quat") is not None:
             out["quat"] = check_quaternions("options['quat']", options["quat"], (N, 4))
         if options.get("omega") is not None:
-            out["omega"] = check_omega("options['omega']", options["omega"], N)
+            out["omega"] = check_omega("options['omega']", options["omega"], N, self.config.max_rate)
         if options.get("quat_d") is not None:
             if not self.config.leader_follower:
                 raise ValueError("options['quat_d'] is only meaningful in mode='leader_follower'")
@@ -298,11 +326,14 @@ class Simulator:
         env_indices: NDArray | list[int] | None = None,
     ) -> NDArray:
         """Overwrite the state of selected copies (for analysis and tests); returns fresh observations."""
-        idx = np.arange(self.n_envs) if env_indices is None else np.asarray(env_indices, dtype=np.int64)
+        idx = self.check_env_indices(env_indices)
+        N = self.n_agents
         if quat is not None:
-            self.quat[idx] = quat
+            q = np.broadcast_to(as_real_array("quat", quat), (len(idx), N, 4))
+            self.quat[idx] = [check_quaternions("quat", x, (N, 4)) for x in q]
         if omega is not None:
-            self.omega[idx] = omega
+            w = np.broadcast_to(as_real_array("omega", omega), (len(idx), N, 3))
+            self.omega[idx] = [check_omega("omega", x, N, self.config.max_rate) for x in w]
         if quat_d is not None:
             self.quat_d[idx] = quat_d
         self.obs[idx] = self._observe(idx)
@@ -321,26 +352,51 @@ class Simulator:
             ``reward_effort`` (they sum to the reward), ``clipped``; per copy (B,):
             ``max_edge_angle_deg``, ``max_omega`` [rad/s] and, in leader-follower mode,
             ``leader_angle_deg`` and ``max_angle_to_ref_deg``.
+
+        Termination: afterwards :attr:`terminated` (B,) is True for each copy in which some body's rate
+        ``|omega_i|`` exceeds ``config.max_rate``; such a copy coasts torque-free (its actions are
+        ignored, its state stays finite) until it is reset. The front ends end its episode.
         """
         if not self._has_reset.all():
             missing = np.flatnonzero(~self._has_reset)
             raise ResetNeededError(f"step() called before reset() (environment copies {missing.tolist()})")
         action = self.check_action(action)
+        if self._any_terminated:
+            action = action.copy()
+            action[self.terminated] = 0.0
         if self.backend == "numba":
-            return self._step_fast(action)
+            out = self._step_fast(action)
+        else:
+            out = self._step_plain(action)
+        # eq. (2) has no bound on the rate: above max_rate the episode ends (docs/reliability.md)
+        if self._peak_rate > self.config.max_rate:
+            self.terminated |= out[3]["max_omega"] > self.config.max_rate
+            self._any_terminated = True
+        return out
+
+    def _step_plain(self, action: NDArray) -> tuple[NDArray, NDArray, NDArray, dict[str, NDArray]]:
+        """:meth:`step` through ``dynamics``, ``rewards`` and ``_observe`` (the reference path)."""
         clipped_mask = np.abs(action) > 1.0
         if clipped_mask.any():
             action = np.clip(action, -1.0, 1.0)
         torque = self.config.max_torque * action
         cfg = self.config
-        self.quat, self.omega = integrate(
-            self.quat, self.omega, torque, self.inertia, self.inertia_inv, cfg.dt, cfg.substeps
-        )
+        w = self.omega
+        if (w * w).sum(axis=-1).max() > cfg.substep_rule[2] * (1.0 - 1e-12):  # some body may need more substeps
+            counts = substep_counts(w, *cfg.substep_rule, cfg.substeps)
+            self.quat, self.omega = integrate_adaptive(
+                self.quat, self.omega, torque, self.inertia, self.inertia_inv, cfg.dt, counts, cfg.substeps
+            )
+        else:
+            self.quat, self.omega = integrate(
+                self.quat, self.omega, torque, self.inertia, self.inertia_inv, cfg.dt, cfg.substeps
+            )
         self.steps += 1
         b = body_vectors(self.quat, cfg.ref_vectors)
         self.obs = self._observe(None, b)
         reward, info = self._reward(b, torque)
         info["clipped"] = clipped_mask.sum(axis=-1)
+        self._peak_rate = float(info["max_omega"].max())
         truncated = self.steps >= self.horizon
         return self.obs, reward, truncated, info
 
@@ -354,7 +410,7 @@ class Simulator:
         agent_out = np.empty((_fast.N_AGENT_OUT, B, N))
         copy_out = np.zeros((_fast.N_COPY_OUT, B))
         clipped = np.empty((B, N), dtype=np.int64)
-        _fast.step_kernel(
+        self._peak_rate = _fast.step_kernel(
             _writable_c(self.quat),
             _writable_c(self.omega),
             _writable_c(action),
@@ -396,12 +452,23 @@ class Simulator:
         truncated = self.steps >= self.horizon
         return obs, agent_out[_fast.A_REWARD], truncated, info
 
+    def check_env_indices(self, env_indices: Any) -> NDArray:
+        """``env_indices`` as an int64 array of distinct copies in [0, B); None means all copies."""
+        if env_indices is None:
+            return np.arange(self.n_envs)
+        idx = np.asarray(env_indices)
+        if idx.ndim != 1 or (idx.size and idx.dtype.kind not in "iu"):
+            raise ValueError(f"env_indices must be a 1-D sequence of integer copy indices, got {env_indices!r}")
+        idx = idx.astype(np.int64)
+        if idx.size and (idx.min() < 0 or idx.max() >= self.n_envs):
+            raise ValueError(f"env_indices must lie in [0, {self.n_envs - 1}], got {env_indices!r}")
+        if np.unique(idx).size != idx.size:
+            raise ValueError(f"env_indices must be distinct, got {env_indices!r}")
+        return idx
+
     def check_action(self, action: Any) -> NDArray:
-        """Validate a (B, N, 3) action array: shape, numeric, finite (naming the bad agent)."""
-        try:
-            a = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"action must be numeric, got {type(action).__name__}") from None
+        """Validate a (B, N, 3) action array: shape, real numbers, finite (naming the bad agent)."""
+        a = as_real_array("action", action)
         expected = (self.n_envs, self.n_agents, 3)
         if a.shape != expected:
             raise ValueError(f"action must have shape {expected}, got {a.shape}")

@@ -22,6 +22,17 @@ Measured accuracy (``pytest -s tests/test_dynamics.py`` prints these), dt = 0.01
 
 All functions are batched over any leading shape; ``inertia`` (N, 3, 3) broadcasts against
 ``omega`` (..., N, 3).
+
+High spin rates (``docs/reliability.md``). RK4 steps of length ``h`` at rate ``w`` make an attitude
+error of about ``C w (s w h)^4`` per second of simulated time, with ``C`` measured by
+``python scripts/measure_rk4_bound.py`` (:data:`RK4_ERROR_CONSTANT` is about twice the largest value
+measured) and ``s >= 1`` a factor for elongated inertias (:func:`shape_factor`, 1 for the default).
+:func:`substep_counts` therefore gives each body its own number of substeps per control period,
+``n = ceil(k r^(5/4))`` with ``r`` the body's rate at the start of the period plus what the largest
+torque can add within it, so that the error stays below 1e-6 rad per second at every rate. Below a
+rate threshold (default scenario: about 7.4 rad/s) this is the configured ``substeps``, and the
+results there are exactly those of the fixed-step scheme. Bodies are uncoupled within a control
+period (the torque is held), so one body's substeps change nobody else's result.
 """
 
 from __future__ import annotations
@@ -30,6 +41,53 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .so3 import cross
+
+ATTITUDE_ERROR_PER_SECOND = 1e-6
+"""Target attitude error [rad] per second of simulated time of the adaptive substep rule."""
+RK4_ERROR_CONSTANT = 2.5e-3
+"""``C`` in ``error per second ~ C w (w h)^4`` (measured up to 1.21e-3, ``scripts/measure_rk4_bound.py``)."""
+MAX_SUBSTEPS = 10_000
+"""Most RK4 substeps per control period (configured or implied by ``max_rate``)."""
+
+
+def shape_factor(inertia: NDArray) -> float:
+    """``max(1, (l_max - l_min) / l_min)`` over the bodies' principal moments: an elongated body's
+    Euler equations turn faster than its rate (1 for the default inertia)."""
+    ev = np.linalg.eigvalsh(np.asarray(inertia).reshape(-1, 3, 3))
+    return float(max(1.0, ((ev[:, 2] - ev[:, 0]) / ev[:, 0]).max()))
+
+
+def adaptive_rule(inertia: NDArray, dt: float, max_torque: float, substeps: int) -> tuple[float, float, float]:
+    """The constants of :func:`substep_counts` for a scenario: ``(k, dw, w_fixed^2)``.
+
+    With ``h = dt / n`` the error per second ``C w (s w h)^4`` stays below ``eps`` =
+    :data:`ATTITUDE_ERROR_PER_SECOND` for ``n >= k w^(5/4)``, ``k = s dt (C / eps)^(1/4)``;
+    ``dw = dt sqrt(3) max_torque / l_min`` bounds what the held torque adds to a rate within one
+    control period; below the rate ``w_fixed`` the configured ``substeps`` suffice (a cheap pre-check).
+    """
+    ev = np.linalg.eigvalsh(np.asarray(inertia).reshape(-1, 3, 3))
+    dw = dt * np.sqrt(3.0) * max_torque / float(ev[:, 0].min())
+    k = shape_factor(inertia) * dt * (RK4_ERROR_CONSTANT / ATTITUDE_ERROR_PER_SECOND) ** 0.25
+    # k r^(5/4) <= substeps for r = |w| + dw <= (substeps / k)^(4/5); 1e-9 below it for rounding
+    w_fixed = max(0.0, (substeps / k) ** 0.8 * (1.0 - 1e-9) - dw)
+    return float(k), float(dw), float(w_fixed * w_fixed)
+
+
+def substep_counts(omega: NDArray, k: float, dw: float, w_fixed_sq: float, substeps: int) -> NDArray:
+    """RK4 substeps per body, shape ``omega.shape[:-1]``: ``ceil(k r^(5/4))`` for ``r = |w| + dw``, at
+    least ``substeps``, at most :data:`MAX_SUBSTEPS` (non-finite rates get ``substeps``).
+
+    Written out like the numba kernel (``quatsync_env._fast``), so that both pick the same counts.
+    """
+    w0, w1, w2 = omega[..., 0], omega[..., 1], omega[..., 2]
+    wsq = w0 * w0 + w1 * w1 + w2 * w2
+    n = np.full(wsq.shape, substeps, dtype=np.int64)
+    fast = wsq > w_fixed_sq  # False for NaN
+    if fast.any():
+        r = np.sqrt(wsq[fast]) + dw
+        want = k * r * np.sqrt(np.sqrt(r))
+        n[fast] = np.where(want > substeps, np.minimum(np.ceil(want), MAX_SUBSTEPS), substeps).astype(np.int64)
+    return n
 
 
 def quat_kinematics(quat: NDArray, omega: NDArray) -> NDArray:
@@ -107,6 +165,37 @@ def integrate(
     for _ in range(substeps):
         quat, omega = rk4_step(quat, omega, torque, inertia, inertia_inv, h)
     return quat, omega
+
+
+def integrate_adaptive(
+    quat: NDArray,
+    omega: NDArray,
+    torque: NDArray,
+    inertia: NDArray,
+    inertia_inv: NDArray,
+    dt: float,
+    counts: NDArray,
+    substeps: int,
+) -> tuple[NDArray, NDArray]:
+    """:func:`integrate` with ``counts[..., i]`` substeps for body ``i`` (see :func:`substep_counts`).
+
+    Bodies with ``substeps`` substeps go through one batched :func:`integrate`; the others, grouped by
+    count, through one call per count. Every operation is elementwise per body, so a body's result
+    does not depend on the others.
+    """
+    quat_new, omega_new = integrate(quat, omega, torque, inertia, inertia_inv, dt, substeps)
+    if not (counts != substeps).any():
+        return quat_new, omega_new
+    lead = quat.shape[:-2]
+    n_agents = quat.shape[-2]
+    agent = np.broadcast_to(np.arange(n_agents), lead + (n_agents,))
+    for n in np.unique(counts[counts != substeps]):
+        sel = counts == n
+        jj = agent[sel]
+        quat_new[sel], omega_new[sel] = integrate(
+            quat[sel], omega[sel], torque[sel], inertia[jj], inertia_inv[jj], dt, int(n)
+        )
+    return quat_new, omega_new
 
 
 def kinetic_energy(omega: NDArray, inertia: NDArray) -> NDArray:

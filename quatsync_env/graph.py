@@ -69,12 +69,10 @@ class Graph:
                 raise ValueError(f"graph edge {e!r} must be a pair (src, dst)") from None
             if len(e) != 2:
                 raise ValueError(f"graph edge {e!r} must be a pair (src, dst)")
-            try:
-                u, v = (int(x) for x in e)
-            except (TypeError, ValueError):
-                raise ValueError(f"graph edge {e!r} must hold two integer agent indices") from None
-            if any(float(x) != int(x) for x in e):
-                raise ValueError(f"graph edge {e!r} must hold integer agent indices")
+            # ints and numpy integers only: bools, strings and floats (even 1.0) are refused, not coerced
+            if any(isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)) for x in e):
+                raise ValueError(f"graph edge {e!r} must hold two integer agent indices")
+            u, v = (int(x) for x in e)
             pairs.append((u, v))
         seen: set[frozenset[int]] = set()
         for u, v in pairs:

@@ -11,8 +11,9 @@ concatenated in agent order.
 The sum of the agents' rewards; the summed reward terms and the episode metrics are in ``info``.
 
 ## Starting State / Episode End
-As the ParallelEnv: random or given initial conditions; truncation after ``max_steps``, never
-termination.
+As the ParallelEnv: random or given initial conditions; truncation after ``max_steps``, termination
+when a body's rate exceeds ``max_rate`` (``info["termination_reason"] == "max_rate"``). After either,
+``step()`` raises ``ResetNeededError`` until ``reset()``.
 
 ## Arguments
 ``gymnasium.make("QuatSync-v0", config=None, render_mode=None, **SyncConfig fields)``.
@@ -25,8 +26,8 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from .config import SyncConfig, apply_overrides
-from .core import ResetNeededError, Simulator
+from .config import SyncConfig, apply_overrides, as_real_array
+from .core import TERMINATION_REASON, ResetNeededError, Simulator, check_seed
 from .parallel_env import observation_space_for
 
 
@@ -48,20 +49,21 @@ class QuatSyncEnv(gymnasium.Env):
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (3 * n,), dtype=np.float32)
         self._renderer = None
         self._has_reset = False
+        self._done = False
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
+        super().reset(seed=check_seed(seed))  # a ValueError naming the seed, as the other front ends
         obs = self.sim.reset(seed=seed, options=options)
         self._has_reset = True
+        self._done = False
         return obs[0].reshape(-1).astype(np.float32), {}
 
     def step(self, action):
         if not self._has_reset:
             raise ResetNeededError("step() called before reset()")
-        try:
-            a = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"action must be numeric, got {type(action).__name__}") from None
+        if self._done:
+            raise ResetNeededError("step() called after the episode ended (terminated or truncated); call reset()")
+        a = as_real_array("action", action)
         n = self.config.n_agents
         if a.shape != (3 * n,):
             raise ValueError(f"action must have shape ({3 * n},), got {a.shape}")
@@ -71,7 +73,12 @@ class QuatSyncEnv(gymnasium.Env):
             out_info[k] = (
                 (float(v[0].sum()) if v.dtype.kind == "f" else int(v[0].sum())) if v.ndim == 2 else float(v[0])
             )
-        return obs[0].reshape(-1).astype(np.float32), float(reward[0].sum()), False, bool(truncated[0]), out_info
+        terminated = bool(self.sim.terminated[0])
+        trunc = bool(truncated[0]) and not terminated
+        if terminated:
+            out_info["termination_reason"] = TERMINATION_REASON
+        self._done = terminated or trunc
+        return obs[0].reshape(-1).astype(np.float32), float(reward[0].sum()), terminated, trunc, out_info
 
     def state(self) -> np.ndarray:
         """The true global state ``[quat (N x 4), omega (N x 3)]``, float64."""

@@ -36,7 +36,9 @@ uniform in a ball of radius ``init_max_rate``; ``Q_d`` random or given. ``reset(
 takes ``quat`` (N, 4), ``omega`` (N, 3), ``quat_d`` (4,).
 
 ## Episode End
-Truncation after ``max_steps`` control periods (default 40 s); no termination.
+Truncation after ``max_steps`` control periods (default 40 s). Termination when some body's rate
+exceeds ``max_rate`` (default 100 rad/s; ``infos[agent]["termination_reason"] == "max_rate"``):
+up to it the integration is accurate to 1e-6 rad per second (``docs/reliability.md``).
 
 ## Arguments
 Any :class:`quatsync_env.SyncConfig` field as a keyword; ``render_mode="rgb_array"``.
@@ -55,8 +57,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pettingzoo import ParallelEnv
 
-from .config import SyncConfig, apply_overrides
-from .core import ResetNeededError, Simulator, agent_name
+from .config import SyncConfig, apply_overrides, as_real_array
+from .core import TERMINATION_REASON, ResetNeededError, Simulator, agent_name
 
 
 def observation_space_for(sim: Simulator) -> gymnasium.spaces.Box:
@@ -143,14 +145,18 @@ class QuatSyncParallelEnv(ParallelEnv):
             raise ResetNeededError("step() called after the episode ended; call reset()")
         action = self._action_array(actions)
         obs, reward, truncated, info = self.sim.step(action)
-        trunc = bool(truncated[0])
+        term = bool(self.sim.terminated[0])
+        trunc = bool(truncated[0]) and not term
         observations = self._obs_dict(obs)
         # possible_agents is in index order, so zip replaces the per-agent indexing of _index
         rewards = dict(zip(self.possible_agents, reward[0].tolist(), strict=True))
-        terminations = dict.fromkeys(self.agents, False)
+        terminations = dict.fromkeys(self.agents, term)
         truncations = dict.fromkeys(self.agents, trunc)
         infos = dict(zip(self.possible_agents, per_agent_infos(info, 0), strict=True))
-        if trunc:
+        if term:
+            for d in infos.values():
+                d["termination_reason"] = TERMINATION_REASON
+        if trunc or term:
             self.agents = []
         return observations, rewards, terminations, truncations, infos
 
@@ -167,17 +173,19 @@ class QuatSyncParallelEnv(ParallelEnv):
             # fast path: one conversion for all agents; anything unusual falls through to the
             # per-agent loop below, which validates each action and names the bad one
             try:
-                arr = np.array([actions[a] for a in self.possible_agents], dtype=np.float64)
+                arr = np.array([actions[a] for a in self.possible_agents])
             except (TypeError, ValueError):
                 arr = None
-            if arr is not None and arr.shape == (self.config.n_agents, 3) and np.isfinite(arr).all():
-                return arr[None]
+            if (
+                arr is not None
+                and arr.dtype.kind in "iuf"
+                and arr.shape == (self.config.n_agents, 3)
+                and np.isfinite(arr).all()
+            ):
+                return arr.astype(np.float64)[None]
         out = np.zeros((1, self.config.n_agents, 3))
         for a, act in actions.items():
-            try:
-                arr = np.asarray(act, dtype=np.float64)
-            except (TypeError, ValueError):
-                raise ValueError(f"action for {a} must be numeric, got {act!r}") from None
+            arr = as_real_array(f"action for {a}", act)
             if arr.shape != (3,):
                 raise ValueError(f"action for {a} must have shape (3,), got {arr.shape}")
             if not np.all(np.isfinite(arr)):

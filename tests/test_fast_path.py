@@ -102,9 +102,11 @@ def test_step_matches_plain_path_over_many_steps(name: str) -> None:
 
 
 def test_integration_matches_rk4_reference_from_fast_spinning_states() -> None:
-    """The kernel's state update against ``dynamics.integrate`` (the plain RK4 of eqs. 1-2), one
-    control period from random states up to 20 rad/s, 1 and 4 substeps."""
+    """The kernel's state update against ``dynamics.integrate_adaptive`` (the plain RK4 of eqs. 1-2
+    with the per-body substep counts of ``dynamics.substep_counts``), one control period from random
+    states up to 20 rad/s, 1 and 4 substeps; the adaptive counts are exercised."""
     rng = np.random.default_rng(0)
+    n_adapted = 0
     for substeps in (1, 4):
         cfg = SyncConfig(n_agents=6, graph="path", substeps=substeps, max_torque=0.5)
         sim = Simulator(cfg, n_envs=5, backend="numba")
@@ -115,12 +117,15 @@ def test_integration_matches_rk4_reference_from_fast_spinning_states() -> None:
             omega = rng.uniform(-20.0, 20.0, (5, 6, 3))
             sim.set_state(quat=quat, omega=omega)
             action = rng.uniform(-1.0, 1.0, (5, 6, 3))
-            q_ref, w_ref = dynamics.integrate(
-                quat, omega, cfg.max_torque * action, sim.inertia, sim.inertia_inv, cfg.dt, substeps
+            counts = dynamics.substep_counts(omega, *cfg.substep_rule, substeps)
+            n_adapted += int((counts > substeps).sum())
+            q_ref, w_ref = dynamics.integrate_adaptive(
+                quat, omega, cfg.max_torque * action, sim.inertia, sim.inertia_inv, cfg.dt, counts, substeps
             )
             sim.step(action)
             np.testing.assert_allclose(sim.quat, q_ref, rtol=0, atol=TOL)
             np.testing.assert_allclose(sim.omega, w_ref, rtol=0, atol=TOL)
+    assert n_adapted > 100
 
 
 def test_outputs_are_fresh_arrays_and_inputs_untouched() -> None:
@@ -155,14 +160,13 @@ def test_non_contiguous_readonly_and_float32_inputs() -> None:
 
 
 def test_nan_state_propagates_like_numpy() -> None:
-    """A diverged copy shows NaN in its metrics on both paths (np.max keeps NaN)."""
+    """A diverged copy shows NaN in its metrics on both paths (np.max keeps NaN). The state is written
+    directly: ``set_state`` refuses NaN, and no finite input leads there (``tests/test_reliability.py``)."""
     cfg = SyncConfig(mode="leader_follower", include_angular_velocity=True)
     ref, fast = _pair(cfg, n_envs=2)
     for s in (ref, fast):
         s.reset(seed=2)
-        omega = s.omega.copy()
-        omega[1, 3, 0] = np.nan
-        s.set_state(omega=omega)
+        s.omega[1, 3, 0] = np.nan
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         out_r = ref.step(np.zeros((2, 10, 3)))
