@@ -22,6 +22,8 @@ import datetime as _dt
 import json
 import os
 import re
+import warnings
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +32,8 @@ from numpy.typing import NDArray
 
 from quatsync_env.config import SyncConfig
 from quatsync_env.scenarios import SCENARIOS, make_scenario
+
+from .atomic import write_atomic
 
 # ----------------------------------------------------------------------------------------------
 # Args dataclass -> argparse
@@ -153,8 +157,7 @@ def write_config_json(run_dir: Path, algo: str, args: Any, config: SyncConfig, *
         "versions": {"stable_baselines3": stable_baselines3.__version__, "torch": torch.__version__},
         **extra,
     }
-    with open(run_dir / "config.json", "x") as fh:  # "x": never overwrite
-        json.dump(payload, fh, indent=2)
+    write_atomic(run_dir / "config.json", lambda fh: json.dump(payload, fh, indent=2), overwrite=False)
 
 
 def read_config_json(run_dir: str | os.PathLike) -> dict[str, Any]:
@@ -175,9 +178,30 @@ def latest_checkpoint(run_dir: str | os.PathLike) -> tuple[Path, Path | None, in
             found.append((int(m.group(1)), p))
     if not found:
         raise ValueError(f"no checkpoint in {str(ck)!r}; nothing to resume")
-    n, path = max(found)
-    vn = ck / f"ckpt_vecnormalize_{n}_steps.pkl"
-    return path, (vn if vn.is_file() else None), n
+    for n, path in sorted(found, reverse=True):  # newest first; skip what a killed save left behind
+        problem = checkpoint_problem(path)
+        if problem is None:
+            vn = ck / f"ckpt_vecnormalize_{n}_steps.pkl"
+            return path, (vn if vn.is_file() else None), n
+        warnings.warn(f"skipping corrupt checkpoint {str(path)!r} ({problem}); trying an older one", stacklevel=2)
+    raise ValueError(f"every checkpoint in {str(ck)!r} is corrupt; nothing to resume")
+
+
+def checkpoint_problem(path: str | os.PathLike) -> str | None:
+    """Why the SB3 model zip at ``path`` cannot be loaded (None if it looks complete): not a zip, a
+    member failing its CRC, or no ``data`` / ``policy.pth`` member."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            bad = zf.testzip()
+            names = set(zf.namelist())
+    except (zipfile.BadZipFile, OSError, EOFError) as e:
+        return f"{type(e).__name__}: {e}"
+    if bad is not None:
+        return f"member {bad!r} fails its CRC check"
+    missing = {"data", "policy.pth"} - names
+    if missing:
+        return f"missing {sorted(missing)}"
+    return None
 
 
 # ----------------------------------------------------------------------------------------------

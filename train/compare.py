@@ -41,6 +41,7 @@ from quatsync_env.config import SyncConfig
 from quatsync_env.core import Simulator
 
 from . import common
+from .atomic import save_atomic, write_atomic
 
 BASELINE = "velocity-free baseline (paper)"
 ZERO = "zero torque"
@@ -273,7 +274,7 @@ def plot_learning_curves(curves: list[dict[str, Any]], path: Path) -> None:
     ax.set_title("Learning curves (periodic deterministic evaluation)")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110), overwrite=False)
     plt.close(fig)
 
 
@@ -292,13 +293,14 @@ def plot_trajectories(results: dict[str, dict[str, NDArray]], path: Path) -> Non
     ax.set_title("Episode 0 (same initial condition for every policy)")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110), overwrite=False)
     plt.close(fig)
 
 
 def write_outputs(out: Path, args: Args, config: SyncConfig, rows, notes, curves) -> None:
     table = markdown_table(rows)
-    with open(out / "results.md", "x") as fh:
+
+    def md(fh) -> None:
         fh.write(f"# Comparison on scenario `{args.scenario}` {' '.join(args.override)}\n\n")
         fh.write(
             f"{args.episodes} episodes of {config.horizon} control periods ({config.horizon * config.dt:g} s), "
@@ -311,7 +313,8 @@ def write_outputs(out: Path, args: Args, config: SyncConfig, rows, notes, curves
         )
         for k, v in notes.items():
             fh.write(f"- {k}: {v}\n")
-    with open(out / "results.csv", "x", newline="") as fh:
+
+    def csv_(fh) -> None:
         keys = sorted(
             {k for r in rows for k in r},
             key=lambda k: [c[0] for c in COLUMNS].index(k) if k in [c[0] for c in COLUMNS] else 99,
@@ -319,7 +322,8 @@ def write_outputs(out: Path, args: Args, config: SyncConfig, rows, notes, curves
         w = csv.DictWriter(fh, fieldnames=keys)
         w.writeheader()
         w.writerows(rows)
-    with open(out / "results.json", "x") as fh:
+
+    def json_(fh) -> None:
         json.dump(
             {
                 "args": {k: getattr(args, k) for k in args.__dataclass_fields__},
@@ -331,6 +335,11 @@ def write_outputs(out: Path, args: Args, config: SyncConfig, rows, notes, curves
             fh,
             indent=2,
         )
+
+    # each file appears complete or not at all (train/atomic.py); existing ones are never overwritten
+    write_atomic(out / "results.md", md, overwrite=False)
+    write_atomic(out / "results.csv", csv_, overwrite=False, newline="")
+    write_atomic(out / "results.json", json_, overwrite=False)
 
 
 def main(argv: list[str] | None = None) -> Path:

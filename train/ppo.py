@@ -18,7 +18,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import common
+from . import checks, common
+from .atomic import save_atomic, write_atomic
 
 ALGO = "ppo"
 
@@ -71,22 +72,20 @@ class Args:
 
 def _prepare(args, algo: str):
     """Config, run folder, train and eval envs (shared by PPO and SAC)."""
+    checks.validate_args(args)  # every flag, before any folder is created
     resumed_from = None
     if args.resume is not None:
         meta = common.read_config_json(args.resume)
         if meta["algo"] != algo:
             raise ValueError(f"--resume {args.resume!r} is a {meta['algo']} run, not {algo}")
         # the resumed run keeps the original settings; only the budget and bookkeeping change
-        keep = {
-            "total_timesteps",
-            "run_dir",
-            "runs_root",
-            "resume",
-            "progress_bar",
-            "verbose",
-            "torch_threads",
-            "max_minutes",
-        }
+        keep = checks.RESUME_MAY_CHANGE
+        conflicts = checks.resume_conflicts(args, meta["args"])
+        if conflicts:
+            raise ValueError(
+                f"--resume {args.resume!r} continues that run with its own settings; these flags disagree "
+                "with it (drop them, or start a new run):\n  " + "\n  ".join(conflicts)
+            )
         known = {f.name for f in dataclasses.fields(args)}
         args = dataclasses.replace(args, **{k: v for k, v in meta["args"].items() if k in known and k not in keep})
         from quatsync_env.config import SyncConfig
@@ -98,16 +97,8 @@ def _prepare(args, algo: str):
         config = common.make_config(args.scenario, args.override)
         ckpt = vn = None
     eval_config = config.replace(**common.parse_overrides(args.eval_override)) if args.eval_override else config
-    run_dir = common.new_run_dir(
-        args.runs_root,
-        algo + ("_lstm" if getattr(args, "recurrent", False) else ""),
-        args.scenario,
-        args.seed,
-        args.run_dir,
-    )
-    common.write_config_json(
-        run_dir, algo, args, config, eval_sync_config=eval_config.to_dict(), resumed_from=resumed_from
-    )
+    if args.run_dir is not None and Path(args.run_dir).exists():  # before building anything
+        raise FileExistsError(f"run folder {args.run_dir!r} already exists; refusing to overwrite it")
     common.set_torch_threads(args.torch_threads)
     gamma = getattr(args, "gamma", 0.99)
     env = common.build_env(
@@ -134,17 +125,43 @@ def _prepare(args, algo: str):
         frame_diff=args.frame_diff,
         action_scale=args.action_scale,
     )
+    # the folder comes last, once everything that can refuse the arguments has accepted them
+    run_dir = common.new_run_dir(
+        args.runs_root,
+        algo + ("_lstm" if getattr(args, "recurrent", False) else ""),
+        args.scenario,
+        args.seed,
+        args.run_dir,
+    )
+    common.write_config_json(
+        run_dir, algo, args, config, eval_sync_config=eval_config.to_dict(), resumed_from=resumed_from
+    )
     return args, config, eval_config, run_dir, env, eval_env, ckpt, resumed_from
 
 
 def _callbacks(args, run_dir: Path, env, eval_env, n_agents: int):
     from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
 
-    class SaveVecNormalizeOnBest(BaseCallback):
+    class SaveBestAtomically(BaseCallback):
+        """On a new best evaluation: best_vecnormalize.pkl, then best_model.zip, each atomically."""
+
         def _on_step(self) -> bool:
             vn = self.model.get_vec_normalize_env()
             if vn is not None:
-                vn.save(str(run_dir / "best_vecnormalize.pkl"))
+                save_atomic(run_dir / "best_vecnormalize.pkl", vn.save)
+            save_atomic(run_dir / "best_model.zip", self.model.save)
+            return True
+
+    class AtomicCheckpointCallback(CheckpointCallback):
+        """CheckpointCallback whose files appear complete or not at all (VecNormalize first, so a
+        checkpoint zip never lacks its statistics)."""
+
+        def _on_step(self) -> bool:
+            if self.n_calls % self.save_freq == 0:
+                vn = self.model.get_vec_normalize_env()
+                if self.save_vecnormalize and vn is not None:
+                    save_atomic(self._checkpoint_path("vecnormalize_", extension="pkl"), vn.save)
+                save_atomic(self._checkpoint_path(extension="zip"), self.model.save)
             return True
 
     class StopOnWallTime(BaseCallback):
@@ -157,7 +174,7 @@ def _callbacks(args, run_dir: Path, env, eval_env, n_agents: int):
 
     n_slots = env.num_envs
     cbs = [
-        CheckpointCallback(
+        AtomicCheckpointCallback(
             save_freq=max(args.checkpoint_freq // n_slots, 1),
             save_path=str(run_dir / "checkpoints"),
             name_prefix="ckpt",
@@ -173,9 +190,9 @@ def _callbacks(args, run_dir: Path, env, eval_env, n_agents: int):
                 n_eval_episodes=eval_env.num_envs,
                 eval_freq=max(args.eval_freq // n_slots, 1),
                 log_path=str(run_dir / "eval"),
-                best_model_save_path=str(run_dir),
+                best_model_save_path=None,  # saved by SaveBestAtomically
                 deterministic=True,
-                callback_on_new_best=SaveVecNormalizeOnBest(),
+                callback_on_new_best=SaveBestAtomically(),
                 verbose=0,
             )
         )
@@ -183,14 +200,14 @@ def _callbacks(args, run_dir: Path, env, eval_env, n_agents: int):
 
 
 def _finish(model, run_dir: Path, args, t0: float, steps_before: int, algo: str = ALGO) -> Path:
-    model.save(str(run_dir / "final_model.zip"))
     vn = model.get_vec_normalize_env()
     if vn is not None:
-        vn.save(str(run_dir / "vecnormalize.pkl"))
+        save_atomic(run_dir / "vecnormalize.pkl", vn.save, overwrite=False)
+    save_atomic(run_dir / "final_model.zip", model.save, overwrite=False)
     wall = time.time() - t0
     done = model.num_timesteps - steps_before
-    with open(run_dir / "timing.txt", "x") as fh:
-        fh.write(f"wall_s {wall:.1f}\nagent_steps {done}\nagent_steps_per_s {done / max(wall, 1e-9):.0f}\n")
+    text = f"wall_s {wall:.1f}\nagent_steps {done}\nagent_steps_per_s {done / max(wall, 1e-9):.0f}\n"
+    write_atomic(run_dir / "timing.txt", lambda fh: fh.write(text), overwrite=False)
     print(f"[{algo}] run folder: {run_dir} ({done} agent-steps in {wall:.0f} s)")
     return run_dir
 

@@ -9,8 +9,10 @@ normalised torques in [-1, 1] (3,) per slot; the reward of a slot is its agent's
 All N slots of a copy truncate together at the time limit (``config.horizon`` control periods):
 ``dones`` is True there, ``infos[k]["TimeLimit.truncated"] = True`` and
 ``infos[k]["terminal_observation"]`` holds the last observation, so PPO/SAC bootstrap the value
-of the truncated state. The copy is then reset automatically (SB3 convention) and the returned
-observation is the first of the next episode.
+of the truncated state. A copy in which a body exceeds ``config.max_rate`` terminates:
+``dones`` True, ``infos[k]["termination_reason"] = "max_rate"`` and no ``TimeLimit.truncated``.
+The copy is then reset automatically (SB3 convention) and the returned observation is the first
+of the next episode.
 
 Seeding: ``seed(s)`` (what SB3 calls from ``PPO(..., seed=s)``) makes the next ``reset()`` reseed
 copy ``b`` with ``s + b``; ``reset()`` without a prior ``seed()`` draws fresh entropy the first
@@ -32,7 +34,7 @@ from numpy.typing import NDArray
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn, VecEnvWrapper
 
 from quatsync_env.config import SyncConfig
-from quatsync_env.core import Simulator
+from quatsync_env.core import TERMINATION_REASON, Simulator
 from quatsync_env.parallel_env import observation_space_for
 
 
@@ -117,19 +119,23 @@ class QuatSyncVecEnv(VecEnv):
             action = self.action_scale * np.clip(action, -1.0, 1.0)
         self._actions = None
         obs, reward, truncated, _info = self.sim.step(action)
+        terminated = self.sim.terminated
         rewards = reward.reshape(-1).astype(np.float32)
-        dones = np.repeat(truncated, N)
+        ended = truncated | terminated
+        dones = np.repeat(ended, N)
         # Building num_envs fresh dicts every step was most of the adapter's overhead over the bare core;
         # hand out shared empty dicts instead and rebuild them if anyone wrote into one (any() is cheap).
         if any(self._empty_infos):
             self._empty_infos = [{} for _ in range(self.num_envs)]
         infos: list[dict[str, Any]] = list(self._empty_infos)
-        if truncated.any():
-            done_copies = np.flatnonzero(truncated)
+        if ended.any():
+            done_copies = np.flatnonzero(ended)
             terminal = obs[done_copies].astype(np.float32)  # (b', N, d), a copy: reset overwrites sim.obs
             for j, b in enumerate(done_copies):
+                # a termination (max_rate) is a true end: no TimeLimit.truncated, so SB3 does not bootstrap
+                extra = {"termination_reason": TERMINATION_REASON} if terminated[b] else {"TimeLimit.truncated": True}
                 for i in range(N):
-                    infos[b * N + i] = {"terminal_observation": terminal[j, i], "TimeLimit.truncated": True}
+                    infos[b * N + i] = {"terminal_observation": terminal[j, i], **extra}
             obs = self.sim.reset(env_indices=done_copies)
         return self._flat(obs), rewards, dones, infos
 

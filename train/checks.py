@@ -1,0 +1,131 @@
+"""Validation of the training scripts' arguments, run before any folder is created.
+
+:func:`validate_args` checks every field of a ``train.ppo.Args`` / ``train.sac.Args`` it knows (by
+name; a field it does not know is left to the algorithm) and raises one ``ValueError`` listing every
+bad flag with its value. :func:`resume_conflicts` lists the flags a ``--resume`` run would drop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any
+
+# flags that a resumed run may change: its budget and bookkeeping (the rest comes from the run)
+RESUME_MAY_CHANGE = frozenset(
+    {"total_timesteps", "run_dir", "runs_root", "resume", "progress_bar", "verbose", "torch_threads", "max_minutes"}
+)
+MAX_SEED = 2**32 - 1  # SB3 seeds numpy's legacy generator, which takes 32-bit seeds
+
+
+def _int(lo: int, hi: int | None = None) -> Callable[[Any], str | None]:
+    def check(v: Any) -> str | None:
+        if isinstance(v, bool) or not isinstance(v, int):
+            return "must be an integer"
+        if v < lo or (hi is not None and v > hi):
+            return f"must be >= {lo}" + (f" and <= {hi}" if hi is not None else "")
+        return None
+
+    return check
+
+
+def _float(lo: float, hi: float = math.inf, lo_open: bool = False) -> Callable[[Any], str | None]:
+    def check(v: Any) -> str | None:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            return "must be a finite number"
+        if v < lo or (lo_open and v == lo) or v > hi:
+            return f"must be in {'(' if lo_open else '['}{lo:g}, {hi:g}]"
+        return None
+
+    return check
+
+
+def _net_arch(v: Any) -> str | None:
+    if not isinstance(v, (list, tuple)) or not v:
+        return "must list at least one hidden layer size"
+    for x in v:
+        try:
+            n = int(x)
+        except (TypeError, ValueError):
+            return f"must hold positive integers, got {x!r}"
+        if isinstance(x, bool) or n < 1 or str(n) != str(x).strip():
+            return f"must hold positive integers, got {x!r}"
+    return None
+
+
+def _str_list(v: Any) -> str | None:
+    if not isinstance(v, (list, tuple)) or not all(isinstance(x, str) for x in v):
+        return "must be a list of key=value strings"
+    return None
+
+
+def _opt_str(v: Any) -> str | None:
+    return None if v is None or (isinstance(v, str) and v) else "must be a non-empty string"
+
+
+RULES: dict[str, Callable[[Any], str | None]] = {
+    "total_timesteps": _int(1),
+    "n_copies": _int(1, 1_000_000),
+    "seed": _int(0, MAX_SEED),
+    "frame_stack": _int(1, 1000),
+    "action_scale": _float(0.0, 1.0, lo_open=True),
+    "n_steps": _int(1),
+    "batch_size": _int(2),
+    "n_epochs": _int(1),
+    "learning_rate": _float(0.0, 1.0, lo_open=True),
+    "gamma": _float(0.0, 1.0, lo_open=True),
+    "gae_lambda": _float(0.0, 1.0),
+    "clip_range": _float(0.0, math.inf, lo_open=True),
+    "ent_coef": _float(0.0),
+    "log_std_init": _float(-20.0, 5.0),
+    "net_arch": _net_arch,
+    "eval_freq": _int(0),
+    "eval_copies": _int(1, 1_000_000),
+    "checkpoint_freq": _int(1),
+    "max_minutes": _float(0.0),
+    "torch_threads": _int(0, 1024),
+    "verbose": _int(0, 2),
+    "buffer_size": _int(1),
+    "learning_starts": _int(0),
+    "gradient_steps": _int(1),
+    "tau": _float(0.0, 1.0, lo_open=True),
+    "override": _str_list,
+    "eval_override": _str_list,
+    "run_dir": _opt_str,
+    "resume": _opt_str,
+    "runs_root": _opt_str,
+    "scenario": _opt_str,
+}
+
+
+def validate_args(args: Any) -> None:
+    """Raise ``ValueError`` listing every bad argument (``--flag value: reason``); creates nothing."""
+    problems = []
+    for f in dataclasses.fields(args):
+        rule = RULES.get(f.name)
+        if rule is None:
+            continue
+        v = getattr(args, f.name)
+        why = rule(v)
+        if why is not None:
+            problems.append(f"--{f.name.replace('_', '-')} {v!r}: {why}")
+    if problems:
+        raise ValueError("invalid arguments:\n  " + "\n  ".join(problems))
+
+
+def resume_conflicts(args: Any, saved: dict[str, Any]) -> list[str]:
+    """Flags set on a ``--resume`` command line (different from their defaults) that disagree with the
+    resumed run's saved arguments and would therefore be dropped, as ``--flag given (run: saved)``.
+
+    A flag given with its default value cannot be told from an absent one; it is not reported.
+    """
+    out = []
+    for f in dataclasses.fields(args):
+        if f.name in RESUME_MAY_CHANGE or f.name not in saved:
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        given = getattr(args, f.name)
+        if given != default and given != saved[f.name]:
+            out.append(f"--{f.name.replace('_', '-')} {given!r} (run: {saved[f.name]!r})")
+    return out
