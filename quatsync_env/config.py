@@ -79,6 +79,12 @@ def _float_field(name: str, v: Any, lo: float, hi: float, positive: bool = False
     return x
 
 
+def _holds_non_real(value: Any) -> bool:
+    if isinstance(value, (list, tuple)):
+        return any(_holds_non_real(v) for v in value)
+    return isinstance(value, (bool, np.bool_, complex, np.complexfloating, str, bytes))
+
+
 def as_real_array(name: str, value: Any) -> NDArray:
     """``value`` as a float64 array; bool, complex, string and object values (such as Python ints
     beyond float range) raise ``ValueError`` naming ``name`` instead of being coerced."""
@@ -86,7 +92,8 @@ def as_real_array(name: str, value: Any) -> NDArray:
         raw = np.asarray(value)
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be numeric (real numbers), got {value!r}") from None
-    if raw.dtype.kind not in "iuf":
+    # numpy turns [0.5, True] into floats: look at the Python elements of a list themselves
+    if raw.dtype.kind not in "iuf" or (isinstance(value, (list, tuple)) and _holds_non_real(value)):
         raise ValueError(f"{name} must be numeric (real numbers), got {value!r} (dtype {raw.dtype})")
     return raw if raw.dtype == np.float64 else raw.astype(np.float64)
 
@@ -264,7 +271,10 @@ class SyncConfig:
             edges = tuple(self.edges)
         else:
             edges = graph_mod.make_edges(self.graph, self.n_agents, self.graph_seed)
-        g = graph_mod.Graph.from_edges(self.n_agents, edges)
+        try:
+            g = graph_mod.Graph.from_edges(self.n_agents, edges)
+        except ValueError as e:
+            raise ValueError(f"edges: {e}" if self.edges is not None else str(e)) from None
         set_(self, "_explicit_edges", self.edges is not None)
         set_(self, "edges", tuple(tuple(int(x) for x in e) for e in g.edges))
         set_(self, "_graph", g)
@@ -324,16 +334,17 @@ class SyncConfig:
         lam = np.linalg.eigvalsh(j)
         rate = (self.max_rate + dw) * math.sqrt(float((lam[:, 2] / lam[:, 0]).max()))
         terms = {
-            "w_attitude": self.w_attitude * 4.0 * float(c.sum()) * g.max_degree,
-            "w_leader": self.w_leader * 4.0 * float(c.sum()),
-            "w_kinetic": self.w_kinetic * 0.5 * float(lam[:, 2].max()) * rate * rate,
-            "w_effort": self.w_effort * 3.0 * self.max_torque**2,
+            ("w_attitude", "reward_vector_weights"): self.w_attitude * 4.0 * float(c.sum()) * g.max_degree,
+            ("w_leader", "reward_vector_weights"): self.w_leader * 4.0 * float(c.sum()),
+            ("w_kinetic", "inertia", "max_rate"): self.w_kinetic * 0.5 * float(lam[:, 2].max()) * rate * rate,
+            ("w_effort", "max_torque"): self.w_effort * 3.0 * self.max_torque**2,
         }
-        for name, bound in terms.items():
+        for names, bound in terms.items():
             if not self.dt * bound < MAX_REWARD_TERM:
                 raise ValueError(
-                    f"{name} = {getattr(self, name)!r} lets its reward term reach {self.dt * bound:.3g} "
-                    f"(above {MAX_REWARD_TERM:g}): lower it or the scales it multiplies"
+                    f"the reward term of {names[0]} can reach {self.dt * bound:.3g} (above {MAX_REWARD_TERM:g}) with "
+                    + ", ".join(f"{n} = {getattr(self, n)!r}" for n in names)
+                    + f": lower {' or '.join(names)}"
                 )
 
         # explicit initial conditions

@@ -251,6 +251,9 @@ class Simulator:
         cfg = self.config
         idx = self.check_env_indices(env_indices)
         seed = check_seed(seed)
+        if idx.size == 0:  # nothing to reset (e.g. no copy ended this step)
+            self._check_options(options)
+            return self.obs
         if seed is not None:
             if env_indices is None:
                 self.seed(seed)
@@ -327,6 +330,8 @@ class Simulator:
     ) -> NDArray:
         """Overwrite the state of selected copies (for analysis and tests); returns fresh observations."""
         idx = self.check_env_indices(env_indices)
+        if idx.size == 0:
+            return self.obs
         N = self.n_agents
         if quat is not None:
             q = np.broadcast_to(as_real_array("quat", quat), (len(idx), N, 4))

@@ -172,8 +172,10 @@ class QuatSyncParallelEnv(ParallelEnv):
         if len(actions) == len(self.possible_agents):
             # fast path: one conversion for all agents; anything unusual falls through to the
             # per-agent loop below, which validates each action and names the bad one
+            vals = [actions[a] for a in self.possible_agents]
             try:
-                arr = np.array([actions[a] for a in self.possible_agents])
+                # arrays only: numpy would turn a list [0.5, True] into floats without a word
+                arr = np.array(vals) if all(type(v) is np.ndarray for v in vals) else None
             except (TypeError, ValueError):
                 arr = None
             if (
