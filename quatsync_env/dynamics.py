@@ -25,8 +25,8 @@ All functions are batched over any leading shape; ``inertia`` (N, 3, 3) broadcas
 
 High spin rates (``docs/reliability.md``). RK4 steps of length ``h`` at rate ``w`` make an attitude
 error of about ``C w (s w h)^4`` per second of simulated time, with ``C`` measured by
-``python scripts/measure_rk4_bound.py`` (:data:`RK4_ERROR_CONSTANT` is about twice the largest value
-measured) and ``s >= 1`` a factor for elongated inertias (:func:`shape_factor`, 1 for the default).
+``python scripts/measure_rk4_bound.py`` (:data:`RK4_ERROR_CONSTANT` lies above the largest value it
+measured, 1.87e-3) and ``s >= 1`` a factor for elongated inertias (:func:`shape_factor`, 1 for the default).
 :func:`substep_counts` therefore gives each body its own number of substeps per control period,
 ``n = ceil(k r^(5/4))`` with ``r`` the body's rate at the start of the period plus what the largest
 torque can add within it, so that the error stays below 1e-6 rad per second at every rate. Below a
@@ -45,7 +45,7 @@ from .so3 import cross
 ATTITUDE_ERROR_PER_SECOND = 1e-6
 """Target attitude error [rad] per second of simulated time of the adaptive substep rule."""
 RK4_ERROR_CONSTANT = 2.5e-3
-"""``C`` in ``error per second ~ C w (w h)^4`` (measured up to 1.21e-3, ``scripts/measure_rk4_bound.py``)."""
+"""``C`` in ``error per second ~ C w (s w h)^4`` (measured up to 1.87e-3, ``scripts/measure_rk4_bound.py``)."""
 MAX_SUBSTEPS = 10_000
 """Most RK4 substeps per control period (configured or implied by ``max_rate``)."""
 

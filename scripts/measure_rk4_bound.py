@@ -12,12 +12,17 @@ period, and ``tests/test_physics_reliability.py`` checks a full-torque episode e
 
 from __future__ import annotations
 
+import os
+import sys
+
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from quatsync_env import dynamics as dyn
-from quatsync_env import so3
-from quatsync_env.config import DEFAULT_INERTIA
+sys.path.insert(0, os.getcwd())  # the checkout in the current folder, not an installed copy
+
+from quatsync_env import dynamics as dyn  # noqa: E402
+from quatsync_env import so3  # noqa: E402
+from quatsync_env.config import DEFAULT_INERTIA  # noqa: E402
 
 
 def _rhs(j: np.ndarray, tau: np.ndarray):

@@ -30,6 +30,7 @@ from baselines import RepeatedEigenvalueWarning, VelocityFreeController
 from quatsync_env import Simulator, SyncConfig, parallel_env, so3
 from quatsync_env.rewards import angles_to_reference, edge_angles
 from quatsync_env.scenarios import make_scenario
+from train.atomic import save_atomic, write_atomic
 from train.common import fresh_dir
 
 
@@ -162,7 +163,7 @@ def plot_leaderless(config: SyncConfig, run: dict[str, Any], path: Path) -> None
     for a in ax:
         a.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110))
     plt.close(fig)
 
 
@@ -194,7 +195,7 @@ def plot_leader_follower(config: SyncConfig, run: dict[str, Any], path: Path) ->
     for a in ax:
         a.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110))
     plt.close(fig)
 
 
@@ -241,9 +242,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 plot_leaderless(cfg, run, run_dir / "fig2_leaderless.png")
             else:
                 plot_leader_follower(cfg, run, run_dir / "fig3_leader_follower.png")
-    np.savez_compressed(run_dir / "trajectories.npz", **arrays)
-    with open(run_dir / "summary.json", "w") as f:
-        json.dump(summary, f, indent=2)
+    save_atomic(run_dir / "trajectories.npz", lambda tmp: np.savez_compressed(tmp, **arrays))
+    write_atomic(run_dir / "summary.json", lambda f: json.dump(summary, f, indent=2))
     ll, lf = summary["leaderless"], summary["leader_follower"]
     print(
         f"{'scenario':<16} {'t_end':>6} {'max edge [deg]':>15} {'to Q_d [deg]':>13} {'t(1 deg) [s]':>13} "

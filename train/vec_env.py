@@ -114,6 +114,10 @@ class QuatSyncVecEnv(VecEnv):
         if self._actions is None:
             raise RuntimeError("step_wait() called without step_async()")
         B, N = self.n_copies, self.n_agents
+        if self._actions.size != B * N * 3:
+            shape = self._actions.shape
+            self._actions = None
+            raise ValueError(f"actions must have shape ({self.num_envs}, 3), got {shape}")
         action = self._actions.reshape(B, N, 3)
         if self.action_scale != 1.0:
             action = self.action_scale * np.clip(action, -1.0, 1.0)

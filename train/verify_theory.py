@@ -40,6 +40,7 @@ from baselines import Gains, RepeatedEigenvalueWarning, VelocityFreeController
 from baselines import theory as th
 from quatsync_env import Simulator, SyncConfig, graph, so3
 from quatsync_env.scenarios import PAPER_INERTIA, make_scenario
+from train.atomic import save_atomic, write_atomic
 from train.reproduce_paper import make_run_dir
 
 DISTINCT_GAINS = {
@@ -563,8 +564,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         results["d"] = {"sweep": sweep, "margin": margin, "seconds": secs}
         figs["d"] = sweep
 
-    with open(run_dir / "results.json", "w") as f:
-        json.dump(results, f, indent=2)
+    write_atomic(run_dir / "results.json", lambda f: json.dump(results, f, indent=2))
     if not args.no_plots:
         _plots(run_dir, figs)
     print(f"results written to {run_dir}")
@@ -591,7 +591,7 @@ def _plots(run_dir: Path, figs: dict[str, Any]) -> None:
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
         fig.tight_layout()
-        fig.savefig(run_dir / "undesired_equilibria.png", dpi=110)
+        save_atomic(run_dir / "undesired_equilibria.png", lambda tmp: fig.savefig(tmp, dpi=110))
         plt.close(fig)
     if "d" in figs and figs["d"]:
         fig, ax = plt.subplots(figsize=(7, 4.5))
@@ -611,7 +611,7 @@ def _plots(run_dir: Path, figs: dict[str, Any]) -> None:
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3, which="both")
         fig.tight_layout()
-        fig.savefig(run_dir / "dt_margin.png", dpi=110)
+        save_atomic(run_dir / "dt_margin.png", lambda tmp: fig.savefig(tmp, dpi=110))
         plt.close(fig)
     if "b" in figs:
         fig, ax = plt.subplots(figsize=(7, 4.5))
@@ -626,7 +626,7 @@ def _plots(run_dir: Path, figs: dict[str, Any]) -> None:
         ax.set_title("Monte Carlo: random trees (3-10 agents), uniform attitudes and P(0)")
         ax.legend(fontsize=8)
         fig.tight_layout()
-        fig.savefig(run_dir / "monte_carlo_times.png", dpi=110)
+        save_atomic(run_dir / "monte_carlo_times.png", lambda tmp: fig.savefig(tmp, dpi=110))
         plt.close(fig)
 
 
