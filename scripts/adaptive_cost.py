@@ -3,7 +3,9 @@
 Default scenario, 64 copies x 10 agents, torque-free bodies all spinning at one rate (``max_rate``
 raised to 2000 rad/s so that none terminates), numba path: agent-steps per CPU second, the mean
 substeps per body and control period, and the ratio to the rate of an ordinary episode (0.15 rad/s),
-all measured in one run (best of 5 windows each).
+all measured in one run (best of 5 windows each). Then the rates the standard benchmark's workload
+(``quatsync_env.benchmark``: a zero-mean pool of 64 random full-scale actions, cycled) reaches over
+one default episode of 64 copies, and the share of its agent-steps that need more than one substep.
 """
 
 from __future__ import annotations
@@ -54,5 +56,24 @@ def main() -> None:
         print(f"| {r:g} | {n} | {res[r]:,.0f} | {base / res[r]:.2f} |")
 
 
+def benchmark_workload() -> None:
+    from quatsync_env.benchmark import _antithetic
+
+    cfg = SyncConfig()
+    sim = Simulator(cfg, n_envs=64)
+    sim.reset(seed=0)
+    pool = _antithetic(np.random.default_rng(2), (64, cfg.n_agents, 3), 64)
+    more, peaks = [], []
+    for k in range(cfg.horizon):
+        more.append((dynamics.substep_counts(sim.omega, *cfg.substep_rule, cfg.substeps) > 1).mean())
+        peaks.append(np.linalg.norm(sim.omega, axis=-1).max())
+        sim.step(pool[k % len(pool)])
+    print(
+        f"benchmark workload, one episode of 64 copies: peak rate {max(peaks):.1f} rad/s (median over steps "
+        f"{np.median(peaks):.1f}), agent-steps with more than one substep {100 * np.mean(more):.1f} %"
+    )
+
+
 if __name__ == "__main__":
     main()
+    benchmark_workload()

@@ -167,3 +167,24 @@ def test_soak_one_million_agent_steps(policy: str) -> None:
         if done.any():
             sim.reset(env_indices=np.flatnonzero(done))
     assert (n_term > 0) == (policy == "full")
+
+
+def test_sb3_adapter_marks_termination_without_time_limit() -> None:
+    from train.vec_env import QuatSyncVecEnv
+
+    venv = QuatSyncVecEnv(SyncConfig(n_agents=2, graph="path", max_rate=10.0), n_copies=2, seed=0)
+    venv.reset()
+    act = np.zeros((4, 3), dtype=np.float32)
+    act[:2] = 1.0  # copy 0 spins up, copy 1 rests
+    for _ in range(1000):
+        obs, rew, done, infos = venv.step(act)
+        assert np.isfinite(obs).all() and np.isfinite(rew).all()
+        if done.any():
+            break
+    assert done.tolist() == [True, True, False, False]
+    for k in (0, 1):
+        assert infos[k]["termination_reason"] == TERMINATION_REASON and "TimeLimit.truncated" not in infos[k]
+        assert "terminal_observation" in infos[k]
+    assert not venv.sim.terminated.any()  # copy 0 was reset automatically
+    with pytest.raises(ValueError, match="actions must have shape"):
+        venv.step(np.zeros((3, 3), dtype=np.float32))
