@@ -188,3 +188,6 @@ def test_sb3_adapter_marks_termination_without_time_limit() -> None:
     assert not venv.sim.terminated.any()  # copy 0 was reset automatically
     with pytest.raises(ValueError, match="actions must have shape"):
         venv.step(np.zeros((3, 3), dtype=np.float32))
+    for bad in (1.5, "7", True, -1):
+        with pytest.raises(ValueError, match="seed"):
+            venv.seed(bad)

@@ -30,6 +30,7 @@ import json
 import sys
 import time
 import warnings
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -233,7 +234,12 @@ def learning_curves(run_dirs: list[str], n_episodes: int) -> list[dict[str, Any]
         path = Path(d) / "eval" / "evaluations.npz"
         if not path.is_file():
             continue
-        data = np.load(path)
+        try:
+            with np.load(path) as npz:
+                data = {k: npz[k] for k in ("timesteps", "results")}
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+            warnings.warn(f"skipping unreadable {str(path)!r} ({type(e).__name__}: {e})", stacklevel=2)
+            continue
         cfg = SyncConfig.from_dict(meta.get("eval_sync_config") or meta["sync_config"])
         levels = {}
         for name, (pol, c) in _baseline_policies(cfg, n_episodes).items():

@@ -18,6 +18,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from . import checks, common
 from .atomic import save_atomic, write_atomic
 
@@ -172,6 +174,24 @@ def _callbacks(args, run_dir: Path, env, eval_env, n_agents: int):
         def _on_step(self) -> bool:
             return time.time() < self.deadline
 
+    class SaveEvaluationsAtomically(BaseCallback):
+        """After each evaluation: eval/evaluations.npz (EvalCallback's arrays) written atomically; SB3's
+        own non-atomic copy goes to a scratch name that nothing reads and is removed."""
+
+        def _on_step(self) -> bool:
+            ev = self.parent
+            save_atomic(
+                run_dir / "eval" / "evaluations.npz",
+                lambda tmp: np.savez(
+                    tmp,
+                    timesteps=ev.evaluations_timesteps,
+                    results=ev.evaluations_results,
+                    ep_lengths=ev.evaluations_length,
+                ),
+            )
+            Path(ev.log_path + ".npz").unlink(missing_ok=True)
+            return True
+
     n_slots = env.num_envs
     cbs = [
         AtomicCheckpointCallback(
@@ -193,9 +213,11 @@ def _callbacks(args, run_dir: Path, env, eval_env, n_agents: int):
                 best_model_save_path=None,  # saved by SaveBestAtomically
                 deterministic=True,
                 callback_on_new_best=SaveBestAtomically(),
+                callback_after_eval=SaveEvaluationsAtomically(),
                 verbose=0,
             )
         )
+        cbs[-1].log_path = str(run_dir / "eval" / ".evaluations_scratch")  # see SaveEvaluationsAtomically
     return cbs
 
 

@@ -34,7 +34,7 @@ from numpy.typing import NDArray
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn, VecEnvWrapper
 
 from quatsync_env.config import SyncConfig
-from quatsync_env.core import TERMINATION_REASON, Simulator
+from quatsync_env.core import TERMINATION_REASON, Simulator, check_seed
 from quatsync_env.parallel_env import observation_space_for
 
 
@@ -78,7 +78,7 @@ class QuatSyncVecEnv(VecEnv):
         obs_space = observation_space_for(self.sim)
         act_space = gymnasium.spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
         super().__init__(self.n_copies * self.n_agents, obs_space, act_space)
-        self._base_seed: int | None = None if seed is None else int(seed)
+        self._base_seed: int | None = check_seed(seed)
         self._actions: NDArray | None = None
         self._renderers: dict[int, Any] = {}
         self._empty_infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
@@ -90,7 +90,7 @@ class QuatSyncVecEnv(VecEnv):
             self._base_seed = None
             self.sim.seed(None)
             return [None] * self.num_envs
-        self._base_seed = int(seed)
+        self._base_seed = check_seed(seed)
         return [self._base_seed + k // self.n_agents for k in range(self.num_envs)]
 
     def _copy_options(self) -> dict[str, Any] | None:
