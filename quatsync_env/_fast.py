@@ -37,8 +37,8 @@ except ImportError:  # pragma: no cover - exercised only in environments without
 
 # indices into the float parameter vector passed to the kernel
 P_H, P_SUBSTEPS, P_MAX_TORQUE, P_DT, P_W_ATT, P_W_LEAD, P_W_KIN, P_W_EFF, P_OMEGA_BOUND = range(9)
-P_SHARED, P_LEADER, P_OMEGA_OBS, P_RATE_K, P_RATE_DW, P_RATE_FIXED2 = range(9, 15)
-N_PARAMS = 15
+P_SHARED, P_LEADER, P_OMEGA_OBS, P_RATE_K, P_RATE_DW, P_RATE_FIXED2, P_RATE_C = range(9, 16)
+N_PARAMS = 16
 MAX_SUBSTEPS = dynamics.MAX_SUBSTEPS
 
 # rows of the per-agent (6, B, N) float output
@@ -64,7 +64,7 @@ def params_vector(config) -> np.ndarray:
     p[P_SHARED] = 1.0 if config.shared_reward else 0.0
     p[P_LEADER] = 1.0 if config.leader_follower else 0.0
     p[P_OMEGA_OBS] = 1.0 if config.include_angular_velocity else 0.0
-    p[P_RATE_K], p[P_RATE_DW], p[P_RATE_FIXED2] = config.substep_rule
+    p[P_RATE_K], p[P_RATE_DW], p[P_RATE_FIXED2], p[P_RATE_C] = config.substep_rule
     return p
 
 
@@ -166,7 +166,7 @@ def step_kernel(
         quat (B, N, 4), omega (B, N, 3) [rad/s]: state before the step.
         action (B, N, 3): normalised torques; entries outside [-1, 1] are clipped and counted.
         inertia, inertia_inv (N, 3, 3): ``J_i`` [kg m^2] and its inverse.
-        params (15,): see :func:`params_vector`.
+        params (16,): see :func:`params_vector`.
         edges (M, 2) int64: ``(src, dst)``; nbr_index (N, D) int64 (-1 padded); nbr_mask (N, D);
         slot_edge (N, D) int64: the edge behind each neighbour slot (-1 padded), see :func:`slot_edges`.
         leader_flag (N,); ref_vectors (m, 3) the ``a_l``; weights (m,) the ``c_l``; quat_d (B, 4).
@@ -186,8 +186,8 @@ def step_kernel(
     dt = params[P_DT]
     substeps = int(params[P_SUBSTEPS])
     rate_k = params[P_RATE_K]
-    rate_dw = params[P_RATE_DW]
     rate_fixed2 = params[P_RATE_FIXED2]
+    rate_c = params[P_RATE_C]
     max_torque = params[P_MAX_TORQUE]
     s = -params[P_DT]
     k_att = s * params[P_W_ATT]
@@ -233,7 +233,7 @@ def step_kernel(
             h = h_fixed
             wsq = w0 * w0 + w1 * w1 + w2 * w2
             if wsq > rate_fixed2:  # False for NaN
-                r = math.sqrt(wsq) + rate_dw
+                r = math.sqrt(wsq) + rate_c * math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
                 want = rate_k * r * math.sqrt(math.sqrt(r))
                 if want > substeps:
                     n_sub = min(math.ceil(want), MAX_SUBSTEPS)

@@ -370,8 +370,8 @@ class SyncConfig:
         return self._graph  # type: ignore[attr-defined]
 
     @property
-    def substep_rule(self) -> tuple[float, float, float]:
-        """``(k, dw, w_fixed^2)`` of :func:`quatsync_env.dynamics.substep_counts` for this scenario."""
+    def substep_rule(self) -> tuple[float, float, float, float]:
+        """``(k, dw, w_fixed^2, c)`` of :func:`quatsync_env.dynamics.substep_counts` for this scenario."""
         return self._substep_rule  # type: ignore[attr-defined]
 
     @property

@@ -388,7 +388,7 @@ class Simulator:
         cfg = self.config
         w = self.omega
         if (w * w).sum(axis=-1).max() > cfg.substep_rule[2] * (1.0 - 1e-12):  # some body may need more substeps
-            counts = substep_counts(w, *cfg.substep_rule, cfg.substeps)
+            counts = substep_counts(w, torque, *cfg.substep_rule, cfg.substeps)
             self.quat, self.omega = integrate_adaptive(
                 self.quat, self.omega, torque, self.inertia, self.inertia_inv, cfg.dt, counts, cfg.substeps
             )

@@ -28,7 +28,7 @@ error of about ``C w (s w h)^4`` per second of simulated time, with ``C`` measur
 ``python scripts/measure_rk4_bound.py`` (:data:`RK4_ERROR_CONSTANT` lies above the largest value it
 measured, 1.87e-3) and ``s >= 1`` a factor for elongated inertias (:func:`shape_factor`, 1 for the default).
 :func:`substep_counts` therefore gives each body its own number of substeps per control period,
-``n = ceil(k r^(5/4))`` with ``r`` the body's rate at the start of the period plus what the largest
+``n = ceil(k r^(5/4))`` with ``r`` the body's rate at the start of the period plus what its held
 torque can add within it, so that the error stays below 1e-6 rad per second at every rate. Below a
 rate threshold (default scenario: about 7.4 rad/s) this is the configured ``substeps``, and the
 results there are exactly those of the fixed-step scheme. Bodies are uncoupled within a control
@@ -57,25 +57,31 @@ def shape_factor(inertia: NDArray) -> float:
     return float(max(1.0, ((ev[:, 2] - ev[:, 0]) / ev[:, 0]).max()))
 
 
-def adaptive_rule(inertia: NDArray, dt: float, max_torque: float, substeps: int) -> tuple[float, float, float]:
-    """The constants of :func:`substep_counts` for a scenario: ``(k, dw, w_fixed^2)``.
+def adaptive_rule(inertia: NDArray, dt: float, max_torque: float, substeps: int) -> tuple[float, float, float, float]:
+    """The constants of :func:`substep_counts` for a scenario: ``(k, dw, w_fixed^2, c)``.
 
     With ``h = dt / n`` the error per second ``C w (s w h)^4`` stays below ``eps`` =
-    :data:`ATTITUDE_ERROR_PER_SECOND` for ``n >= k w^(5/4)``, ``k = s dt (C / eps)^(1/4)``;
-    ``dw = dt sqrt(3) max_torque / l_min`` bounds what the held torque adds to a rate within one
-    control period; below the rate ``w_fixed`` the configured ``substeps`` suffice (a cheap pre-check).
+    :data:`ATTITUDE_ERROR_PER_SECOND` for ``n >= k w^(5/4)``, ``k = s dt (C / eps)^(1/4)``. A torque
+    ``tau`` held over the period adds at most ``c |tau|`` to a rate, ``c = dt / l_min``;
+    ``dw = c sqrt(3) max_torque`` is the most any action adds, so below the rate ``w_fixed`` the
+    configured ``substeps`` suffice whatever the torque (a cheap pre-check).
     """
     ev = np.linalg.eigvalsh(np.asarray(inertia).reshape(-1, 3, 3))
-    dw = dt * np.sqrt(3.0) * max_torque / float(ev[:, 0].min())
+    c = dt / float(ev[:, 0].min())
+    dw = c * np.sqrt(3.0) * max_torque
     k = shape_factor(inertia) * dt * (RK4_ERROR_CONSTANT / ATTITUDE_ERROR_PER_SECOND) ** 0.25
     # k r^(5/4) <= substeps for r = |w| + dw <= (substeps / k)^(4/5); 1e-9 below it for rounding
     w_fixed = max(0.0, (substeps / k) ** 0.8 * (1.0 - 1e-9) - dw)
-    return float(k), float(dw), float(w_fixed * w_fixed)
+    return float(k), float(dw), float(w_fixed * w_fixed), float(c)
 
 
-def substep_counts(omega: NDArray, k: float, dw: float, w_fixed_sq: float, substeps: int) -> NDArray:
-    """RK4 substeps per body, shape ``omega.shape[:-1]``: ``ceil(k r^(5/4))`` for ``r = |w| + dw``, at
-    least ``substeps``, at most :data:`MAX_SUBSTEPS` (non-finite rates get ``substeps``).
+def substep_counts(
+    omega: NDArray, torque: NDArray, k: float, dw: float, w_fixed_sq: float, c: float, substeps: int
+) -> NDArray:
+    """RK4 substeps per body, shape ``omega.shape[:-1]``: ``ceil(k r^(5/4))`` for ``r = |w| + c |tau|``
+    (the rate at the start of the period plus what the held torque can add), at least ``substeps``, at
+    most :data:`MAX_SUBSTEPS` (non-finite rates get ``substeps``); ``k, dw, w_fixed_sq, c`` from
+    :func:`adaptive_rule` (``dw`` is implied by ``w_fixed_sq`` and unused here).
 
     Written out like the numba kernel (``quatsync_env._fast``), so that both pick the same counts.
     """
@@ -84,7 +90,9 @@ def substep_counts(omega: NDArray, k: float, dw: float, w_fixed_sq: float, subst
     n = np.full(wsq.shape, substeps, dtype=np.int64)
     fast = wsq > w_fixed_sq  # False for NaN
     if fast.any():
-        r = np.sqrt(wsq[fast]) + dw
+        t = torque[fast]
+        t0, t1, t2 = t[..., 0], t[..., 1], t[..., 2]
+        r = np.sqrt(wsq[fast]) + c * np.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
         want = k * r * np.sqrt(np.sqrt(r))
         n[fast] = np.where(want > substeps, np.minimum(np.ceil(want), MAX_SUBSTEPS), substeps).astype(np.int64)
     return n

@@ -52,7 +52,7 @@ def main() -> None:
     print("| rate [rad/s] | substeps per body | agent-steps/s | cost per agent-step vs 0.15 rad/s |")
     print("|---|---|---|---|")
     for r in RATES:
-        n = dynamics.substep_counts(np.array([[r, 0.0, 0.0]]), *cfg.substep_rule, cfg.substeps)[0]
+        n = dynamics.substep_counts(np.array([[r, 0.0, 0.0]]), np.zeros((1, 3)), *cfg.substep_rule, cfg.substeps)[0]
         print(f"| {r:g} | {n} | {res[r]:,.0f} | {base / res[r]:.2f} |")
 
 
@@ -65,7 +65,8 @@ def benchmark_workload() -> None:
     pool = _antithetic(np.random.default_rng(2), (64, cfg.n_agents, 3), 64)
     more, peaks = [], []
     for k in range(cfg.horizon):
-        more.append((dynamics.substep_counts(sim.omega, *cfg.substep_rule, cfg.substeps) > 1).mean())
+        torque = cfg.max_torque * pool[k % len(pool)]
+        more.append((dynamics.substep_counts(sim.omega, torque, *cfg.substep_rule, cfg.substeps) > 1).mean())
         peaks.append(np.linalg.norm(sim.omega, axis=-1).max())
         sim.step(pool[k % len(pool)])
     print(

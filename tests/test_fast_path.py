@@ -117,7 +117,7 @@ def test_integration_matches_rk4_reference_from_fast_spinning_states() -> None:
             omega = rng.uniform(-20.0, 20.0, (5, 6, 3))
             sim.set_state(quat=quat, omega=omega)
             action = rng.uniform(-1.0, 1.0, (5, 6, 3))
-            counts = dynamics.substep_counts(omega, *cfg.substep_rule, substeps)
+            counts = dynamics.substep_counts(omega, cfg.max_torque * action, *cfg.substep_rule, substeps)
             n_adapted += int((counts > substeps).sum())
             q_ref, w_ref = dynamics.integrate_adaptive(
                 quat, omega, cfg.max_torque * action, sim.inertia, sim.inertia_inv, cfg.dt, counts, substeps
