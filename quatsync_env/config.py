@@ -189,7 +189,8 @@ class SyncConfig:
     include_angular_velocity: bool = False
     """Append ``omega_i`` [rad/s] (clipped to +-``omega_obs_bound``) to each agent's observation."""
     omega_obs_bound: float = 50.0
-    """Bound [rad/s] of the observed angular velocity (observation space is bounded)."""
+    """Bound [rad/s] of the observed angular velocity and of the rates in the global ``state()``
+    (observation and state spaces are bounded; values beyond it are clipped)."""
 
     # --- reward ---------------------------------------------------------------------------
     reward_vector_weights: Any = (1.0, 1.0)
@@ -204,6 +205,12 @@ class SyncConfig:
     """Weight of the control effort ``|tau|^2`` [N^2 m^2]."""
     shared_reward: bool = False
     """Give every agent the team mean instead of its own reward."""
+    w_precision: float = 0.0
+    """Weight of the optional precision term ``-log10(1 + e_i / precision_eps)`` (0 = off, the paper's
+    quadratic reward alone); ``e_i`` is agent i's weighted cost without effort (edge, leader and kinetic
+    terms). It pays the same for every decade of error, where the quadratic terms barely pay below a degree."""
+    precision_eps: float = 1e-9
+    """Cost at which the precision term saturates (1e-9 is an edge angle of about 1e-3 deg)."""
 
     # --- initial conditions ---------------------------------------------------------------
     init_attitude: str = "uniform"
@@ -242,7 +249,12 @@ class SyncConfig:
                 raise ValueError(f"{name} must be one of {choices}, got {v!r}")
             set_(self, name, str(v))
         set_(self, "dt", _float_field("dt", self.dt, MIN_DT, math.inf))
-        for name, hi in (("max_torque", math.inf), ("omega_obs_bound", MAX_OBS_BOUND), ("max_rate", math.inf)):
+        for name, hi in (
+            ("max_torque", math.inf),
+            ("omega_obs_bound", MAX_OBS_BOUND),
+            ("max_rate", math.inf),
+            ("precision_eps", math.inf),
+        ):
             set_(self, name, _float_field(name, getattr(self, name), 0.0, hi, positive=True))
         for name, hi in (
             ("measurement_noise_std", MAX_NOISE_STD),
@@ -250,6 +262,7 @@ class SyncConfig:
             ("w_leader", math.inf),
             ("w_kinetic", math.inf),
             ("w_effort", math.inf),
+            ("w_precision", math.inf),
             ("init_max_rate", self.max_rate),
             ("init_max_angle_deg", 180.0),
         ):

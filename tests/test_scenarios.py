@@ -88,8 +88,8 @@ def test_paper_env_starts_at_the_paper_initial_conditions(name):
     env = qs.parallel_env(config=scenarios.make_scenario(name))
     for seed in (0, 1):
         env.reset(seed=seed)
-        np.testing.assert_allclose(env.state()[:40].reshape(10, 4), _paper_quat(), atol=1e-15)
-        np.testing.assert_array_equal(env.state()[40:].reshape(10, 3), OMEGA0)
+        np.testing.assert_allclose(env.sim.state()[0, :40].reshape(10, 4), _paper_quat(), atol=1e-15)
+        np.testing.assert_array_equal(env.sim.state()[0, 40:].reshape(10, 3), OMEGA0)
         np.testing.assert_allclose(env.sim.quat_d[0], so3.IDENTITY, atol=0)
 
 
@@ -104,4 +104,12 @@ def test_default_training_and_make_scenario():
     assert lf.leader_follower
     with pytest.raises(ValueError, match=r"unknown scenario 'paper'; expected one of \['default', "):
         scenarios.make_scenario("paper")
-    assert set(scenarios.SCENARIOS) == {"default", "paper_leaderless", "paper_leader_follower"}
+    assert set(scenarios.SCENARIOS) == {
+        "default",
+        "default_leader_follower",
+        "paper_leaderless",
+        "paper_leader_follower",
+    }
+    lf = scenarios.make_scenario("default_leader_follower", n_agents=5)
+    assert lf.mode == "leader_follower" and lf.quat_d is None and lf.n_agents == 5
+    assert scenarios.make_scenario("default_leader_follower", mode="leaderless").mode == "leaderless"

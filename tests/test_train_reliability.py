@@ -55,6 +55,16 @@ BAD_PPO = [
     (["--override", "dt=-1"], "dt must be"),
     (["--override", "nonsense=1"], "unknown SyncConfig key"),
     (["--scenario", "nope"], "unknown scenario"),
+    (["--seed", "100000000"], "--seed 100000000: .*held-out"),
+    (["--error-scaling", "--error-gain", "0"], "--error-gain 0.0"),
+    (["--error-scaling", "--error-rate-time", "-1"], "--error-rate-time -1.0"),
+    (["--error-scaling", "--error-scale-cap", "0"], "--error-scale-cap 0.0"),
+    (["--error-scaling", "--error-level-low", "0.5"], "--error-level-low 0.5"),
+    (["--error-scaling", "--pretrain", "diff", "--pretrain-steps", "0"], "--pretrain-steps 0"),
+    (["--error-scaling", "--pretrain", "diff", "--pretrain-rounds", "0"], "--pretrain-rounds 0"),
+    (["--error-scaling", "--pretrain", "diff", "--pretrain-epochs", "0"], "--pretrain-epochs 0"),
+    (["--pretrain", "diff"], "needs --error-scaling"),
+    (["--residual", "lqr"], "--residual 'lqr': must be one of"),
 ]
 
 
@@ -84,6 +94,11 @@ def test_every_bad_flag_is_listed_at_once(tmp_path: Path) -> None:
         ppo.main(["--n-copies", "0", "--seed", "-1", "--gamma", "0", "--runs-root", str(tmp_path)])
     msg = str(e.value)
     assert "--n-copies 0" in msg and "--seed -1" in msg and "--gamma 0.0" in msg
+    with pytest.raises(ValueError) as e:
+        ppo.main(["--error-gain", "-1", "--pretrain", "bc", "--runs-root", str(tmp_path)])
+    msg = str(e.value)
+    assert "--error-gain -1.0" in msg and "--pretrain 'bc': must be one of" in msg and "--error-scaling" in msg
+    assert not any(tmp_path.iterdir())
 
 
 def test_atomic_write_replaces_whole_files_or_nothing(tmp_path: Path) -> None:

@@ -81,6 +81,8 @@ def test_existing_run_folder_not_overwritten(ppo_run, tmp_path, monkeypatch):
     a = common.new_run_dir(tmp_path, "ppo", "default", 1)
     (a / "keep.txt").write_text("user file")
     b = common.new_run_dir(tmp_path, "ppo", "default", 1)
+    c = common.new_run_dir(tmp_path, "ppo", "default", 1, overrides=["max_steps=10", "n_agents=5", 'graph="star"'])
+    assert c.name == "ppo__default+n_agents=5,graph=_star___1__20000101-000000"
     assert a != b and b.name.endswith("_2") and (a / "keep.txt").read_text() == "user file"
 
 
@@ -213,40 +215,204 @@ def test_recurrent_ppo_tiny(tmp_path):
     np.testing.assert_array_equal(pol.act_batch(obs), a1)  # reset restores the initial LSTM state
 
 
-def test_compare_end_to_end(ppo_run, sac_run, tmp_path):
+@pytest.fixture(scope="module")
+def es_run(tmp_path_factory):
+    """The synchronising recipe's options: error scaling and the precision reward term."""
+    root = tmp_path_factory.mktemp("runs_es")
+    return ppo.main(
+        [
+            "--override",
+            "n_agents=4",
+            "max_steps=30",
+            "w_precision=1",
+            *TINY_PPO,
+            "--total-timesteps",
+            "768",
+            "--error-scaling",
+            "--error-gain",
+            "0.3",
+            "--log-std-init",
+            "-2",
+            "--gamma",
+            "0.995",
+            "--seed",
+            "3",
+            "--run-dir",
+            str(root / "es_run"),
+        ]
+    )
+
+
+def test_error_scaled_model_reloads_and_applies_the_same_torques(es_run):
+    """LoadedPolicy's error-scaled features and actions == VecErrorScaling's, step by step."""
+    meta = common.read_config_json(es_run)
+    assert meta["args"]["error_scaling"] and meta["sync_config"]["w_precision"] == 1.0
+    cfg = common.SyncConfig.from_dict(meta["sync_config"])
+    es = common.error_scaling_of(meta["args"])
+    assert es.gain == 0.3
+    env = common.build_env(cfg, 2, 99, 1, False, False, 0.99, training=False, frame_diff=True, error_scaling=es)
+    model = PPO.load(str(es_run / "final_model.zip"), device="cpu")
+    pol = common.LoadedPolicy(es_run, which="final", n_envs=2)
+    base = env.unwrapped
+    obs = env.reset()
+    pol.reset()
+    from train.features import scaled_action
+
+    for _ in range(cfg.horizon + 3):  # crosses an episode boundary
+        a_net, _ = model.predict(obs, deterministic=True)
+        applied = scaled_action(a_net, env._scale, es)  # what VecErrorScaling hands to the simulator
+        a = pol.act_batch(base.sim.obs)
+        np.testing.assert_allclose(a.reshape(-1, 3), applied, atol=1e-6)
+        obs, rew, done, infos = env.step(a_net)
+        if done[0]:
+            pol.reset()
+    assert np.all(np.abs(obs) <= 1.0)
+
+
+def test_residual_model_drives_the_same_trajectory_as_its_training_stack(tmp_path):
+    """A residual (paper's law + learned correction) model: the training stack and LoadedPolicy on a separate
+    Simulator, from the same seed, give the same states step by step (base law state reset included)."""
+    from quatsync_env.core import Simulator
+
+    run = ppo.main(
+        [
+            *OV,
+            *TINY_PPO,
+            "--total-timesteps",
+            "256",
+            "--eval-freq",
+            "0",
+            "--residual",
+            "paper",
+            "--error-scaling",
+            "--run-dir",
+            str(tmp_path / "res"),
+        ]
+    )
+    meta = common.read_config_json(run)
+    cfg = common.SyncConfig.from_dict(meta["sync_config"])
+    env = common.build_env(
+        cfg,
+        2,
+        5,
+        1,
+        False,
+        False,
+        0.99,
+        training=False,
+        frame_diff=True,
+        error_scaling=common.error_scaling_of(meta["args"]),
+        residual="paper",
+    )
+    model = PPO.load(str(run / "final_model.zip"), device="cpu")
+    pol = common.LoadedPolicy(run, which="final", n_envs=2)
+    sim = Simulator(cfg, 2)
+    obs_ref = env.reset()
+    obs = sim.reset(seed=5)
+    pol.reset()
+    for _ in range(cfg.horizon + 5):  # crosses an episode boundary
+        a_net, _ = model.predict(obs_ref, deterministic=True)
+        obs_ref, _, done, _ = env.step(a_net)
+        obs, _, trunc, _ = sim.step(pol.act_batch(obs))
+        if trunc.any():
+            idx = np.flatnonzero(trunc)
+            obs = sim.reset(env_indices=idx)
+            pol.reset(idx)
+        np.testing.assert_allclose(sim.quat, env.unwrapped.sim.quat, atol=1e-9)
+    with pytest.raises(ValueError, match="residual must be one of"):
+        common.residual_base("nope", cfg, 1)
+
+
+def test_pretrain_clones_the_expert_and_keeps_the_clone(tmp_path):
+    run = ppo.main(
+        [
+            *OV,
+            *TINY_PPO,
+            "--total-timesteps",
+            "128",
+            "--eval-freq",
+            "0",
+            "--error-scaling",
+            "--pretrain",
+            "diff",
+            "--pretrain-rounds",
+            "2",
+            "--pretrain-steps",
+            "40",
+            "--pretrain-epochs",
+            "2",
+            "--run-dir",
+            str(tmp_path / "bc"),
+        ]
+    )
+    pol = common.LoadedPolicy(run, which="pretrained", n_envs=2)
+    assert pol.model_path.name == "pretrained_model.zip"
+    assert np.all(np.abs(pol.act_batch(np.zeros((2, 4, pol.obs_dim)))) <= 1)
+    with pytest.raises(ValueError, match="no pretrained_model.zip"):
+        common.LoadedPolicy(_no_pretrain_run(tmp_path), which="pretrained")
+    for bad, msg in (
+        (["--pretrain", "diff"], "needs --error-scaling"),
+        (["--error-scaling", "--pretrain", "expert"], "--pretrain 'expert': must be one of"),
+        (["--residual", "lqr"], "--residual 'lqr': must be one of"),
+    ):
+        with pytest.raises(ValueError, match=msg):
+            ppo.main([*OV, *TINY_PPO, *bad, "--run-dir", str(tmp_path / "bad")])
+        assert not (tmp_path / "bad").exists()
+
+
+def _no_pretrain_run(tmp_path):
+    return ppo.main(
+        [*OV, *TINY_PPO, "--total-timesteps", "64", "--eval-freq", "0", "--run-dir", str(tmp_path / "plain")]
+    )
+
+
+def test_compare_end_to_end(ppo_run, sac_run, es_run, tmp_path):
     out = compare.main(
         [
+            "--scenario",
+            "default",
             "--override",
             "n_agents=4",
             "max_steps=30",
             "--episodes",
             "2",
-            "--curve-episodes",
-            "1",
+            "--reps",
+            "20",
             "--models",
             str(ppo_run),
             str(sac_run),
+            str(es_run),
             "--out-dir",
             str(tmp_path / "res"),
         ]
     )
-    for name in ("results.md", "results.csv", "results.json", "learning_curves.png", "trajectories.png"):
+    for name in ("results.md", "results.csv", "results.json", "learning_curves.png", "trajectories.png", "success.png"):
         assert (out / name).stat().st_size > 0, name
-    rows = {r["policy"]: r for r in json.loads((out / "results.json").read_text())["rows"]}
-    assert len(rows) == 5
+    data = json.loads((out / "results.json").read_text())
+    (rows,) = data["tables"].values()
+    rows = {r["policy"]: r for r in rows}
+    assert len(rows) == 8  # 5 analytic + 3 models
     assert rows[compare.BASELINE]["score"] == 1.0 and rows[compare.ZERO]["score"] == 0.0
     assert all(r["episodes"] == 2 for r in rows.values())
-    curves = json.loads((out / "results.json").read_text())["learning_curves"]
-    assert [c["timesteps"] for c in curves] == [[384, 768], [200, 400]]
-    assert "| policy |" in (out / "results.md").read_text()
-    with pytest.raises(FileExistsError):
-        compare.main(["--override", "n_agents=4", "max_steps=30", "--episodes", "2", "--out-dir", str(out)])
+    assert any("error_scaling" in name for name in rows)
+    assert [c["timesteps"] for c in data["learning_curves"]] == [[384, 768], [200, 400], [384, 768]]
+    assert "| rank | policy |" in (out / "results.md").read_text()
+
+
+def test_compare_defaults_to_each_models_training_scenario(ppo_run, es_run):
+    configs, per_scenario, labels = compare.plan(compare.Args(models=[str(ppo_run), str(es_run)]))
+    # both trained on default n_agents=4 (max_steps and w_precision are training-only): one scenario, 40 s
+    (title,) = configs
+    assert title == "default n_agents=4" and configs[title].n_agents == 4 and configs[title].max_steps is None
+    assert configs[title].w_precision == 0.0 and len(per_scenario[title]) == 2
 
 
 def test_compare_refuses_a_model_with_another_observation_layout(ppo_run, tmp_path):
-    with pytest.raises(ValueError, match="observations of size"):
+    with pytest.raises(ValueError, match="compare it on its own scenario"):
         compare.main(
             [
+                "--scenario",
+                "default",
                 "--episodes",
                 "1",
                 "--override",
@@ -258,3 +424,13 @@ def test_compare_refuses_a_model_with_another_observation_layout(ppo_run, tmp_pa
             ]
         )
     assert not (tmp_path / "res").exists()
+
+
+def test_video_of_a_trained_policy_on_its_own_scenario(ppo_run, tmp_path, capsys):
+    from train import video
+
+    out = video.main(["--policy", str(ppo_run), "--seconds", "0.08", "--size", "96", "--out", str(tmp_path / "v.gif")])
+    assert out.is_file() and "3 frames" in capsys.readouterr().out  # the run's 4-agent scenario, t = 0, 0.04, 0.08
+    with pytest.raises(ValueError, match="observations of size"):
+        video.main(["--policy", str(ppo_run), "--scenario", "default", "--out", str(tmp_path / "w.gif")])
+    assert not (tmp_path / "w.gif").exists()

@@ -12,11 +12,12 @@ import math
 from collections.abc import Callable
 from typing import Any
 
+from .features import ErrorScaling
+
 # flags that a resumed run may change: its budget and bookkeeping (the rest comes from the run)
 RESUME_MAY_CHANGE = frozenset(
     {"total_timesteps", "run_dir", "runs_root", "resume", "progress_bar", "verbose", "torch_threads", "max_minutes"}
 )
-MAX_SEED = 2**32 - 1  # SB3 seeds numpy's legacy generator, which takes 32-bit seeds
 
 
 def _int(lo: int, hi: int | None = None) -> Callable[[Any], str | None]:
@@ -64,10 +65,50 @@ def _opt_str(v: Any) -> str | None:
     return None if v is None or (isinstance(v, str) and v) else "must be a non-empty string"
 
 
+def _positive_or_inf(v: Any) -> str | None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v) or v <= 0:
+        return "must be a positive number (inf for none)"
+    return None
+
+
+def _below(hi: float) -> Callable[[Any], str | None]:
+    def check(v: Any) -> str | None:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v >= hi:
+            return f"must be a finite number below {hi:g}"
+        return None
+
+    return check
+
+
+def _choice_or_none(choices: Callable[[], tuple[str, ...]]) -> Callable[[Any], str | None]:
+    def check(v: Any) -> str | None:
+        return None if v is None or v in choices() else f"must be one of {choices()} (or omitted)"
+
+    return check
+
+
+def _training_seed(v: Any) -> str | None:
+    from .evaluate import training_seed_problem
+
+    return training_seed_problem(v)
+
+
+def _experts() -> tuple[str, ...]:
+    from .pretrain import EXPERTS
+
+    return EXPERTS
+
+
+def _residual_bases() -> tuple[str, ...]:
+    from .common import RESIDUAL_BASES
+
+    return RESIDUAL_BASES
+
+
 RULES: dict[str, Callable[[Any], str | None]] = {
     "total_timesteps": _int(1),
     "n_copies": _int(1, 1_000_000),
-    "seed": _int(0, MAX_SEED),
+    "seed": _training_seed,  # train.evaluate.TRAIN_SEED_LIMIT (SB3's 32-bit legacy seeds are far above it)
     "frame_stack": _int(1, 1000),
     "action_scale": _float(0.0, 1.0, lo_open=True),
     "n_steps": _int(1),
@@ -96,6 +137,16 @@ RULES: dict[str, Callable[[Any], str | None]] = {
     "resume": _opt_str,
     "runs_root": _opt_str,
     "scenario": _opt_str,
+    # error scaling (train.features.ErrorScaling), residual policies and pretraining (train.pretrain)
+    "error_gain": _float(0.0, math.inf, lo_open=True),
+    "error_rate_time": _float(0.0, math.inf, lo_open=True),
+    "error_scale_cap": _positive_or_inf,
+    "error_level_low": _below(ErrorScaling.level_high),
+    "residual": _choice_or_none(_residual_bases),
+    "pretrain": _choice_or_none(_experts),
+    "pretrain_rounds": _int(1),
+    "pretrain_steps": _int(1),
+    "pretrain_epochs": _int(1),
 }
 
 
@@ -110,6 +161,10 @@ def validate_args(args: Any) -> None:
         why = rule(v)
         if why is not None:
             problems.append(f"--{f.name.replace('_', '-')} {v!r}: {why}")
+    if getattr(args, "pretrain", None) is not None and not getattr(args, "error_scaling", False):
+        problems.append(
+            f"--pretrain {args.pretrain!r}: clones the expert in error-scaled units, so it needs --error-scaling"
+        )
     if problems:
         raise ValueError("invalid arguments:\n  " + "\n  ".join(problems))
 

@@ -20,6 +20,7 @@ import argparse
 import dataclasses
 import datetime as _dt
 import json
+import math
 import os
 import re
 import warnings
@@ -48,11 +49,15 @@ def _parse_bool(s: str) -> bool:
     raise argparse.ArgumentTypeError(f"expected a boolean, got {s!r}")
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults in the flag help; the description (a module docstring) keeps its paragraphs."""
+
+
 def build_parser(args_cls: type, description: str) -> argparse.ArgumentParser:
     """An argparse parser from a CleanRL-style ``Args`` dataclass: field ``foo_bar`` -> ``--foo-bar``;
     the docstring attribute comments are not available at runtime, so help text comes from
     ``field(metadata={"help": ...})``."""
-    p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(description=description, formatter_class=_HelpFormatter)
     for f in dataclasses.fields(args_cls):
         flag = "--" + f.name.replace("_", "-")
         help_ = f.metadata.get("help", "")
@@ -136,9 +141,23 @@ def fresh_dir(root: str | os.PathLike, stem: str, explicit: str | os.PathLike | 
             path = base.with_name(f"{base.name}_{k}")
 
 
-def new_run_dir(root: str | os.PathLike, algo: str, scenario: str, seed: int, explicit: str | None = None) -> Path:
-    """A fresh training run folder ``<root>/<algo>__<scenario>__<seed>__<time>``; never reuses one."""
-    return fresh_dir(root, f"{algo}__{scenario}__{seed}", explicit, what="run")
+def new_run_dir(
+    root: str | os.PathLike,
+    algo: str,
+    scenario: str,
+    seed: int,
+    explicit: str | None = None,
+    overrides: list[str] | None = None,
+) -> Path:
+    """A fresh training run folder ``<root>/<algo>__<scenario>[+<overrides>]__<seed>__<time>``; never reuses one.
+
+    The scenario's overrides other than ``max_steps`` are part of the name (``ppo__default+n_agents=5__1__...``),
+    shortened to 60 characters, so runs of different scenarios are told apart at a glance.
+    """
+    tag = ",".join(o.replace(" ", "") for o in (overrides or []) if o.split("=", 1)[0].strip() != "max_steps")
+    tag = re.sub(r"[^A-Za-z0-9_.,=+-]", "_", tag)[:60]
+    name = f"{algo}__{scenario}" + (f"+{tag}" if tag else "") + f"__{seed}"
+    return fresh_dir(root, name, explicit, what="run")
 
 
 def new_results_dir(root: str | os.PathLike, explicit: str | None = None) -> Path:
@@ -208,11 +227,55 @@ def checkpoint_problem(path: str | os.PathLike) -> str | None:
 # env stacks
 
 
+RESIDUAL_BASES = ("paper",)
+
+
+def residual_base(name: str, config: SyncConfig, n_envs: int):
+    """The analytic law under a residual policy: ``"paper"``, the velocity-free controller with the scenario's gains."""
+    if name not in RESIDUAL_BASES:
+        raise ValueError(f"residual must be one of {RESIDUAL_BASES} or None, got {name!r}")
+    import warnings
+
+    from baselines import RepeatedEigenvalueWarning, VelocityFreeController
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RepeatedEigenvalueWarning)  # the paper's own gains; documented
+        return VelocityFreeController(config, n_envs=n_envs)
+
+
+def error_scaling_of(args: dict[str, Any]):
+    """The :class:`train.features.ErrorScaling` a run's args ask for (``error_scaling``), or None."""
+    if not args.get("error_scaling", False):
+        return None
+    from .features import ErrorScaling
+
+    return ErrorScaling(
+        gain=args.get("error_gain", 0.2),
+        rate_time=args.get("error_rate_time", 1.0),
+        level_low=args.get("error_level_low", -2.0),
+        scale_cap=args.get("error_scale_cap", math.inf),
+    )
+
+
 def set_torch_threads(n: int) -> None:
+    """``torch.set_num_threads(n)`` (n > 0) and flush subnormal floats to zero (:func:`flush_subnormals`)."""
     import torch
 
     if n > 0:
         torch.set_num_threads(n)
+    flush_subnormals()
+
+
+def flush_subnormals() -> None:
+    """Make torch flush subnormal floats to zero on the CPU.
+
+    Near synchronisation a policy's inputs and hidden activations can reach float32 subnormals (below
+    1.2e-38), where the CPU's slow path makes a ``linear``/``tanh`` call cost milliseconds. Rounding
+    them to zero changes no action measurably (1e-39 contributes nothing next to O(1) features).
+    """
+    import torch
+
+    torch.set_flush_denormal(True)
 
 
 def build_env(
@@ -227,8 +290,12 @@ def build_env(
     vecnormalize_path: str | os.PathLike | None = None,
     frame_diff: bool = False,
     action_scale: float = 1.0,
+    error_scaling: Any = None,
+    residual: str | None = None,
 ):
-    """``VecNormalize(VecFrameStack(VecFrameDelta(VecMonitor(QuatSyncVecEnv))))``; the outer three are optional.
+    """``VecNormalize(VecFrameStack(VecErrorScaling(VecFrameDelta(VecMonitor(QuatSyncVecEnv)))))``; all but the
+    innermost two are optional (``error_scaling``: a :class:`train.features.ErrorScaling`, needs ``frame_diff``).
+    ``residual="paper"`` puts :class:`train.vec_env.VecResidual` with the paper's law right above the monitor.
 
     VecNormalize is outermost (SB3's convention: off-policy algorithms store its
     ``get_original_obs()``, which must have the stacked shape).
@@ -236,13 +303,21 @@ def build_env(
     """
     from stable_baselines3.common.vec_env import VecFrameStack, VecMonitor, VecNormalize
 
-    from .vec_env import VecFrameDelta, make_vec_env
+    from .vec_env import VecErrorScaling, VecFrameDelta, make_vec_env
 
     if frame_stack < 1:
         raise ValueError(f"frame_stack must be >= 1, got {frame_stack}")
+    if error_scaling is not None and not frame_diff:
+        raise ValueError("error scaling needs the frame difference (frame_diff=True)")
     env = VecMonitor(make_vec_env(config, n_copies, seed=seed, action_scale=action_scale))
+    if residual is not None:
+        from .vec_env import VecResidual
+
+        env = VecResidual(env, residual_base(residual, config, n_copies))
     if frame_diff:
         env = VecFrameDelta(env, config.dt)
+    if error_scaling is not None:
+        env = VecErrorScaling(env, env.unwrapped.layout, error_scaling)
     if frame_stack > 1:
         env = VecFrameStack(env, n_stack=frame_stack)
     if vecnormalize_path is not None:
@@ -271,7 +346,11 @@ class LoadedPolicy:
 
     Applies the run's frame stack and observation normalisation (frozen VecNormalize statistics)
     exactly as ``VecFrameStack`` + ``VecNormalize`` do (zeros before the first frame), and carries
-    the LSTM state of a recurrent policy. Deterministic actions (the Gaussian mean, clipped to [-1, 1]).
+    the LSTM state of a recurrent policy, and the run's error scaling (:mod:`train.features`).
+    Deterministic actions (the Gaussian mean, clipped to [-1, 1]).
+
+    ``torch_threads`` (default 1) is applied with :func:`set_torch_threads`, which also flushes
+    subnormals (None leaves torch's settings alone).
     """
 
     def __init__(
@@ -281,8 +360,13 @@ class LoadedPolicy:
         n_envs: int = 1,
         device: str = "cpu",
         n_agents: int | None = None,
+        torch_threads: int | None = 1,
     ):
         self.run_dir = Path(run_dir)
+        if torch_threads is not None:
+            # one thread: a small MLP on a few hundred rows is fastest so, and on a loaded 2-core machine
+            # torch's default (one thread per core) made each linear/tanh call 10-20x slower (spinning threads)
+            set_torch_threads(int(torch_threads))
         meta = read_config_json(self.run_dir)
         self.meta = meta
         self.algo = meta["algo"]
@@ -291,13 +375,27 @@ class LoadedPolicy:
         self.recurrent = bool(args.get("recurrent", False))
         self.frame_diff = bool(args.get("frame_diff", False))
         self.action_scale = float(args.get("action_scale", 1.0))
+        self.error_scaling = error_scaling_of(args)
         self.config = SyncConfig.from_dict(meta["sync_config"])
+        from quatsync_env.core import ObsLayout
+
+        self.layout = ObsLayout.from_config(self.config)
+        self.residual = args.get("residual")
         # one shared per-agent policy: it can drive another network size with the same observation layout
         self.n_agents = self.config.n_agents if n_agents is None else int(n_agents)
         self.n_envs = n_envs
+        self._base = None
+        if self.residual is not None:
+            if self.n_agents != self.config.n_agents:
+                raise ValueError(
+                    f"residual model {str(self.run_dir)!r} drives the paper's law of its own "
+                    f"{self.config.n_agents}-agent scenario, not {self.n_agents} agents"
+                )
+            self._base = residual_base(self.residual, self.config, n_envs)
         model_path, vn_path = self._pick(which)
         self.model_path = model_path
         cls = self._algo_class()
+        flush_subnormals()
         self.model = cls.load(str(model_path), device=device)
         self.obs_rms = None
         self.clip_obs = 10.0
@@ -333,10 +431,13 @@ class LoadedPolicy:
         cands = {
             "best": (d / "best_model.zip", d / "best_vecnormalize.pkl"),
             "final": (d / "final_model.zip", d / "vecnormalize.pkl"),
+            "pretrained": (d / "pretrained_model.zip", d / "no_vecnormalize"),
         }
-        order = [which] + [k for k in ("best", "final") if k != which]
         if which not in cands:
-            raise ValueError(f"which must be 'best' or 'final', got {which!r}")
+            raise ValueError(f"which must be 'best', 'final' or 'pretrained', got {which!r}")
+        if which == "pretrained" and not cands[which][0].is_file():
+            raise ValueError(f"{str(d)!r} has no pretrained_model.zip (trained without --pretrain)")
+        order = [which] + [k for k in ("best", "final") if k != which]
         for k in order:
             m, v = cands[k]
             if m.is_file():
@@ -349,6 +450,10 @@ class LoadedPolicy:
         n = self.n_envs * self.n_agents
         frame = self.model.observation_space.shape[0] // self.frame_stack  # one (delta-augmented) frame
         obs_dim = frame // 2 if self.frame_diff else frame
+        if self.error_scaling is not None:
+            obs_dim = self.layout.dim
+        if getattr(self, "_base", None) is not None:
+            self._base.reset(env_indices)
         if env_indices is None or not hasattr(self, "_stack"):
             self._stack = np.zeros((n, frame * self.frame_stack), dtype=np.float32)
             self._prev = np.zeros((n, obs_dim), dtype=np.float32)
@@ -378,6 +483,11 @@ class LoadedPolicy:
             prev = np.where(self._starts[:, None], flat, self._prev)
             self._prev = flat
             flat = np.concatenate((flat, (flat - prev) / np.float32(self.config.dt)), axis=-1).astype(np.float32)
+        scale = None
+        if self.error_scaling is not None:
+            from .features import error_scaled
+
+            flat, scale = error_scaled(flat, self.layout, self.error_scaling)
         if self.frame_stack > 1:
             f = flat.shape[-1]
             self._stack[:, :-f] = self._stack[:, f:]
@@ -389,7 +499,15 @@ class LoadedPolicy:
         else:
             act, _ = self.model.predict(x, deterministic=True)
         self._starts[:] = False
-        return self.action_scale * np.clip(act, -1.0, 1.0).reshape(B, N, 3)
+        act = np.clip(act, -1.0, 1.0)
+        if scale is not None:
+            from .features import scaled_action
+
+            act = scaled_action(act, scale, self.error_scaling)
+        act = act.reshape(B, N, 3)
+        if self._base is not None:
+            act = np.clip(self._base.act_batch(obs) + act, -1.0, 1.0)
+        return self.action_scale * act
 
 
 def ensure_runs_root(path: str | os.PathLike) -> Path:

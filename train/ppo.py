@@ -3,6 +3,13 @@
 ``python -m train.ppo --help``. Writes a run folder (see :mod:`train.common`). Timesteps count
 agent-steps (one per slot per control period), as SB3 counts them over the ``n_copies * N`` slots.
 
+TensorBoard (``tensorboard --logdir RUN/tb``): SB3's scalars plus the synchronisation metrics of
+:mod:`train.tb_metrics`: ``sync_train/`` (training episodes) and ``sync_eval/`` (periodic evaluations)
+``final_error_deg``, ``final_max_edge_deg``, ``success_1deg``, ``time_to_1deg_s``, ``saturation``.
+
+The synchronising recipe (docs/training.md): ``--error-scaling --log-std-init -2 --override
+w_precision=1 max_steps=1000``.
+
 Memory: the observation is velocity-free (measurements only), so a memoryless policy cannot
 see the body rate. ``--frame-diff`` (the default) appends ``(o_t - o_{t-1}) / dt``, a linear map of
 a 2-frame stack; ``--frame-stack k`` stacks the last k (augmented) observations; ``--recurrent``
@@ -46,6 +53,28 @@ class Args:
     action_scale: float = field(
         default=1.0, metadata={"help": "torque authority: torque = max_torque * action_scale * action"}
     )
+    error_scaling: bool = field(
+        default=False,
+        metadata={"help": "error-scaled features and actions (train/features.py; needs --frame-diff)"},
+    )
+    error_gain: float = field(default=0.2, metadata={"help": "error scaling: applied action = gain * scale * a"})
+    error_rate_time: float = field(default=1.0, metadata={"help": "error scaling: weight T [s] of the rates"})
+    residual: str | None = field(
+        default=None, metadata={"help": "residual policy over an analytic law: 'paper' (applied = law + a)"}
+    )
+    error_scale_cap: float = field(
+        default=float("inf"), metadata={"help": "error scaling: the action uses min(scale, this) (inf: no cap)"}
+    )
+    pretrain: str | None = field(
+        default=None,
+        metadata={"help": "warm start by behaviour cloning + DAgger from an expert: 'diff' (needs --error-scaling)"},
+    )
+    pretrain_rounds: int = field(default=3, metadata={"help": "pretraining: 1 expert-driven + (n - 1) DAgger rounds"})
+    pretrain_steps: int = field(default=4000, metadata={"help": "pretraining: control periods per round (40 s)"})
+    pretrain_epochs: int = field(default=3, metadata={"help": "pretraining: epochs over the data after each round"})
+    error_level_low: float = field(
+        default=-2.0, metadata={"help": "error scaling: the features are scale-free below scale 10**this"}
+    )
     normalize_reward: bool = field(
         default=False, metadata={"help": "VecNormalize the rewards (not decisive in our ablation: see README)"}
     )
@@ -74,7 +103,7 @@ class Args:
 
 def _prepare(args, algo: str):
     """Config, run folder, train and eval envs (shared by PPO and SAC)."""
-    checks.validate_args(args)  # every flag, before any folder is created
+    checks.validate_args(args)  # every flag (incl. the training seed, train.evaluate), before any folder
     resumed_from = None
     if args.resume is not None:
         meta = common.read_config_json(args.resume)
@@ -103,6 +132,7 @@ def _prepare(args, algo: str):
         raise FileExistsError(f"run folder {args.run_dir!r} already exists; refusing to overwrite it")
     common.set_torch_threads(args.torch_threads)
     gamma = getattr(args, "gamma", 0.99)
+    es = common.error_scaling_of(vars(args))
     env = common.build_env(
         config,
         args.n_copies,
@@ -114,6 +144,8 @@ def _prepare(args, algo: str):
         vecnormalize_path=vn,
         frame_diff=args.frame_diff,
         action_scale=args.action_scale,
+        error_scaling=es,
+        residual=getattr(args, "residual", None),
     )
     eval_env = common.build_env(
         eval_config,
@@ -126,6 +158,8 @@ def _prepare(args, algo: str):
         training=False,
         frame_diff=args.frame_diff,
         action_scale=args.action_scale,
+        error_scaling=es,
+        residual=getattr(args, "residual", None),
     )
     # the folder comes last, once everything that can refuse the arguments has accepted them
     run_dir = common.new_run_dir(
@@ -134,6 +168,7 @@ def _prepare(args, algo: str):
         args.scenario,
         args.seed,
         args.run_dir,
+        overrides=args.override,
     )
     common.write_config_json(
         run_dir, algo, args, config, eval_sync_config=eval_config.to_dict(), resumed_from=resumed_from
@@ -218,6 +253,9 @@ def _callbacks(args, run_dir: Path, env, eval_env, n_agents: int):
             )
         )
         cbs[-1].log_path = str(run_dir / "eval" / ".evaluations_scratch")  # see SaveEvaluationsAtomically
+    from .tb_metrics import sync_metric_callbacks
+
+    cbs += sync_metric_callbacks(env, eval_env if args.eval_freq > 0 else None)
     return cbs
 
 
@@ -227,11 +265,35 @@ def _finish(model, run_dir: Path, args, t0: float, steps_before: int, algo: str 
         save_atomic(run_dir / "vecnormalize.pkl", vn.save, overwrite=False)
     save_atomic(run_dir / "final_model.zip", model.save, overwrite=False)
     wall = time.time() - t0
+    cpu = time.process_time()
     done = model.num_timesteps - steps_before
-    text = f"wall_s {wall:.1f}\nagent_steps {done}\nagent_steps_per_s {done / max(wall, 1e-9):.0f}\n"
+    text = f"wall_s {wall:.1f}\ncpu_s {cpu:.1f}\nagent_steps {done}\nagent_steps_per_s {done / max(wall, 1e-9):.0f}\n"
     write_atomic(run_dir / "timing.txt", lambda fh: fh.write(text), overwrite=False)
     print(f"[{algo}] run folder: {run_dir} ({done} agent-steps in {wall:.0f} s)")
     return run_dir
+
+
+def _pretrain(args, model, config) -> None:
+    """Behaviour cloning + DAgger (:mod:`train.pretrain`) on 40 s episodes of the training stack, seeded apart."""
+    from . import pretrain
+    from .evaluate import PRETRAIN_OFFSET
+
+    bc_env = common.build_env(
+        config.replace(max_steps=None),
+        args.n_copies,
+        args.seed + PRETRAIN_OFFSET,
+        args.frame_stack,
+        False,
+        False,
+        args.gamma,
+        frame_diff=args.frame_diff,
+        action_scale=args.action_scale,
+        error_scaling=common.error_scaling_of(vars(args)),
+        residual=args.residual,
+    )
+    pretrain.pretrain(
+        model, bc_env, config, args.pretrain, args.pretrain_rounds, args.pretrain_steps, args.pretrain_epochs, args.seed
+    )
 
 
 def train(args: Args) -> Path:
@@ -270,6 +332,10 @@ def train(args: Args) -> Path:
             verbose=args.verbose,
         )
         steps_before, remaining, reset = 0, args.total_timesteps, True
+        if args.pretrain is not None:
+            _pretrain(args, model, config)
+            # the clone before PPO, for comparison
+            save_atomic(run_dir / "pretrained_model.zip", model.save, overwrite=False)
     cbs = _callbacks(args, run_dir, env, eval_env, config.n_agents)
     model.learn(
         total_timesteps=remaining,
@@ -282,7 +348,7 @@ def train(args: Args) -> Path:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    args = common.parse_args(Args, argv, __doc__.splitlines()[0])
+    args = common.parse_args(Args, argv, __doc__)
     return train(args)
 
 

@@ -82,6 +82,11 @@ class QuatSyncVecEnv(VecEnv):
         self._actions: NDArray | None = None
         self._renderers: dict[int, Any] = {}
         self._empty_infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        self.listeners: list[Any] = []
+        """Objects told about every episode (``train.tb_metrics.SyncEpisodeTracker``): ``on_reset(sim, idx)``
+        when copies ``idx`` (None: all) start an episode, ``on_step(action, info, ended)`` after each
+        simulator step, before the ended copies are reset (``action`` (B, N, 3) as the simulator got it,
+        ``info`` its batched info arrays, ``ended`` (B,) truncated or terminated)."""
 
     # ------------------------------------------------------------------------------------
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
@@ -105,6 +110,8 @@ class QuatSyncVecEnv(VecEnv):
         self._reset_seeds()
         self._reset_options()
         self.reset_infos = [{} for _ in range(self.num_envs)]
+        for listener in self.listeners:
+            listener.on_reset(self.sim, None)
         return self._flat(obs)
 
     def step_async(self, actions: NDArray) -> None:
@@ -122,10 +129,12 @@ class QuatSyncVecEnv(VecEnv):
         if self.action_scale != 1.0:
             action = self.action_scale * np.clip(action, -1.0, 1.0)
         self._actions = None
-        obs, reward, truncated, _info = self.sim.step(action)
-        terminated = self.sim.terminated
-        rewards = reward.reshape(-1).astype(np.float32)
+        obs, reward, truncated, info = self.sim.step(action)
+        terminated = self.sim.terminated.copy()  # sim.reset() below clears the reset copies' flags
         ended = truncated | terminated
+        for listener in self.listeners:
+            listener.on_step(action, info, ended)
+        rewards = reward.reshape(-1).astype(np.float32)
         dones = np.repeat(ended, N)
         # Building num_envs fresh dicts every step was most of the adapter's overhead over the bare core;
         # hand out shared empty dicts instead and rebuild them if anyone wrote into one (any() is cheap).
@@ -141,6 +150,8 @@ class QuatSyncVecEnv(VecEnv):
                 for i in range(N):
                     infos[b * N + i] = {"terminal_observation": terminal[j, i], **extra}
             obs = self.sim.reset(env_indices=done_copies)
+            for listener in self.listeners:
+                listener.on_reset(self.sim, done_copies)
         return self._flat(obs), rewards, dones, infos
 
     def _flat(self, obs: NDArray) -> NDArray:
@@ -258,3 +269,78 @@ class VecFrameDelta(VecEnvWrapper):
             out[k, obs.shape[-1] :] = 0.0
         self._prev = obs.copy()
         return out, rew, done, infos
+
+
+class VecErrorScaling(VecEnvWrapper):
+    """Error-scaled features and actions (:mod:`train.features`) over a :class:`VecFrameDelta` stack.
+
+    Observations become :func:`train.features.error_scaled` features; the policy's action ``a`` in
+    [-1, 1] is applied as ``clip(gain * s * a, -1, 1)`` with the scale ``s`` of the observation it was
+    chosen from. Terminal observations are transformed the same way.
+    """
+
+    def __init__(self, venv: VecEnv, layout: Any, params: Any) -> None:
+        from .features import feature_dim
+
+        self.layout = layout
+        self.params = params
+        n = feature_dim(layout)
+        space = gymnasium.spaces.Box(-1.0, 1.0, (n,), dtype=np.float32)  # every feature is in [-1, 1]
+        super().__init__(venv, observation_space=space)
+        self._scale: NDArray | None = None
+
+    def _transform(self, aug: NDArray) -> tuple[NDArray, NDArray]:
+        from .features import error_scaled
+
+        return error_scaled(aug, self.layout, self.params)
+
+    def reset(self) -> NDArray:
+        feats, self._scale = self._transform(self.venv.reset())
+        return feats
+
+    def step_async(self, actions: NDArray) -> None:
+        from .features import scaled_action
+
+        assert self._scale is not None, "reset() first"
+        self.venv.step_async(scaled_action(actions, self._scale, self.params))
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs, rew, done, infos = self.venv.step_wait()
+        feats, self._scale = self._transform(obs)
+        for k in np.flatnonzero(done):
+            term = infos[k].get("terminal_observation")
+            if term is not None:
+                infos[k]["terminal_observation"] = self._transform(term)[0]
+        return feats, rew, done, infos
+
+
+class VecResidual(VecEnvWrapper):
+    """Residual control: the applied action is ``clip(base(obs) + a, -1, 1)``, where ``base`` is an analytic
+    policy (``act_batch``/``reset``, e.g. :class:`baselines.VelocityFreeController`) run on the simulator's
+    raw observations and ``a`` the learner's action (a learned correction of the analytic law).
+
+    Wraps a :class:`QuatSyncVecEnv` (optionally under :class:`VecMonitor`); the base policy's internal
+    state (the paper's auxiliary quaternions) restarts with each copy's episode.
+    """
+
+    def __init__(self, venv: VecEnv, base: Any) -> None:
+        super().__init__(venv)
+        self.base = base
+        self._sim = venv.unwrapped.sim
+
+    def reset(self) -> NDArray:
+        obs = self.venv.reset()
+        self.base.reset()
+        return obs
+
+    def step_async(self, actions: NDArray) -> None:
+        B, N = self._sim.n_envs, self._sim.n_agents
+        base = self.base.act_batch(self._sim.obs).reshape(B * N, 3)
+        self.venv.step_async(np.clip(base + np.asarray(actions, dtype=np.float64).reshape(B * N, 3), -1.0, 1.0))
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs, rew, done, infos = self.venv.step_wait()
+        if done.any():
+            N = self._sim.n_agents
+            self.base.reset(np.flatnonzero(done.reshape(-1, N).any(axis=1)))
+        return obs, rew, done, infos
