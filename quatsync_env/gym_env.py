@@ -11,10 +11,12 @@ concatenated in agent order.
 The sum of the agents' rewards; the summed reward terms and the episode metrics are in ``info``.
 
 ## Starting State / Episode End
-As the ParallelEnv: random or given initial conditions; truncation after ``max_steps``, never
-termination. The registered spec has ``max_episode_steps = 4000`` (the default 40 s horizon), so
-``gymnasium.make`` adds a ``TimeLimit`` at 4000 steps: for longer episodes (``max_steps`` above 4000
-or a smaller ``dt``) pass ``max_episode_steps`` as well.
+As the ParallelEnv: random or given initial conditions; truncation after ``max_steps``, termination
+when a body's rate exceeds ``max_rate`` (``info["termination_reason"] == "max_rate"``). After either,
+``step()`` raises ``ResetNeededError`` until ``reset()``. The registered spec has
+``max_episode_steps = 4000`` (the default 40 s horizon), so ``gymnasium.make`` adds a ``TimeLimit`` at
+4000 steps: for longer episodes (``max_steps`` above 4000 or a smaller ``dt``) pass ``max_episode_steps``
+as well.
 
 ## Arguments
 ``gymnasium.make("QuatSync-v0", config=None, render_mode=None, state_dtype="float32", **SyncConfig fields)``;
@@ -31,8 +33,8 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from .config import SyncConfig
-from .core import ResetNeededError
+from .config import SyncConfig, as_real_array
+from .core import TERMINATION_REASON, ResetNeededError, check_seed
 from .front_end import RENDER_MODES, SimFrontEnd
 from .parallel_env import observation_space_for
 
@@ -54,21 +56,22 @@ class QuatSyncEnv(SimFrontEnd, gymnasium.Env):
         per = observation_space_for(self.sim)
         self.observation_space = gymnasium.spaces.Box(np.tile(per.low, n), np.tile(per.high, n), dtype=np.float32)
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (3 * n,), dtype=np.float32)
+        self._done = False
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
+        super().reset(seed=check_seed(seed))  # a ValueError naming the seed, as the other front ends
         obs = self.sim.reset(seed=seed, options=options)
         self._has_reset = True
+        self._done = False
         self._human_frame()
         return obs[0].reshape(-1).astype(np.float32), {}
 
     def step(self, action):
         if not self._has_reset:
             raise ResetNeededError("step() called before reset()")
-        try:
-            a = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"action must be numeric, got {type(action).__name__}") from None
+        if self._done:
+            raise ResetNeededError("step() called after the episode ended (terminated or truncated); call reset()")
+        a = as_real_array("action", action)
         n = self.config.n_agents
         if a.shape != (3 * n,):
             raise ValueError(f"action must have shape ({3 * n},), got {a.shape}")
@@ -78,5 +81,10 @@ class QuatSyncEnv(SimFrontEnd, gymnasium.Env):
             out_info[k] = (
                 (float(v[0].sum()) if v.dtype.kind == "f" else int(v[0].sum())) if v.ndim == 2 else float(v[0])
             )
+        terminated = bool(self.sim.terminated[0])
+        trunc = bool(truncated[0]) and not terminated
+        if terminated:
+            out_info["termination_reason"] = TERMINATION_REASON
+        self._done = terminated or trunc
         self._human_frame()
-        return obs[0].reshape(-1).astype(np.float32), float(reward[0].sum()), False, bool(truncated[0]), out_info
+        return obs[0].reshape(-1).astype(np.float32), float(reward[0].sum()), terminated, trunc, out_info

@@ -7,14 +7,15 @@ single envs instead, which returns the same data, more slowly: ``tests/test_vect
 equal step by step).
 
 - Observations (num_envs, N * obs_dim) float32, actions (num_envs, 3N), rewards (num_envs,) float64,
-  terminations always False, truncations at the episode end, as the single env ``QuatSyncEnv``.
+  terminations where a body's rate exceeded ``max_rate`` (``infos["termination_reason"] == "max_rate"``
+  for those copies), truncations at the episode end, as the single env ``QuatSyncEnv``.
 - Seeding as Gymnasium's vector envs: ``reset(seed=s)`` seeds copy ``b`` with ``s + b`` (copy ``b`` is
   then bit-identical to ``gymnasium.make("QuatSync-v0").reset(seed=s + b)``), a list gives one seed per copy.
 - ``infos``: the single env's info keys, each a (num_envs,) array with its ``_key`` mask, as
   ``SyncVectorEnv`` builds them.
 - Autoreset (``metadata["autoreset_mode"]``, argument ``autoreset_mode``): ``NEXT_STEP`` (default, as
-  Gymnasium's own vector envs): the step after a copy truncates resets it, returning its first
-  observation with reward 0 and ignoring its action; ``SAME_STEP``: the truncating step already returns
+  Gymnasium's own vector envs): the step after a copy terminates or truncates resets it, returning its
+  first observation with reward 0 and ignoring its action; ``SAME_STEP``: the ending step already returns
   the next episode's first observation, the last one in ``infos["final_obs"]`` and its info in
   ``infos["final_info"]``; ``DISABLED``: call ``reset(options={"reset_mask": ...})`` yourself.
 - Episode length: ``max_steps`` (the env's horizon, default 40 s), and ``max_episode_steps`` which
@@ -35,7 +36,7 @@ from numpy.typing import NDArray
 
 from . import _fast
 from .config import SyncConfig
-from .core import ResetNeededError
+from .core import TERMINATION_REASON, ResetNeededError
 from .front_end import check_state_dtype, global_state
 from .gym_env import QuatSyncEnv
 
@@ -104,7 +105,7 @@ def _drop(infos: dict[str, NDArray], where: NDArray) -> None:
     """Blank the info entries of the copies ``where`` (value 0, mask False) and remove keys no copy has
     left, as ``SyncVectorEnv`` builds infos only from the keys the copies returned."""
     for k in [k for k in infos if not k.startswith("_")]:
-        infos[k][where] = 0
+        infos[k][where] = None if infos[k].dtype == object else 0  # as SyncVectorEnv fills them
         mask = infos["_" + k]
         mask[where] = False
         if not mask.any():
@@ -167,7 +168,8 @@ class QuatSyncVectorEnv(VectorEnv):
         self.metadata = {**type(self).metadata, "render_fps": single.metadata["render_fps"]}
         self.metadata["autoreset_mode"] = self.autoreset_mode
         horizon = self.sim.horizon
-        self.episode_steps = horizon if max_episode_steps in (None, -1) else min(horizon, int(max_episode_steps))
+        self._time_limit = None if max_episode_steps in (None, -1) else int(max_episode_steps)
+        self.episode_steps = horizon if self._time_limit is None else min(horizon, self._time_limit)
         """Steps after which a copy truncates: ``min(max_steps, max_episode_steps)``."""
         self._needs_reset = np.zeros(self.num_envs, dtype=bool)
         self._any_pending = False
@@ -223,12 +225,26 @@ class QuatSyncVectorEnv(VectorEnv):
         if self._any_pending:
             return self._step_with_resets(a)
         obs, reward, truncated, info = self.sim.step(a)
-        if self.episode_steps < self.sim.horizon:
-            truncated = truncated | (self.sim.steps >= self.episode_steps)
         rewards, infos = self._infos(info, reward)
-        if truncated.any():
-            obs = self._episode_end(obs, truncated, infos)
-        return self._flat(obs), rewards, np.zeros(self.num_envs, dtype=bool), truncated, infos
+        terminated, truncated = self._ends(truncated, infos)
+        ended = terminated | truncated
+        if ended.any():
+            obs = self._episode_end(obs, ended, infos)
+        return self._flat(obs), rewards, terminated, truncated, infos
+
+    def _ends(self, truncated: NDArray, infos: dict[str, Any]) -> tuple[NDArray, NDArray]:
+        """``terminated`` (a body above ``max_rate``, with ``infos["termination_reason"]``) and ``truncated``
+        (the simulator's horizon unless terminated, as the single env; ``max_episode_steps`` always, as
+        Gymnasium's ``TimeLimit``) of this step."""
+        terminated = self.sim.terminated.copy()  # the simulator clears it when a copy is reset
+        if terminated.any():
+            truncated = truncated & ~terminated
+            reason = np.full(self.num_envs, None, dtype=object)
+            reason[terminated] = TERMINATION_REASON
+            infos["termination_reason"], infos["_termination_reason"] = reason, terminated.copy()
+        if self._time_limit is not None and self._time_limit <= self.sim.horizon:
+            truncated = truncated | (self.sim.steps >= self._time_limit)
+        return terminated, truncated
 
     def _step_with_resets(self, a: NDArray):
         """A step after some copies ended (``NEXT_STEP``): those copies reset instead of stepping and report
@@ -247,35 +263,37 @@ class QuatSyncVectorEnv(VectorEnv):
         idx = np.flatnonzero(pending)
         rng_states = [self.sim.rngs[b].bit_generator.state for b in idx]  # step draws measurement noise
         obs, reward, truncated, info = self.sim.step(a)
-        truncated = truncated | (self.sim.steps >= self.episode_steps)
         rewards, infos = self._infos(info, reward)
+        terminated, truncated = self._ends(truncated, infos)
         for b, st in zip(idx, rng_states, strict=True):  # so the reset draws as if never stepped
             self.sim.rngs[b].bit_generator.state = st
         obs = self.sim.reset(env_indices=idx)
         rewards[idx] = 0.0
+        terminated[idx] = False
         truncated[idx] = False
         _drop(infos, pending)
-        if truncated.any():
-            obs = self._episode_end(obs, truncated, infos)
-        return self._flat(obs), rewards, np.zeros(self.num_envs, dtype=bool), truncated, infos
+        ended = terminated | truncated
+        if ended.any():
+            obs = self._episode_end(obs, ended, infos)
+        return self._flat(obs), rewards, terminated, truncated, infos
 
-    def _episode_end(self, obs: NDArray, truncated: NDArray, infos: dict[str, Any]) -> NDArray:
-        """Copies ``truncated`` ended: ``SAME_STEP`` resets them now (``final_obs``/``final_info``), the other
-        modes mark them for the next step. Returns the observations to hand out."""
+    def _episode_end(self, obs: NDArray, ended: NDArray, infos: dict[str, Any]) -> NDArray:
+        """Copies ``ended`` (terminated or truncated): ``SAME_STEP`` resets them now (``final_obs``/
+        ``final_info``), the other modes mark them for the next step. Returns the observations to hand out."""
         if self.autoreset_mode != AutoresetMode.SAME_STEP:
-            self._needs_reset = truncated.copy()
+            self._needs_reset = ended.copy()
             self._any_pending = True
             return obs
-        idx = np.flatnonzero(truncated)
+        idx = np.flatnonzero(ended)
         final_obs = np.full(self.num_envs, None, dtype=object)
         last = self._flat(obs[idx])
         for j, b in enumerate(idx):
             final_obs[b] = last[j]
         final_info = {k: v.copy() for k, v in infos.items()}
-        _drop(final_info, ~truncated)
-        _drop(infos, truncated)
-        infos["final_obs"], infos["_final_obs"] = final_obs, truncated.copy()
-        infos["final_info"], infos["_final_info"] = final_info, truncated.copy()
+        _drop(final_info, ~ended)
+        _drop(infos, ended)
+        infos["final_obs"], infos["_final_obs"] = final_obs, ended.copy()
+        infos["final_info"], infos["_final_info"] = final_info, ended.copy()
         return self.sim.reset(env_indices=idx)
 
     def _infos(self, info: dict[str, NDArray], reward: NDArray) -> tuple[NDArray, dict[str, NDArray]]:

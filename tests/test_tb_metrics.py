@@ -128,3 +128,22 @@ def test_callbacks_write_sync_scalars_during_ppo_training_and_evaluation(tmp_pat
     assert all(0.0 < v < 1.0 for _, v in tags["sync_train/saturation"])  # random actions, some at the bound
     assert not any(c.tracker for c in cbs)  # listeners removed after learn()
     assert eval_env.venv.venv.listeners == [] and env.venv.venv.listeners == []
+
+
+def test_tracker_closes_terminated_episodes():
+    """A copy that terminates (a body above max_rate) ends its episode in the tracker too, and the
+    auto-reset copy starts a new one (sample 0 = its reset state)."""
+    venv = QuatSyncVecEnv(SyncConfig(n_agents=2, graph="path", max_rate=3.0, max_steps=500), n_copies=2, seed=0)
+    tracker = attach_tracker(venv)
+    venv.reset()
+    act = np.zeros((4, 3), dtype=np.float32)
+    act[:2] = 1.0  # copy 0 spins up, copy 1 rests
+    done, steps = np.zeros(4, dtype=bool), 0
+    while not done.any() and steps < 500:
+        _, _, done, infos = venv.step(act)
+        steps += 1
+    assert done.tolist() == [True, True, False, False] and infos[0]["termination_reason"] == "max_rate"
+    eps = tracker.pop_finished()
+    assert len(eps) == 1 and eps[0]["saturation"] == 1.0  # every torque component of copy 0 at the bound
+    assert np.isfinite(eps[0]["final_error_deg"])
+    assert tracker._steps.tolist() == [0, steps]  # copy 0 starts over, copy 1 runs on

@@ -352,8 +352,8 @@ def test_pretrain_clones_the_expert_and_keeps_the_clone(tmp_path, capsys):
         common.LoadedPolicy(_no_pretrain_run(tmp_path), which="pretrained")
     for bad, msg in (
         (["--pretrain", "diff"], "needs --error-scaling"),
-        (["--error-scaling", "--pretrain", "expert"], "--pretrain must be one of"),
-        (["--residual", "lqr"], "--residual must be one of"),
+        (["--error-scaling", "--pretrain", "expert"], "--pretrain 'expert': must be one of"),
+        (["--residual", "lqr"], "--residual 'lqr': must be one of"),
         (["--total-timesteps", "2.5"], "expected an integer, got '2.5'"),
     ):
         with pytest.raises(SystemExit) as e:  # a usage error: the usage line and the message, exit status 2

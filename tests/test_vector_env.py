@@ -138,3 +138,31 @@ def test_vector_env_renders_one_frame_per_copy():
     assert len(frames) == 2 and frames[0].shape == (480, 480, 3) and not np.array_equal(frames[0], frames[1])
     assert venv.metadata["render_fps"] == 100.0
     venv.close()
+
+
+@pytest.mark.parametrize("autoreset", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
+def test_vector_env_terminations_equal_gymnasium_sync_vector_env(autoreset):
+    """Copies whose bodies exceed max_rate terminate (the single env's ``termination_reason``, no
+    truncation) and autoreset as in SyncVectorEnv; the other copies run on, then truncate by the time limit."""
+    sync, native = _pair(autoreset, n_agents=2, graph="path", max_rate=1.0, max_steps=400, max_episode_steps=300)
+    _same(sync.reset(seed=3), native.reset(seed=3), "reset")
+    act = np.zeros(native.action_space.shape, dtype=np.float32)
+    act[0], act[1, :3] = 1.0, -1.0  # copy 0 spins both bodies up, copy 1 one body, copy 2 rests
+    n_term, n_trunc = np.zeros(3, dtype=int), np.zeros(3, dtype=int)
+    for t in range(300):
+        out_s, out_n = sync.step(act), native.step(act)
+        for name, a, b in zip(("obs", "reward", "term", "trunc"), out_s[:4], out_n[:4], strict=True):
+            _same(a, b, f"{name} at step {t}")
+        _same_info(out_s[4], out_n[4], f"info at step {t}")
+        term, trunc, info = out_n[2], out_n[3], out_n[4]
+        assert not (term & trunc).any()
+        n_term += term
+        n_trunc += trunc
+        for b in np.flatnonzero(term):
+            where = info["final_info"] if autoreset == AutoresetMode.SAME_STEP else info
+            assert where["termination_reason"][b] == "max_rate" and where["_termination_reason"][b]
+    # the spun-up copies terminate (and, autoreset, again), the resting one truncates at the time limit
+    assert n_term[0] >= 2 and n_term[1] >= 2 and n_term[2] == 0
+    assert n_trunc.tolist() == [0, 0, 1] and out_n[3][2]
+    sync.close()
+    native.close()

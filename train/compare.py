@@ -30,6 +30,7 @@ import sys
 import textwrap
 import time
 import warnings
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,6 +42,7 @@ from quatsync_env.config import SyncConfig
 
 from . import common
 from . import evaluate as ev
+from .atomic import save_atomic, write_atomic
 
 BASELINE = "velocity-free, paper (eqs. 16/30)"
 DIFF_RAW = "velocity-free by differentiation (raw)"
@@ -320,7 +322,7 @@ def plot_trajectories(all_series: dict[str, dict[str, dict[str, NDArray]]], path
         ax.set_title(f"{scen}: median and quartiles over held-out episodes")
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110), overwrite=False)
     plt.close(fig)
 
 
@@ -347,7 +349,7 @@ def plot_success(tables: dict[str, list[dict[str, Any]]], path: Path) -> None:
         ax.set_title(f"{scen}: ranked best first")
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110), overwrite=False)
     plt.close(fig)
 
 
@@ -359,7 +361,12 @@ def learning_curves(run_dirs: list[str]) -> list[dict[str, Any]]:
         path = Path(d) / "eval" / "evaluations.npz"
         if not path.is_file():
             continue  # no periodic evaluation (--eval-freq 0, or an RLlib run)
-        data = np.load(path)
+        try:
+            with np.load(path) as npz:
+                data = {k: npz[k] for k in ("timesteps", "results")}
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+            warnings.warn(f"skipping unreadable {str(path)!r} ({type(e).__name__}: {e})", stacklevel=2)
+            continue
         curves.append(
             {
                 "run": Path(d).name,
@@ -392,12 +399,12 @@ def plot_learning_curves(curves: list[dict[str, Any]], path: Path) -> None:
     if curves:
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110), overwrite=False)
     plt.close(fig)
 
 
 def write_outputs(out: Path, args: Args, tables: dict[str, list[dict[str, Any]]], configs, curves) -> None:
-    with open(out / "results.md", "x") as fh:
+    def md(fh) -> None:
         fh.write("# Comparison on held-out initial conditions\n\n")
         fh.write(f"{args.episodes} episodes per policy and training seed, initial conditions seeded {args.seed} + b, ")
         fh.write("identical for every policy.\n\n" + CONVENTION + "\n\n")
@@ -412,13 +419,16 @@ def write_outputs(out: Path, args: Args, tables: dict[str, list[dict[str, Any]]]
                 if r["note"] or extra:
                     fh.write(f"- {r['policy']}: {r['note']}{extra}\n")
             fh.write("\n")
+
     flat = [{"scenario": s, **{k: v for k, v in r.items()}} for s, rows in tables.items() for r in rows]
-    with open(out / "results.csv", "x", newline="") as fh:
+
+    def csv_(fh) -> None:
         keys = list(dict.fromkeys(k for r in flat for k in r))
         w = csv.DictWriter(fh, fieldnames=keys)
         w.writeheader()
         w.writerows(flat)
-    with open(out / "results.json", "x") as fh:
+
+    def json_(fh) -> None:
         json.dump(
             {
                 "args": {k: getattr(args, k) for k in args.__dataclass_fields__},
@@ -431,6 +441,11 @@ def write_outputs(out: Path, args: Args, tables: dict[str, list[dict[str, Any]]]
             indent=2,
             default=str,
         )
+
+    # each file appears complete or not at all (train/atomic.py); existing ones are never overwritten
+    write_atomic(out / "results.md", md, overwrite=False)
+    write_atomic(out / "results.csv", csv_, overwrite=False, newline="")
+    write_atomic(out / "results.json", json_, overwrite=False)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -32,6 +32,7 @@ import numpy as np
 
 from . import common
 from . import evaluate as ev
+from .atomic import save_atomic, write_atomic
 
 
 @dataclass
@@ -224,7 +225,7 @@ def plot(results: dict[str, Any], path: Path) -> None:
             ax.set_title(f"{scen}")
             ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110), overwrite=False)
     plt.close(fig)
 
 
@@ -256,12 +257,15 @@ def run(args: Args) -> tuple[Path, dict[str, Any]]:
         }
     out = common.fresh_dir(args.out_root, "crossover", args.out_dir, what="results")
     text = markdown(results)
-    with open(out / "crossover.md", "x") as fh:
-        intro = "\n\n".join(__doc__.split("\n\n")[1:-1]).replace("``python -m train.crossover --help``. ", "")
-        fh.write("# The paper's law against differentiated measurements\n\n" + intro + "\n\n")
-        fh.write(text)
-    with open(out / "crossover.json", "x") as fh:
-        json.dump({"args": vars(args), "results": results}, fh, indent=2, default=str)
+    intro = "\n\n".join(__doc__.split("\n\n")[1:-1]).replace("``python -m train.crossover --help``. ", "")
+    head = "# The paper's law against differentiated measurements\n\n" + intro + "\n\n"
+    # each file appears complete or not at all (train/atomic.py); existing ones are never overwritten
+    write_atomic(out / "crossover.md", lambda fh: fh.write(head + text), overwrite=False)
+    write_atomic(
+        out / "crossover.json",
+        lambda fh: json.dump({"args": vars(args), "results": results}, fh, indent=2, default=str),
+        overwrite=False,
+    )
     if args.plots:
         plot(results, out / "crossover.png")
     print(text)

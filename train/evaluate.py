@@ -62,13 +62,18 @@ def training_seed_range(seed: int, n_copies: int, eval_copies: int = 0) -> range
     return range(int(seed), int(seed) + PRETRAIN_OFFSET + max(int(n_copies), int(eval_copies)))
 
 
+def training_seed_problem(seed: Any) -> str | None:
+    """Why ``seed`` is no training seed (``"must be ..."``), or None for an integer in ``[0, TRAIN_SEED_LIMIT)``."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < TRAIN_SEED_LIMIT:
+        return f"must be an integer in [0, {TRAIN_SEED_LIMIT}) (higher seeds are reserved for held-out evaluation)"
+    return None
+
+
 def check_training_seed(seed: Any, flag: str = "--seed") -> int:
     """A training seed must be an integer in ``[0, TRAIN_SEED_LIMIT)`` (held-out evaluation streams)."""
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < TRAIN_SEED_LIMIT:
-        raise ValueError(
-            f"{flag} must be an integer in [0, {TRAIN_SEED_LIMIT}) (higher seeds are reserved for held-out "
-            f"evaluation), got {seed!r}"
-        )
+    why = training_seed_problem(seed)
+    if why is not None:
+        raise ValueError(f"{flag} {why}, got {seed!r}")
     return int(seed)
 
 

@@ -24,7 +24,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import common
+import numpy as np
+
+from . import checks, common
+from .atomic import save_atomic, write_atomic
 
 ALGO = "ppo"
 
@@ -98,60 +101,34 @@ class Args:
 
 
 def check_args(args) -> None:
-    """Argument checks that need no environment (``ValueError`` naming the flag); a usage error on the CLI."""
-    from .evaluate import check_training_seed
-
-    check_training_seed(args.seed)
+    """Every argument check that needs no environment (:func:`train.checks.validate_args`, then the scenario and
+    its overrides); ``ValueError`` listing the bad flags, a usage error on the command line."""
+    checks.validate_args(args)
     if getattr(args, "resume", None) is None:
         common.make_config(args.scenario, args.override)  # unknown scenario, bad override values
-    if getattr(args, "pretrain", None) is not None:
-        from .pretrain import EXPERTS
-
-        if args.pretrain not in EXPERTS:
-            raise ValueError(f"--pretrain must be one of {EXPERTS} (or omitted), got {args.pretrain!r}")
-        if not args.error_scaling:
-            raise ValueError("--pretrain clones the expert in error-scaled units: it needs --error-scaling")
-        for name in ("pretrain_rounds", "pretrain_steps", "pretrain_epochs"):
-            if getattr(args, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if getattr(args, "residual", None) not in (None, *common.RESIDUAL_BASES):
-        raise ValueError(f"--residual must be one of {common.RESIDUAL_BASES} (or omitted), got {args.residual!r}")
 
 
 def _prepare(args, algo: str):
     """Config, run folder, train and eval envs (shared by PPO and SAC)."""
-    check_args(args)
+    check_args(args)  # every flag (incl. the training seed, train.evaluate), before any folder
     resumed_from = None
     if args.resume is not None:
         # the resumed run keeps the original settings; only the budget and bookkeeping change
-        keep = {
-            "total_timesteps",
-            "run_dir",
-            "runs_root",
-            "resume",
-            "progress_bar",
-            "verbose",
-            "torch_threads",
-            "max_minutes",
-        }
-        args, config = common.resumed_args(args, algo, keep)
+        conflicts = checks.resume_conflicts(args, common.read_config_json(args.resume)["args"])
+        if conflicts:
+            raise ValueError(
+                f"--resume {args.resume!r} continues that run with its own settings; these flags disagree "
+                "with it (drop them, or start a new run):\n  " + "\n  ".join(conflicts)
+            )
+        args, config = common.resumed_args(args, algo, set(checks.RESUME_MAY_CHANGE))
         ckpt, vn, n_done = common.latest_checkpoint(args.resume)
         resumed_from = {"run_dir": str(args.resume), "checkpoint": str(ckpt), "timesteps": n_done}
     else:
         config = common.make_config(args.scenario, args.override)
         ckpt = vn = None
     eval_config = config.replace(**common.parse_overrides(args.eval_override)) if args.eval_override else config
-    run_dir = common.new_run_dir(
-        args.runs_root,
-        algo + ("_lstm" if getattr(args, "recurrent", False) else ""),
-        args.scenario,
-        args.seed,
-        args.run_dir,
-        overrides=args.override,
-    )
-    common.write_config_json(
-        run_dir, algo, args, config, eval_sync_config=eval_config.to_dict(), resumed_from=resumed_from
-    )
+    if args.run_dir is not None and Path(args.run_dir).exists():  # before building anything
+        raise FileExistsError(f"run folder {args.run_dir!r} already exists; refusing to overwrite it")
     common.set_torch_threads(args.torch_threads)
     gamma = getattr(args, "gamma", 0.99)
     es = common.error_scaling_of(vars(args))
@@ -183,17 +160,44 @@ def _prepare(args, algo: str):
         error_scaling=es,
         residual=getattr(args, "residual", None),
     )
+    # the folder comes last, once everything that can refuse the arguments has accepted them
+    run_dir = common.new_run_dir(
+        args.runs_root,
+        algo + ("_lstm" if getattr(args, "recurrent", False) else ""),
+        args.scenario,
+        args.seed,
+        args.run_dir,
+        overrides=args.override,
+    )
+    common.write_config_json(
+        run_dir, algo, args, config, eval_sync_config=eval_config.to_dict(), resumed_from=resumed_from
+    )
     return args, config, eval_config, run_dir, env, eval_env, ckpt, resumed_from
 
 
 def _callbacks(args, run_dir: Path, env, eval_env, n_agents: int):
     from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
 
-    class SaveVecNormalizeOnBest(BaseCallback):
+    class SaveBestAtomically(BaseCallback):
+        """On a new best evaluation: best_vecnormalize.pkl, then best_model.zip, each atomically."""
+
         def _on_step(self) -> bool:
             vn = self.model.get_vec_normalize_env()
             if vn is not None:
-                vn.save(str(run_dir / "best_vecnormalize.pkl"))
+                save_atomic(run_dir / "best_vecnormalize.pkl", vn.save)
+            save_atomic(run_dir / "best_model.zip", self.model.save)
+            return True
+
+    class AtomicCheckpointCallback(CheckpointCallback):
+        """CheckpointCallback whose files appear complete or not at all (VecNormalize first, so a
+        checkpoint zip never lacks its statistics)."""
+
+        def _on_step(self) -> bool:
+            if self.n_calls % self.save_freq == 0:
+                vn = self.model.get_vec_normalize_env()
+                if self.save_vecnormalize and vn is not None:
+                    save_atomic(self._checkpoint_path("vecnormalize_", extension="pkl"), vn.save)
+                save_atomic(self._checkpoint_path(extension="zip"), self.model.save)
             return True
 
     class StopOnWallTime(BaseCallback):
@@ -204,9 +208,27 @@ def _callbacks(args, run_dir: Path, env, eval_env, n_agents: int):
         def _on_step(self) -> bool:
             return time.time() < self.deadline
 
+    class SaveEvaluationsAtomically(BaseCallback):
+        """After each evaluation: eval/evaluations.npz (EvalCallback's arrays) written atomically; SB3's
+        own non-atomic copy goes to a scratch name that nothing reads and is removed."""
+
+        def _on_step(self) -> bool:
+            ev = self.parent
+            save_atomic(
+                run_dir / "eval" / "evaluations.npz",
+                lambda tmp: np.savez(
+                    tmp,
+                    timesteps=ev.evaluations_timesteps,
+                    results=ev.evaluations_results,
+                    ep_lengths=ev.evaluations_length,
+                ),
+            )
+            Path(ev.log_path + ".npz").unlink(missing_ok=True)
+            return True
+
     n_slots = env.num_envs
     cbs = [
-        CheckpointCallback(
+        AtomicCheckpointCallback(
             save_freq=max(args.checkpoint_freq // n_slots, 1),
             save_path=str(run_dir / "checkpoints"),
             name_prefix="ckpt",
@@ -222,12 +244,14 @@ def _callbacks(args, run_dir: Path, env, eval_env, n_agents: int):
                 n_eval_episodes=eval_env.num_envs,
                 eval_freq=max(args.eval_freq // n_slots, 1),
                 log_path=str(run_dir / "eval"),
-                best_model_save_path=str(run_dir),
+                best_model_save_path=None,  # saved by SaveBestAtomically
                 deterministic=True,
-                callback_on_new_best=SaveVecNormalizeOnBest(),
+                callback_on_new_best=SaveBestAtomically(),
+                callback_after_eval=SaveEvaluationsAtomically(),
                 verbose=0,
             )
         )
+        cbs[-1].log_path = str(run_dir / "eval" / ".evaluations_scratch")  # see SaveEvaluationsAtomically
     from .tb_metrics import sync_metric_callbacks
 
     cbs += sync_metric_callbacks(env, eval_env if args.eval_freq > 0 else None)
@@ -235,17 +259,15 @@ def _callbacks(args, run_dir: Path, env, eval_env, n_agents: int):
 
 
 def _finish(model, run_dir: Path, args, t0: float, steps_before: int, algo: str = ALGO) -> Path:
-    model.save(str(run_dir / "final_model.zip"))
     vn = model.get_vec_normalize_env()
     if vn is not None:
-        vn.save(str(run_dir / "vecnormalize.pkl"))
+        save_atomic(run_dir / "vecnormalize.pkl", vn.save, overwrite=False)
+    save_atomic(run_dir / "final_model.zip", model.save, overwrite=False)
     wall = time.time() - t0
     cpu = time.process_time()
     done = model.num_timesteps - steps_before
-    with open(run_dir / "timing.txt", "x") as fh:
-        fh.write(
-            f"wall_s {wall:.1f}\ncpu_s {cpu:.1f}\nagent_steps {done}\nagent_steps_per_s {done / max(wall, 1e-9):.0f}\n"
-        )
+    text = f"wall_s {wall:.1f}\ncpu_s {cpu:.1f}\nagent_steps {done}\nagent_steps_per_s {done / max(wall, 1e-9):.0f}\n"
+    write_atomic(run_dir / "timing.txt", lambda fh: fh.write(text), overwrite=False)
     print(f"[{algo}] run folder: {run_dir} ({done} agent-steps in {wall:.0f} s)")
     return run_dir
 
@@ -311,7 +333,8 @@ def train(args: Args) -> Path:
         steps_before, remaining, reset = 0, args.total_timesteps, True
         if args.pretrain is not None:
             _pretrain(args, model, config)
-            model.save(str(run_dir / "pretrained_model.zip"))  # the clone before PPO, for comparison
+            # the clone before PPO, for comparison
+            save_atomic(run_dir / "pretrained_model.zip", model.save, overwrite=False)
     cbs = _callbacks(args, run_dir, env, eval_env, config.n_agents)
     model.learn(
         total_timesteps=remaining,

@@ -54,7 +54,9 @@ class SyncEpisodeTracker:
         self._last_not_below[idx] = np.where(err0 < self.threshold_deg, -1, 0)
         self._saturated[idx] = 0
 
-    def on_step(self, action: NDArray, info: dict[str, NDArray], truncated: NDArray) -> None:
+    def on_step(self, action: NDArray, info: dict[str, NDArray], ended: NDArray) -> None:
+        """One simulator step; the copies flagged in ``ended`` (B,) (truncated or terminated at
+        ``max_rate``) finish their episode here."""
         from .evaluate import step_error_deg
 
         lf = "max_angle_to_ref_deg" in info
@@ -63,7 +65,7 @@ class SyncEpisodeTracker:
         not_below = ~(err < self.threshold_deg)
         self._last_not_below[not_below] = self._steps[not_below]
         self._saturated += np.count_nonzero(np.abs(action) >= SATURATED, axis=(1, 2))
-        for b in np.flatnonzero(truncated):
+        for b in np.flatnonzero(ended):
             steps, last = int(self._steps[b]), int(self._last_not_below[b])
             ep = {
                 "final_error_deg": float(err[b]),

@@ -9,8 +9,10 @@ normalised torques in [-1, 1] (3,) per slot; the reward of a slot is its agent's
 All N slots of a copy truncate together at the time limit (``config.horizon`` control periods):
 ``dones`` is True there, ``infos[k]["TimeLimit.truncated"] = True`` and
 ``infos[k]["terminal_observation"]`` holds the last observation, so PPO/SAC bootstrap the value
-of the truncated state. The copy is then reset automatically (SB3 convention) and the returned
-observation is the first of the next episode.
+of the truncated state. A copy in which a body exceeds ``config.max_rate`` terminates:
+``dones`` True, ``infos[k]["termination_reason"] = "max_rate"`` and no ``TimeLimit.truncated``.
+The copy is then reset automatically (SB3 convention) and the returned observation is the first
+of the next episode.
 
 Seeding: ``seed(s)`` (what SB3 calls from ``PPO(..., seed=s)``) makes the next ``reset()`` reseed
 copy ``b`` with ``s + b``; ``reset()`` without a prior ``seed()`` draws fresh entropy the first
@@ -32,7 +34,7 @@ from numpy.typing import NDArray
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn, VecEnvWrapper
 
 from quatsync_env.config import SyncConfig
-from quatsync_env.core import Simulator
+from quatsync_env.core import TERMINATION_REASON, Simulator, check_seed
 from quatsync_env.parallel_env import observation_space_for
 
 from .common import frame_delta_space, with_frame_delta
@@ -78,15 +80,15 @@ class QuatSyncVecEnv(VecEnv):
         obs_space = observation_space_for(self.sim)
         act_space = gymnasium.spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
         super().__init__(self.n_copies * self.n_agents, obs_space, act_space)
-        self._base_seed: int | None = None if seed is None else int(seed)
+        self._base_seed: int | None = check_seed(seed)
         self._actions: NDArray | None = None
         self._renderers: dict[int, Any] = {}
         self._empty_infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         self.listeners: list[Any] = []
         """Objects told about every episode (``train.tb_metrics.SyncEpisodeTracker``): ``on_reset(sim, idx)``
-        when copies ``idx`` (None: all) start an episode, ``on_step(action, info, truncated)`` after each
-        simulator step, before truncated copies are reset (``action`` (B, N, 3) as the simulator got it,
-        ``info`` its batched info arrays)."""
+        when copies ``idx`` (None: all) start an episode, ``on_step(action, info, ended)`` after each
+        simulator step, before the ended copies are reset (``action`` (B, N, 3) as the simulator got it,
+        ``info`` its batched info arrays, ``ended`` (B,) truncated or terminated)."""
 
     # ------------------------------------------------------------------------------------
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
@@ -95,7 +97,7 @@ class QuatSyncVecEnv(VecEnv):
             self._base_seed = None
             self.sim.seed(None)
             return [None] * self.num_envs
-        self._base_seed = int(seed)
+        self._base_seed = check_seed(seed)
         return [self._base_seed + k // self.n_agents for k in range(self.num_envs)]
 
     def _copy_options(self) -> dict[str, Any] | None:
@@ -121,26 +123,34 @@ class QuatSyncVecEnv(VecEnv):
         if self._actions is None:
             raise RuntimeError("step_wait() called without step_async()")
         B, N = self.n_copies, self.n_agents
+        if self._actions.size != B * N * 3:
+            shape = self._actions.shape
+            self._actions = None
+            raise ValueError(f"actions must have shape ({self.num_envs}, 3), got {shape}")
         action = self._actions.reshape(B, N, 3)
         if self.action_scale != 1.0:
             action = self.action_scale * np.clip(action, -1.0, 1.0)
         self._actions = None
         obs, reward, truncated, info = self.sim.step(action)
+        terminated = self.sim.terminated.copy()  # sim.reset() below clears the reset copies' flags
+        ended = truncated | terminated
         for listener in self.listeners:
-            listener.on_step(action, info, truncated)
+            listener.on_step(action, info, ended)
         rewards = reward.reshape(-1).astype(np.float32)
-        dones = np.repeat(truncated, N)
+        dones = np.repeat(ended, N)
         # Building num_envs fresh dicts every step was most of the adapter's overhead over the bare core;
         # hand out shared empty dicts instead and rebuild them if anyone wrote into one (any() is cheap).
         if any(self._empty_infos):
             self._empty_infos = [{} for _ in range(self.num_envs)]
         infos: list[dict[str, Any]] = list(self._empty_infos)
-        if truncated.any():
-            done_copies = np.flatnonzero(truncated)
+        if ended.any():
+            done_copies = np.flatnonzero(ended)
             terminal = obs[done_copies].astype(np.float32)  # (b', N, d), a copy: reset overwrites sim.obs
             for j, b in enumerate(done_copies):
+                # a termination (max_rate) is a true end: no TimeLimit.truncated, so SB3 does not bootstrap
+                extra = {"termination_reason": TERMINATION_REASON} if terminated[b] else {"TimeLimit.truncated": True}
                 for i in range(N):
-                    infos[b * N + i] = {"terminal_observation": terminal[j, i], "TimeLimit.truncated": True}
+                    infos[b * N + i] = {"terminal_observation": terminal[j, i], **extra}
             obs = self.sim.reset(env_indices=done_copies)
             for listener in self.listeners:
                 listener.on_reset(self.sim, done_copies)
