@@ -4,6 +4,7 @@ checkpoint a killed save left behind, and conflicting flags on --resume refused.
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -69,9 +70,16 @@ BAD_PPO = [
 
 
 @pytest.mark.parametrize("flags,match", BAD_PPO)
-def test_bad_ppo_arguments_fail_before_any_folder(tmp_path: Path, flags, match) -> None:
-    with pytest.raises((ValueError, TypeError), match=match):
+def test_bad_ppo_arguments_fail_before_any_folder(tmp_path: Path, flags, match, capsys) -> None:
+    # on the command line: a usage error naming the flag (exit status 2), no traceback
+    with pytest.raises(SystemExit) as e:
         ppo.main([*TINY, *flags, "--runs-root", str(tmp_path / "runs")])
+    assert e.value.code == 2 and re.search(match, capsys.readouterr().err), match
+    assert not (tmp_path / "runs").exists()
+    # from Python: the same check raises
+    args = common.parse_args(ppo.Args, [*TINY, *flags, "--runs-root", str(tmp_path / "runs")], "x")
+    with pytest.raises((ValueError, TypeError), match=match):
+        ppo.train(args)
     assert not (tmp_path / "runs").exists()
 
 
@@ -83,20 +91,24 @@ def test_bad_ppo_arguments_fail_before_any_folder(tmp_path: Path, flags, match) 
         (["--gradient-steps", "0"], "--gradient-steps 0"),
     ],
 )
-def test_bad_sac_arguments_fail_before_any_folder(tmp_path: Path, flags, match) -> None:
-    with pytest.raises(ValueError, match=match):
+def test_bad_sac_arguments_fail_before_any_folder(tmp_path: Path, flags, match, capsys) -> None:
+    with pytest.raises(SystemExit) as e:
         sac.main(["--progress-bar", "false", *flags, "--runs-root", str(tmp_path / "runs")])
+    assert e.value.code == 2 and re.search(match, capsys.readouterr().err), match
     assert not (tmp_path / "runs").exists()
 
 
-def test_every_bad_flag_is_listed_at_once(tmp_path: Path) -> None:
+def test_every_bad_flag_is_listed_at_once(tmp_path: Path, capsys) -> None:
+    args = common.parse_args(
+        ppo.Args, ["--n-copies", "0", "--seed", "-1", "--gamma", "0", "--runs-root", str(tmp_path)], "x"
+    )
     with pytest.raises(ValueError) as e:
-        ppo.main(["--n-copies", "0", "--seed", "-1", "--gamma", "0", "--runs-root", str(tmp_path)])
+        ppo.train(args)
     msg = str(e.value)
     assert "--n-copies 0" in msg and "--seed -1" in msg and "--gamma 0.0" in msg
-    with pytest.raises(ValueError) as e:
+    with pytest.raises(SystemExit):  # the command line: one usage error listing them all
         ppo.main(["--error-gain", "-1", "--pretrain", "bc", "--runs-root", str(tmp_path)])
-    msg = str(e.value)
+    msg = capsys.readouterr().err
     assert "--error-gain -1.0" in msg and "--pretrain 'bc': must be one of" in msg and "--error-scaling" in msg
     assert not any(tmp_path.iterdir())
 

@@ -124,7 +124,7 @@ def parse_args(args_cls: type, argv: list[str] | None, description: str, validat
     if validate is not None:
         try:
             validate(args_cls(**vars(ns)))
-        except ValueError as e:
+        except (ValueError, TypeError) as e:  # TypeError: an unknown SyncConfig key in --override
             parser.error(str(e))
     return args_cls(**vars(ns))
 

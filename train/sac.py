@@ -100,7 +100,9 @@ def train(args: Args) -> Path:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    args = common.parse_args(Args, argv, __doc__.splitlines()[0])
+    from .ppo import check_args
+
+    args = common.parse_args(Args, argv, __doc__, validate=check_args)
     return train(args)
 
 
