@@ -8,7 +8,7 @@ cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3.11}
 command -v "$PY" >/dev/null 2>&1 || PY=python3
 case "${1:-main}" in
-    main) venv=.venv; extras="train,dev,torchrl,benchmarl" ;;
+    main) venv=.venv; extras="train,dev,torchrl,benchmarl,tianshou" ;;
     rllib) venv=.venv-rllib; extras="rllib,train,dev" ;;
     *) echo "usage: $0 [main|rllib]" >&2; exit 2 ;;
 esac
