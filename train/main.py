@@ -1,13 +1,15 @@
-"""The main job: train PPO with the synchronising recipe for a few minutes on the default scenario, then
-compare it on held-out initial conditions with the paper's velocity-free law, the differentiated laws,
-zero torque and the rate-feedback reference.
+"""The main job: train a velocity-free policy for a few minutes on the default scenario, then compare it
+on held-out initial conditions with the paper's velocity-free law, the differentiated laws, zero torque and
+the rate-feedback reference.
 
-``python -m train.main [--minutes 5] [--episodes 100] [--seed 1]``: prints the ranked table and where the
-run folder (``runs/``) and the results folder (``results/``) went. The recipe (see docs/training.md for
-the ablations behind it): ``train.ppo --error-scaling --override w_precision=1 --log-std-init -2`` on 10 s
-training episodes, 2.5 M agent-steps (about 2 minutes of CPU; the result is the same on any machine, since
-the step cap, not the wall-time cap ``--minutes``, ends it); the comparison runs the scenario's full 40 s
-episodes with the paper's quadratic reward.
+``python -m train.main [--episodes 100] [--seed 1]``: prints the ranked table and where the run folder
+(``runs/``) and the results folder (``results/``) went. The recipe (docs/training.md has the ablations
+behind it): ``train.ppo --error-scaling --log-std-init -2 --override w_precision=1 --pretrain diff`` on 10 s
+training episodes: behaviour cloning + DAgger from velocity-free-by-differentiation in error-scaled units,
+then 1 M agent-steps of PPO with the precision reward term. The table shows both the clone
+(``RUN::pretrained``) and the PPO-tuned policy (about 2 minutes of CPU in all; the step cap, not the
+wall-time cap ``--minutes``, ends the training, so the result is the same on any machine). The comparison
+runs the scenario's full 40 s episodes with the paper's quadratic reward.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from pathlib import Path
 
 from . import compare, ppo
 
-RECIPE = ["--error-scaling", "--log-std-init", "-2"]
+RECIPE = ["--error-scaling", "--log-std-init", "-2", "--pretrain", "diff"]
 """The training recipe's flags beside the precision reward override (``w_precision=1``)."""
 
 
@@ -31,7 +33,7 @@ def main(argv: list[str] | None = None) -> tuple[Path, Path]:
         default=10.0,
         help="wall-time cap of the training [min] (a safety net: the budget is the step cap)",
     )
-    p.add_argument("--total-timesteps", type=float, default=2_500_000, help="agent-step cap of the training")
+    p.add_argument("--total-timesteps", type=float, default=1_000_000, help="agent-step cap of the PPO phase")
     p.add_argument("--episodes", type=int, default=100, help="held-out comparison episodes")
     p.add_argument("--seed", type=int, default=1, help="training seed")
     p.add_argument("--train-max-steps", type=int, default=1000, help="training episode length [control periods]")
@@ -44,7 +46,11 @@ def main(argv: list[str] | None = None) -> tuple[Path, Path]:
     if a.episodes < 1:
         p.error(f"--episodes must be >= 1, got {a.episodes}")
     t0 = time.time()
-    print(f"[main] training PPO on the default scenario: {int(a.total_timesteps):,} agent-steps ...", flush=True)
+    print(
+        f"[main] training on the default scenario: behaviour cloning + DAgger, then {int(a.total_timesteps):,} "
+        "agent-steps of PPO ...",
+        flush=True,
+    )
     run = ppo.main(
         [
             "--scenario",
@@ -67,7 +73,8 @@ def main(argv: list[str] | None = None) -> tuple[Path, Path]:
     )
     t1 = time.time()
     print(f"[main] comparing on {a.episodes} held-out episodes of the default scenario (40 s each) ...", flush=True)
-    out = compare.main(["--episodes", str(a.episodes), "--models", str(run), "--out-root", a.results_root])
+    models = [f"{run}{compare.SPEC_SEP}pretrained", f"{run}{compare.SPEC_SEP}best"]
+    out = compare.main(["--episodes", str(a.episodes), "--models", *models, "--out-root", a.results_root])
     print(f"[main] training {t1 - t0:.0f} s, comparison {time.time() - t1:.0f} s")
     print(f"[main] run folder:     {run}/  (.venv/bin/tensorboard --logdir {run}/tb)")
     print(f"[main] results folder: {out}/  (results.md, trajectories.png, success.png, learning_curves.png)")
