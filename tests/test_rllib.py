@@ -104,8 +104,13 @@ def test_train_checkpoint_resume_and_policy(tmp_path):
     assert not np.array_equal(pol.act_batch(obs2), a1)
     with pytest.raises(ValueError, match="shape"):
         pol.act_batch(obs[:1])
+    from train import compare
+
     rows = rllib.evaluate(run2, episodes=2, seed=5)
-    assert [r["episodes"] for r in rows] == [2, 2, 2] and rows[0]["score"] == pytest.approx(1.0)
+    by = {r["policy"]: r for r in rows}
+    assert len(rows) == 5 and all(r["episodes"] == 2 for r in rows)  # paper, 2 differentiated, zero, the run
+    assert by[compare.BASELINE]["score"] == pytest.approx(1.0) and by[compare.ZERO]["score"] == pytest.approx(0.0)
+    assert [r["rank"] for r in rows] == [1, 2, 3, 4, 5]
     assert (run2 / "eval_final_2x_seed5.md").is_file()
     with pytest.raises(FileExistsError):
         rllib.main(["--evaluate", str(run2), "--eval-episodes", "2", "--eval-seed", "5"])

@@ -446,20 +446,29 @@ class RLlibPolicy:
 
 
 def evaluate(run_dir: str | os.PathLike, episodes: int, seed: int, which: str = "final") -> list[dict[str, Any]]:
-    """The run's policy, the paper's controller and zero torque on the same ``episodes`` full-length
-    episodes (40 s unless the scenario says otherwise: the run's ``max_steps`` override is dropped), with
-    the metrics of :mod:`train.compare`. Prints its table; writes ``eval_<which>_<episodes>x_seed<seed>.md``
-    and ``.json`` into the run folder (never overwritten)."""
-    from .compare import _baseline_policies, markdown_table, rollout, summarize
+    """The run's policy and the analytic rivals of :mod:`train.compare` (the paper's law, both differentiated
+    laws, zero torque) on the same ``episodes`` full-length episodes (the run's ``max_steps`` override and
+    precision term are dropped), ranked by :mod:`train.evaluate`. Prints its table; writes
+    ``eval_<which>_<episodes>x_seed<seed>.md`` and ``.json`` into the run folder (never overwritten)."""
+    from . import compare
+    from . import evaluate as ev
 
     common.set_torch_threads(1)  # one thread is several times faster at these batch sizes
     pol = RLlibPolicy(run_dir, which=which, n_envs=episodes)
-    config = pol.config.replace(max_steps=None)
-    results = {name: rollout(p, cfg, episodes, seed) for name, (p, cfg) in _baseline_policies(config, episodes).items()}
-    results[f"{pol.run_dir.name} [{pol.model_path.name}]"] = rollout(pol, config, episodes, seed)
-    rows = summarize(results)
+    config = pol.config.replace(max_steps=None, w_precision=0.0)
+    cargs = compare.Args(episodes=episodes, seed=seed, include_rate_reference=False, reps=1000, plots=False)
+    rows, _ = compare.evaluate_scenario(config, {}, {}, cargs)
+    by = {r["policy"]: r for r in rows}
+    r_base, r_zero = by[compare.BASELINE]["mean_return"], by[compare.ZERO]["mean_return"]
+    row = {
+        "policy": f"{pol.run_dir.name} [{pol.model_path.name}]",
+        **ev.aggregate(ev.pool([ev.rollout(pol, config, episodes, seed)]), reps=1000),
+    }
+    row["score"] = (row["mean_return"] - r_zero) / (r_base - r_zero) if r_base != r_zero else float("nan")
+    row.update(seeds=1, note=f"RLlib PPO, {pol.model_path}")
+    rows = ev.rank([*rows, row])
     stem = Path(run_dir) / f"eval_{which}_{episodes}x_seed{seed}"
-    table = markdown_table(rows)
+    table = compare.markdown_table(rows)
     with open(stem.with_suffix(".md"), "x") as fh:
         fh.write(f"{episodes} episodes of {config.horizon * config.dt:g} s, seed {seed}, {pol.model_path}\n\n{table}\n")
     with open(stem.with_suffix(".json"), "x") as fh:
