@@ -251,7 +251,7 @@ def make_controller(n_envs: int) -> Step | None:
 
     cfg = paper_leaderless()
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the paper's gains give repeated eigenvalues (FACTS.md)
+        warnings.simplefilter("ignore")  # the paper's gains give repeated eigenvalues (docs/baselines.md)
         ctrl = VelocityFreeController(cfg, n_envs=n_envs)
     sim = Simulator(cfg.replace(init_quat=None, init_omega=None), n_envs=n_envs)
     obs = sim.reset(seed=0)  # realistic observations; the controller's cost does not depend on them

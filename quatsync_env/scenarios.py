@@ -3,7 +3,7 @@
 What the paper gives and we copy: ``J_i = diag(0.021, 0.018, 0.032)`` kg m^2 for every agent,
 ``a_1 = [0, 1, 0]``, ``a_2 = [1, 0, 1] / sqrt(2)``, the initial attitudes
 ``Q_i(0) = [u_i sin(theta_i / 2), cos(theta_i / 2)]``, the initial rates, ``P_i(0) = identity`` and the
-controller gains. What the paper leaves out and we chose (FACTS.md): the graph, the tree
+controller gains. What the paper leaves out and we chose (docs/environment.md): the graph, the tree
 ``1-2, 1-3, 2-4, 2-5, 3-6, 3-7, 4-8, 5-9, 6-10`` (1-based; agent 1 = our ``agent_0`` is the
 leader), and the reference attitude ``Q_d = identity``.
 """

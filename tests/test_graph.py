@@ -48,7 +48,7 @@ def test_generators():
     assert g.path_edges(4) == ((0, 1), (1, 2), (2, 3))
     assert g.star_edges(4) == ((0, 1), (0, 2), (0, 3))
     assert g.path_edges(1) == () and g.star_edges(1) == ()
-    # FACTS.md tree, 1-based: 1-2, 1-3, 2-4, 2-5, 3-6, 3-7, 4-8, 5-9, 6-10
+    # our choice of the paper's tree, 1-based: 1-2, 1-3, 2-4, 2-5, 3-6, 3-7, 4-8, 5-9, 6-10
     one_based = [(1, 2), (1, 3), (2, 4), (2, 5), (3, 6), (3, 7), (4, 8), (5, 9), (6, 10)]
     assert g.PAPER_TREE_EDGES == tuple((u - 1, v - 1) for u, v in one_based)
     assert _is_tree(10, g.PAPER_TREE_EDGES)

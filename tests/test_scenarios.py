@@ -72,7 +72,7 @@ def test_paper_gains():
     assert tuple(g["c_rho"]) == (2.0, 2.0) and tuple(g["c_gamma"]) == (2.0, 2.0)
     lf = scenarios.paper_leader_follower()
     assert lf.mode == "leader_follower"
-    np.testing.assert_array_equal(lf.quat_d, so3.IDENTITY)  # our choice (FACTS.md)
+    np.testing.assert_array_equal(lf.quat_d, so3.IDENTITY)  # our choice (docs/environment.md)
     g = lf.controller_gains
     assert g["k_q"] == 0.08 and g["k_p"] == 0.1 and g["k_1"] == 0.16
     assert tuple(g["c_rho"]) == (1.0, 1.0) and tuple(g["c_d"]) == (1.0, 1.0) and tuple(g["c_gamma"]) == (2.0, 2.0)

@@ -196,7 +196,7 @@ def test_weight_matrix_definition_and_paper_eigenvalues(rng):
     np.testing.assert_allclose(w, np.trace(m) * np.eye(3) - m, atol=1e-15)
     np.testing.assert_allclose(w, w.T, atol=0)
     assert np.linalg.eigvalsh(w).min() > 0  # W > 0 under Assumption 1
-    # FACTS.md: the Section VII leaderless gains c = (2, 2) on a_1 ⟂ a_2 give eigenvalues (2, 2, 4)
+    # the Section VII leaderless gains c = (2, 2) on a_1 ⟂ a_2 give eigenvalues (2, 2, 4)
     w_paper = so3.weight_matrix(A_PAPER, PAPER_GAINS_LEADERLESS["c_rho"])
     np.testing.assert_allclose(np.linalg.eigvalsh(w_paper), [2.0, 2.0, 4.0], atol=1e-14)
 
@@ -242,7 +242,7 @@ def test_lemma2_zeros_of_chi(rng):
 
 @pytest.mark.parametrize("m", [2, 3])
 def test_reward_identity_and_sign_invariance(rng, m):
-    """sum_l c_l |b_i^l - b_j^l|^2 = 4 q~^T W q~ for Q~ = Q_j (x) Q_i^-1 (FACTS.md, eq. 22 terms)."""
+    """sum_l c_l |b_i^l - b_j^l|^2 = 4 q~^T W q~ for Q~ = Q_j (x) Q_i^-1 (the eq. 22 terms)."""
     a, c = _random_weights_and_vectors(rng, m)
     w = so3.weight_matrix(a, c)
     qi, qj = so3.random_quat(rng, 300), so3.random_quat(rng, 300)

@@ -20,7 +20,7 @@ time and otherwise continues each copy's generator (later auto-resets continue i
 is a deterministic function of its seed.
 
 SuperSuit's ``pettingzoo_env_to_vec_env_v1`` + ``concat_vec_envs_v1`` is the usual alternative;
-with SB3 2.9 it loses ``TimeLimit.truncated`` and cannot be seeded (FACTS.md), hence this adapter.
+with SB3 2.9 it loses ``TimeLimit.truncated`` and cannot be seeded (checked), hence this adapter.
 """
 
 from __future__ import annotations

@@ -60,7 +60,7 @@ def _controller(config: SyncConfig, gains: Gains | None = None, n_envs: int = 1)
 
 
 def _substeps(dt: float) -> int:
-    """RK4 substeps of at most 0.01 s (as the independent measurement in FACTS.md)."""
+    """RK4 substeps of at most 0.01 s (as the independent sampled-data measurement of docs/baselines.md)."""
     return max(1, int(np.ceil(dt / 0.01 - 1e-9)))
 
 
