@@ -6,7 +6,8 @@ held-out initial conditions (:mod:`train.evaluate`): success at 1 deg and the fi
 
 - the paper's law (``baselines.VelocityFreeController``),
 - velocity-free by differentiation, raw and low-pass (``baselines.DifferentiatedRateController``),
-- optionally learned policies (``--models``, run folders of ``train.ppo``), all trained without noise,
+- optionally learned policies (``--models RUN`` or ``RUN::best|final|pretrained``, run folders of
+  ``train.ppo``), all trained without noise,
 
 against the measurement-noise std (``--noise``) at the scenario's dt, and against the control period
 (``--dts``) without noise, on each scenario given. The **crossover** is the smallest noise std at which
@@ -100,8 +101,13 @@ def _policies(config, episodes: int, models: list[str]) -> dict[str, Any]:
             RAW: DifferentiatedRateController(config, n_envs=episodes),
             LOWPASS: DifferentiatedRateController(config, filter_time=DEFAULT_FILTER_TIME, n_envs=episodes),
         }
-    for path in models:
-        out[f"learned {Path(path).name}"] = common.LoadedPolicy(path, n_envs=episodes, n_agents=config.n_agents)
+    from .compare import model_spec
+
+    for spec in models:
+        path, which = model_spec(spec, "best")
+        out[f"learned {Path(path).name} [{which}]"] = common.LoadedPolicy(
+            path, which=which, n_envs=episodes, n_agents=config.n_agents
+        )
     return out
 
 
