@@ -35,6 +35,7 @@ from quatsync_env.config import SyncConfig
 from quatsync_env.scenarios import SCENARIOS, make_scenario
 
 from .atomic import write_atomic
+from .features import error_scaled, scaled_action
 
 # ----------------------------------------------------------------------------------------------
 # Args dataclass -> argparse
@@ -561,8 +562,6 @@ class LoadedPolicy:
             flat = with_frame_delta(flat, prev, self.config.dt)
         scale = None
         if self.error_scaling is not None:
-            from .features import error_scaled
-
             flat, scale = error_scaled(flat, self.layout, self.error_scaling)
         if self.frame_stack > 1:
             f = flat.shape[-1]
@@ -577,8 +576,6 @@ class LoadedPolicy:
         self._starts[:] = False
         act = np.clip(act, -1.0, 1.0)
         if scale is not None:
-            from .features import scaled_action
-
             act = scaled_action(act, scale, self.error_scaling)
         act = act.reshape(B, N, 3)
         if self._base is not None:

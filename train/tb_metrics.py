@@ -27,6 +27,8 @@ import numpy as np
 from numpy.typing import NDArray
 from stable_baselines3.common.callbacks import BaseCallback
 
+from .evaluate import step_error_deg, sync_error_deg
+
 SATURATED = 1.0 - 1e-9
 """``|action| >= SATURATED`` counts as at the bound (as :func:`train.evaluate.rollout`)."""
 
@@ -46,8 +48,6 @@ class SyncEpisodeTracker:
 
     def on_reset(self, sim: Any, env_indices: NDArray | None = None) -> None:
         """The given copies (all by default) start a new episode in ``sim``'s current state (sample 0)."""
-        from .evaluate import sync_error_deg
-
         idx = np.arange(self._steps.size) if env_indices is None else np.asarray(env_indices)
         err0 = sync_error_deg(sim)[idx]
         self._steps[idx] = 0
@@ -57,8 +57,6 @@ class SyncEpisodeTracker:
     def on_step(self, action: NDArray, info: dict[str, NDArray], ended: NDArray) -> None:
         """One simulator step; the copies flagged in ``ended`` (B,) (truncated or terminated at
         ``max_rate``) finish their episode here."""
-        from .evaluate import step_error_deg
-
         lf = "max_angle_to_ref_deg" in info
         err = step_error_deg(info, lf)
         self._steps += 1

@@ -38,6 +38,7 @@ from quatsync_env.core import TERMINATION_REASON, Simulator, check_seed
 from quatsync_env.parallel_env import observation_space_for
 
 from .common import frame_delta_space, with_frame_delta
+from .features import error_scaled, feature_dim, scaled_action
 
 
 class QuatSyncVecEnv(VecEnv):
@@ -275,8 +276,6 @@ class VecErrorScaling(VecEnvWrapper):
     """
 
     def __init__(self, venv: VecEnv, layout: Any, params: Any) -> None:
-        from .features import feature_dim
-
         self.layout = layout
         self.params = params
         n = feature_dim(layout)
@@ -285,8 +284,6 @@ class VecErrorScaling(VecEnvWrapper):
         self._scale: NDArray | None = None
 
     def _transform(self, aug: NDArray) -> tuple[NDArray, NDArray]:
-        from .features import error_scaled
-
         return error_scaled(aug, self.layout, self.params)
 
     def reset(self) -> NDArray:
@@ -294,8 +291,6 @@ class VecErrorScaling(VecEnvWrapper):
         return feats
 
     def step_async(self, actions: NDArray) -> None:
-        from .features import scaled_action
-
         assert self._scale is not None, "reset() first"
         self.venv.step_async(scaled_action(actions, self._scale, self.params))
 
