@@ -32,8 +32,11 @@ def _readonly(a: NDArray) -> NDArray:
     return a
 
 
-MAX_AGENTS = 10_000
-"""Largest ``n_agents``: the simulator keeps a dense (edges x agents) matrix, 0.8 GB at 10^4."""
+MAX_AGENTS = 10_000_000
+"""Largest ``n_agents`` (the simulator's tables are linear in agents + edges)."""
+MAX_LINK_DELAY = 100_000
+"""Largest ``link_delay + link_jitter`` [control periods] (the channel keeps that many past reports)."""
+SWITCH_MODES = ("cyclic", "random")
 MAX_STEPS = 10**12
 MIN_DT = 1e-6
 """Smallest control period [s] (40 s episodes are then 4e7 steps long)."""
@@ -158,6 +161,27 @@ class SyncConfig:
     """Explicit undirected edges ``(src, dst)``; overrides ``graph``."""
     graph_seed: int = 0
     """Seed of ``graph="random_tree"``."""
+    directed: bool = False
+    """Directed links: over an edge ``(src, dst)`` only ``dst`` receives (from ``src``). The paper's
+    graphs are undirected (False)."""
+
+    # --- communication (quatsync_env.channel; the defaults are the paper's instant, lossless links)
+    link_delay: int = 0
+    """Delay [control periods] of every message: a neighbour's report sent at step t arrives at t + link_delay."""
+    link_jitter: int = 0
+    """Extra delay drawn uniformly from {0, ..., link_jitter} control periods per link and step."""
+    link_loss: float = 0.0
+    """Probability that a message is lost; the receiver keeps the newest value it has received."""
+    observe_link_age: bool = False
+    """Append each neighbour slot's age [s] (how long ago its value was sent) to the observation."""
+    switching_edges: Any = None
+    """Switching topology: a sequence of edge lists (each a graph over the same agents, in the
+    ``directed`` convention); the network uses one at a time, changing every ``switch_period``. The
+    neighbour slots are those of their union, which replaces ``graph``/``edges``. None: fixed graph."""
+    switch_period: float = 1.0
+    """Time [s] each graph of ``switching_edges`` stays in use (rounded to whole control periods, at least one)."""
+    switch_mode: str = "cyclic"
+    """``"cyclic"`` (the graphs in turn) or ``"random"`` (one drawn uniformly at each switch, per copy)."""
 
     # --- plant and sensors ----------------------------------------------------------------
     inertia: Any = DEFAULT_INERTIA
@@ -166,6 +190,15 @@ class SyncConfig:
     """Known inertial unit vectors ``a_l``, shape (m, 3), m >= 2, two non-collinear (Assumption 1)."""
     measurement_noise_std: float = 0.0
     """Std of Gaussian noise added to each measured vector before renormalisation (0 = exact)."""
+    measurement_bias_std: float = 0.0
+    """Std of a sensor bias drawn per episode, agent and vector (Gaussian per component) and added to
+    each measured vector before the noise and the renormalisation (0 = unbiased)."""
+    disturbance_torque: Any = (0.0, 0.0, 0.0)
+    """Constant external torque [N m] on every body, in body axes (quatsync_env.plant)."""
+    disturbance_std: float = 0.0
+    """Std [N m] of a white Gaussian disturbance torque per axis, drawn each control period and held over it."""
+    quat_d_rate: Any = (0.0, 0.0, 0.0)
+    """Body-frame angular velocity [rad/s] of the leader's reference: ``Q_d(t) = Q_d(0) (x) exp([w_d t/2, 0])``."""
 
     # --- time -----------------------------------------------------------------------------
     dt: float = 0.01
@@ -284,13 +317,38 @@ class SyncConfig:
             edges = tuple(self.edges)
         else:
             edges = graph_mod.make_edges(self.graph, self.n_agents, self.graph_seed)
+        if not isinstance(self.directed, (bool, np.bool_)):
+            raise ValueError(f"directed must be a bool, got {self.directed!r}")
+        set_(self, "directed", bool(self.directed))
+        switching = self._switching_graphs()
+        if switching is not None:
+            if self.edges is not None:
+                raise ValueError(
+                    "give either edges or switching_edges (the slots are those of the switching graphs' union)"
+                )
+            union: list[tuple[int, int]] = []
+            for sub in switching:
+                for e in sub.edges:
+                    key = (int(e[0]), int(e[1]))
+                    if key not in union and (self.directed or key[::-1] not in union):
+                        union.append(key)
+            edges = tuple(union)
         try:
-            g = graph_mod.Graph.from_edges(self.n_agents, edges)
+            g = graph_mod.Graph.from_edges(
+                self.n_agents, edges, directed=self.directed, warn_not_tree=switching is None
+            )
         except ValueError as e:
             raise ValueError(f"edges: {e}" if self.edges is not None else str(e)) from None
+        if switching is not None:
+            masks = np.stack([g.slot_mask_of(sub.edges) for sub in switching])
+            masks.setflags(write=False)
+            set_(self, "_switching_masks", masks)
+        else:
+            set_(self, "_switching_masks", None)
         set_(self, "_explicit_edges", self.edges is not None)
         set_(self, "edges", tuple(tuple(int(x) for x in e) for e in g.edges))
         set_(self, "_graph", g)
+        self._check_channel()
 
         # inertia
         n = self.n_agents
@@ -376,7 +434,71 @@ class SyncConfig:
             # (a MappingProxyType would be read-only but cannot be pickled, and configs must be)
             set_(self, "controller_gains", dict(self.controller_gains))
 
+    def _switching_graphs(self) -> list[graph_mod.Graph] | None:
+        """Validate ``switching_edges`` (stored as a tuple of edge tuples) and build each graph."""
+        se = self.switching_edges
+        if se is None:
+            return None
+        if isinstance(se, (str, bytes)) or not hasattr(se, "__iter__"):
+            raise ValueError(f"switching_edges must be a sequence of edge lists, got {se!r}")
+        subs = []
+        for k, sub in enumerate(se):
+            if isinstance(sub, (str, bytes)) or not hasattr(sub, "__iter__"):
+                raise ValueError(f"switching_edges[{k}] must be a sequence of (src, dst) pairs, got {sub!r}")
+            try:
+                pairs = tuple(tuple(e) for e in sub)
+                # a member graph may be disconnected (a link drop); only their union must be connected
+                subs.append(_member_graph(self.n_agents, pairs, self.directed))
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"switching_edges[{k}]: {e}") from None
+        if len(subs) < 1:
+            raise ValueError("switching_edges must hold at least one edge list")
+        object.__setattr__(self, "switching_edges", tuple(tuple(map(tuple, s.edges.tolist())) for s in subs))
+        return subs
+
+    def _check_channel(self) -> None:
+        set_ = object.__setattr__
+        for name in ("link_delay", "link_jitter"):
+            set_(self, name, _int_field(name, getattr(self, name), 0, MAX_LINK_DELAY))
+        if self.link_delay + self.link_jitter > MAX_LINK_DELAY:
+            raise ValueError(
+                f"link_delay + link_jitter = {self.link_delay + self.link_jitter} exceeds "
+                f"{MAX_LINK_DELAY} control periods"
+            )
+        set_(self, "link_loss", _float_field("link_loss", self.link_loss, 0.0, 1.0))
+        if self.link_loss >= 1.0:
+            raise ValueError(f"link_loss must be below 1 (every message lost), got {self.link_loss!r}")
+        if not isinstance(self.observe_link_age, (bool, np.bool_)):
+            raise ValueError(f"observe_link_age must be a bool, got {self.observe_link_age!r}")
+        set_(self, "observe_link_age", bool(self.observe_link_age))
+        set_(self, "switch_period", _float_field("switch_period", self.switch_period, 0.0, math.inf, positive=True))
+        if not isinstance(self.switch_mode, str) or self.switch_mode not in SWITCH_MODES:
+            raise ValueError(f"switch_mode must be one of {SWITCH_MODES}, got {self.switch_mode!r}")
+        set_(
+            self,
+            "measurement_bias_std",
+            _float_field("measurement_bias_std", self.measurement_bias_std, 0.0, MAX_NOISE_STD),
+        )
+        set_(self, "disturbance_std", _float_field("disturbance_std", self.disturbance_std, 0.0, math.inf))
+        for name in ("disturbance_torque", "quat_d_rate"):
+            v = _as_float_array(name, getattr(self, name))
+            if v.shape != (3,):
+                raise ValueError(f"{name} must have shape (3,), got {v.shape}")
+            set_(self, name, _readonly(v))
+        if np.any(self.quat_d_rate != 0.0) and not self.leader_follower:
+            raise ValueError("quat_d_rate moves the leader's reference: it needs mode='leader_follower'")
+
     # ------------------------------------------------------------------------------------
+    @property
+    def switching_masks(self) -> NDArray | None:
+        """(G, N, D) float: the neighbour slots each switching graph uses (None without switching)."""
+        return self._switching_masks  # type: ignore[attr-defined]
+
+    @property
+    def switch_period_steps(self) -> int:
+        """``switch_period`` in whole control periods (at least 1)."""
+        return max(1, int(round(self.switch_period / self.dt)))
+
     @property
     def graph_obj(self) -> graph_mod.Graph:
         """The validated :class:`~quatsync_env.graph.Graph`."""
@@ -416,6 +538,11 @@ class SyncConfig:
         if d.get("edges") is not None:
             d["edges"] = tuple(tuple(e) for e in d["edges"])
         return apply_overrides(None, d)
+
+
+def _member_graph(n_agents: int, pairs: tuple, directed: bool) -> graph_mod.Graph:
+    """One graph of ``switching_edges``: validated edges; it need not be connected."""
+    return graph_mod.Graph.from_edges(n_agents, pairs, warn_not_tree=False, directed=directed, connected=False)
 
 
 def _plain(v: Any) -> Any:

@@ -5,102 +5,36 @@ leader's reference; identity and unused in leaderless mode), ``steps`` (B,). Eac
 owns its own ``np.random.Generator`` (seeded ``seed + b`` like SB3's ``VecEnv.seed``), so copy ``b``
 of a batch is bit-identical to a single environment seeded ``seed + b``.
 
-Observation of agent i (float64 here; front ends cast to float32), ``m`` reference vectors and
-``D = graph.max_degree`` neighbour slots, see :class:`ObsLayout`::
-
-    [ b_i (m*3) | b_{n_1} ... b_{n_D} (D*m*3) | mask (D) | leader flag (1) | b_d (m*3) | omega_i (3)? ]
+The step itself is :mod:`quatsync_env.pipeline` (the stages in order, written once, compiled); this
+class holds the state, draws each copy's random inputs, validates what users pass in, and keeps the
+tables the stages read (all linear in agents + edges). The observation layout is
+:class:`~quatsync_env.layout.ObsLayout`.
 """
 
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from . import _fast, so3
+from . import _jit, pipeline, so3
+from .channel import Channel
 from .config import SyncConfig, as_real_array, check_omega, check_quaternions
-from .dynamics import integrate, integrate_adaptive, kinetic_energy, substep_counts
-from .measurements import add_noise, body_vectors
-from .rewards import angles_to_reference, edge_angles, edge_terms, leader_term, precision_term
+from .layout import ObsLayout
+from .measurements import body_vectors
+from .plant import Plant
+from .rewards import precision_term
+
+__all__ = ["ObsLayout", "ResetNeededError", "Simulator", "agent_name", "check_seed"]
 
 RESET_OPTION_KEYS = ("quat", "omega", "quat_d")
 TERMINATION_REASON = "max_rate"
 """``infos[...]["termination_reason"]`` of an episode ended because a body exceeded ``config.max_rate``."""
-BACKENDS = ("auto", "numba", "numpy")
+BACKENDS = ("auto", "numba")
 MAX_OBS_ENTRIES = 2**29
 """Largest ``n_envs * n_agents * obs_dim``: each float64 observation array is then 4 GiB."""
-
-
-@dataclass(frozen=True)
-class ObsLayout:
-    """Slices of the flat per-agent observation vector; see :meth:`decode`."""
-
-    n_vectors: int
-    max_degree: int
-    include_angular_velocity: bool
-
-    @classmethod
-    def from_config(cls, config: SyncConfig) -> ObsLayout:
-        """The layout every agent's observation has under ``config``."""
-        return cls(config.n_vectors, config.graph_obj.max_degree, config.include_angular_velocity)
-
-    @property
-    def own(self) -> slice:
-        return slice(0, 3 * self.n_vectors)
-
-    @property
-    def neighbors(self) -> slice:
-        s = self.own.stop
-        return slice(s, s + 3 * self.n_vectors * self.max_degree)
-
-    @property
-    def mask(self) -> slice:
-        s = self.neighbors.stop
-        return slice(s, s + self.max_degree)
-
-    @property
-    def leader_flag(self) -> slice:
-        s = self.mask.stop
-        return slice(s, s + 1)
-
-    @property
-    def reference(self) -> slice:
-        s = self.leader_flag.stop
-        return slice(s, s + 3 * self.n_vectors)
-
-    @property
-    def omega(self) -> slice:
-        s = self.reference.stop
-        return slice(s, s + (3 if self.include_angular_velocity else 0))
-
-    @property
-    def dim(self) -> int:
-        return self.omega.stop
-
-    def decode(self, obs: NDArray) -> dict[str, NDArray]:
-        """Split flat observations (..., dim) into named parts.
-
-        Returns a dict with ``own`` (..., m, 3), ``neighbors`` (..., D, m, 3), ``mask`` (..., D),
-        ``leader_flag`` (...), ``reference`` (..., m, 3) and, when observed, ``omega`` (..., 3).
-        """
-        obs = np.asarray(obs)
-        if obs.shape[-1] != self.dim:
-            raise ValueError(f"observation has last dimension {obs.shape[-1]}, expected {self.dim}")
-        lead = obs.shape[:-1]
-        m, d = self.n_vectors, self.max_degree
-        out = {
-            "own": obs[..., self.own].reshape(lead + (m, 3)),
-            "neighbors": obs[..., self.neighbors].reshape(lead + (d, m, 3)),
-            "mask": obs[..., self.mask],
-            "leader_flag": obs[..., self.leader_flag][..., 0],
-            "reference": obs[..., self.reference].reshape(lead + (m, 3)),
-        }
-        if self.include_angular_velocity:
-            out["omega"] = obs[..., self.omega]
-        return out
 
 
 def _writable_c(a: NDArray) -> NDArray:
@@ -138,10 +72,9 @@ class Simulator:
     Args:
         config: the scenario.
         n_envs: number B of independent environment copies.
-        backend: how :meth:`step` computes: ``"numba"`` (the fused compiled kernel of
-            :mod:`quatsync_env._fast`), ``"numpy"`` (the plain reference path built from
-            ``dynamics.integrate``, ``rewards`` and ``_observe``) or ``"auto"`` (numba when importable).
-            Both give the same results to rounding (``tests/test_fast_path.py``: 1e-12).
+        backend: ``"auto"`` or ``"numba"``: the stages run compiled (numba is a dependency). The same
+            stage functions run as plain Python when numba is missing or ``NUMBA_DISABLE_JIT=1``
+            (:attr:`backend` is then ``"python"``).
     """
 
     def __init__(self, config: SyncConfig, n_envs: int = 1, backend: str = "auto") -> None:
@@ -155,6 +88,16 @@ class Simulator:
                 f"n_envs = {n_envs} x {config.n_agents} agents x {ObsLayout.from_config(config).dim} observation "
                 f"entries = {size:.3g} exceeds {MAX_OBS_ENTRIES:.3g} ({8 * MAX_OBS_ENTRIES / 2**30:.0f} GiB per array)"
             )
+        if backend == "numpy":
+            raise ValueError(
+                "backend='numpy' no longer exists: the step has a single implementation (quatsync_env.pipeline); "
+                "set NUMBA_DISABLE_JIT=1 to run it as plain Python"
+            )
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if backend == "numba" and not _jit.AVAILABLE:
+            raise ValueError("backend='numba' needs the numba package, which is not importable")
+        self.backend = "numba" if _jit.COMPILED else "python"
         self.config = config
         self.n_envs = int(n_envs)
         self.graph = config.graph_obj
@@ -162,29 +105,25 @@ class Simulator:
         self.layout = ObsLayout.from_config(config)
         self.obs_dim = self.layout.dim
         self.horizon = config.horizon
+        B, N, m = self.n_envs, self.n_agents, config.n_vectors
         self.inertia = np.ascontiguousarray(config.inertia)
-        self.inertia_inv = np.linalg.inv(self.inertia)
-        self._src, self._dst = self.graph.src.copy(), self.graph.dst.copy()
-        # (M, N) edge-to-agent share: each edge's term split evenly between its two ends
-        self._edge_share = 0.5 * np.abs(self.graph.incidence_matrix()).T
-        # (N, D) index of the edge behind each neighbour slot, M (a zero column) for an empty slot
-        edge_id = {frozenset((int(u), int(v))): k for k, (u, v) in enumerate(self.graph.edges)}
-        self._slot_edge = np.array(
-            [
-                [edge_id[frozenset((i, int(j)))] if j >= 0 else self.graph.n_edges for j in row]
-                for i, row in enumerate(self.graph.neighbor_index)
-            ],
-            dtype=np.int64,
-        ).reshape(self.graph.n_agents, self.graph.max_degree)
-        self._nbr_index = np.where(self.graph.neighbor_index >= 0, self.graph.neighbor_index, 0)
-        self._nbr_mask = self.graph.neighbor_mask
-        self._leader_flag = np.zeros(self.n_agents)
+        self.inertia_inv = np.ascontiguousarray(np.linalg.inv(self.inertia))
+        # the tables the stages read (writable C-contiguous copies: one compiled signature)
+        self._edges = np.array(self.graph.edges, dtype=np.int64).reshape(-1, 2)
+        self._nbr = np.array(self.graph.neighbor_index, dtype=np.int64)
+        self._leader_flag = np.zeros(N)
         if config.leader_follower:
             self._leader_flag[0] = 1.0
-        B, N = self.n_envs, self.n_agents
+        self._ref = np.array(config.ref_vectors, dtype=np.float64)
+        self._weights = np.array(config.reward_vector_weights, dtype=np.float64)
+        self._rule = np.array(config.substep_rule, dtype=np.float64)
+        self._fp, self._fl = pipeline.parameters(config)
+        self.channel = Channel(config, B)
+        self.plant = Plant(config, B)
         self.quat = np.tile(so3.IDENTITY, (B, N, 1))
         self.omega = np.zeros((B, N, 3))
         self.quat_d = np.tile(so3.IDENTITY, (B, 1))
+        self._quat_d0 = self.quat_d.copy()  # Q_d at the start of each copy's episode (moving reference)
         self.steps = np.zeros(B, dtype=np.int64)
         self.terminated = np.zeros(B, dtype=bool)
         """(B,) True for a copy in which some body exceeded ``config.max_rate``; it coasts torque-free
@@ -194,25 +133,18 @@ class Simulator:
         self.obs = np.zeros((B, N, self.obs_dim))
         self._rngs: list[np.random.Generator] | None = None
         self._has_reset = np.zeros(B, dtype=bool)
-        if backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-        if backend == "numba" and not _fast.AVAILABLE:
-            raise ValueError("backend='numba' needs the numba package, which is not importable")
-        if backend == "auto":
-            backend = "numba" if _fast.AVAILABLE else "numpy"
-        self.backend = backend
-        # constant inputs of the fused kernel, packed once
-        self._fast_params = _fast.params_vector(config)
-        # (writable C-contiguous copies, so that the kernel compiles for one signature only)
-        self._fast_edges = np.array(self.graph.edges, dtype=np.int64).reshape(-1, 2)
-        self._fast_nbr = np.array(self.graph.neighbor_index, dtype=np.int64)
-        self._fast_mask = np.array(self._nbr_mask, dtype=np.float64)
-        self._fast_slot_edge = _fast.slot_edges(self.graph)
-        self._fast_weights = np.array(config.reward_vector_weights, dtype=np.float64)
-        self._fast_ref = np.array(config.ref_vectors, dtype=np.float64)
-        self._fast_inertia = np.array(self.inertia, dtype=np.float64)
-        self._fast_inertia_inv = np.array(self.inertia_inv, dtype=np.float64)
-        self._fast_leader_flag = np.array(self._leader_flag, dtype=np.float64)
+        self._noisy = config.measurement_noise_std > 0.0
+        self._biased = config.measurement_bias_std > 0.0
+        self._noise = np.zeros((B, N, m, 3) if self._noisy else (1, 1, 1, 3))
+        self.bias = np.zeros((B, N, m, 3) if self._biased else (1, 1, 1, 3))
+        """(B, N, m, 3) this episode's sensor bias per agent and vector (a zero (1, 1, 1, 3) array without
+        ``measurement_bias_std``)."""
+        self._exact = np.zeros((B, N, m, 3))
+        self._measured = np.zeros((B, N, m, 3)) if (self._noisy or self._biased) else self._exact
+        self._ref_b = np.zeros((B, 1, m, 3))
+        # draws per step come from the copies' generators only when some stage needs them
+        self._draws = self._noisy or config.disturbance_std > 0.0 or self.channel.active
+        self._draws = self._draws or (config.switching_edges is not None and config.switch_mode == "random")
 
     # ----------------------------------------------------------------------------------------
     # seeding and reset
@@ -289,11 +221,15 @@ class Simulator:
             self.quat[b] = opts.get("quat", quat)
             self.omega[b] = opts.get("omega", omega)
             self.quat_d[b] = opts.get("quat_d", quat_d)
+            if self._biased:
+                self.bias[b] = cfg.measurement_bias_std * rng.standard_normal((N, cfg.n_vectors, 3))
+        self._quat_d0[idx] = self.quat_d[idx]
         self.steps[idx] = 0
         self.terminated[idx] = False
         self._any_terminated = bool(self.terminated.any())
         self._has_reset[idx] = True
-        self.obs[idx] = self._observe(idx)
+        self.channel.schedule(self.steps, self.rngs, idx)
+        self._observe(idx)
         return self.obs
 
     def _check_options(self, options: dict[str, Any] | None) -> dict[str, NDArray]:
@@ -328,7 +264,10 @@ class Simulator:
         quat_d: NDArray | None = None,
         env_indices: NDArray | list[int] | None = None,
     ) -> NDArray:
-        """Overwrite the state of selected copies (for analysis and tests); returns fresh observations."""
+        """Overwrite the state of selected copies (for analysis and tests); returns fresh observations.
+
+        With a delaying or lossy channel the selected copies' channels restart: every slot then holds
+        its neighbour's current report."""
         idx = self.check_env_indices(env_indices)
         if idx.size == 0:
             return self.obs
@@ -341,7 +280,12 @@ class Simulator:
             self.omega[idx] = [check_omega("omega", x, N, self.config.max_rate) for x in w]
         if quat_d is not None:
             self.quat_d[idx] = quat_d
-        self.obs[idx] = self._observe(idx)
+            if self.plant.moving_reference:  # the episode's Q_d(0) that gives this Q_d now
+                back = so3.exp_map(-0.5 * (self.steps[idx] * self.config.dt)[:, None] * self.config.quat_d_rate)
+                self._quat_d0[idx] = so3.quat_mul(self.quat_d[idx], back)
+            else:
+                self._quat_d0[idx] = self.quat_d[idx]
+        self._observe(idx)
         return self.obs
 
     # ----------------------------------------------------------------------------------------
@@ -370,7 +314,7 @@ class Simulator:
         if self._any_terminated:
             action = action.copy()
             action[self.terminated] = 0.0
-        out = self._step_fast(action) if self.backend == "numba" else self._step_plain(action)
+        out = self._step(action)
         if self.config.w_precision > 0.0:
             self._add_precision(out[1], out[3])
         # eq. (2) has no bound on the rate: above max_rate the episode ends (docs/reliability.md)
@@ -389,83 +333,60 @@ class Simulator:
         info["reward_precision"] = prec
         reward += prec.mean(axis=-1, keepdims=True) if cfg.shared_reward else prec
 
-    def _step_plain(self, action: NDArray) -> tuple[NDArray, NDArray, NDArray, dict[str, NDArray]]:
-        """:meth:`step` through the plain numpy stages (``dynamics``, ``rewards``, ``_observe``; the reference path)."""
-        clipped_mask = np.abs(action) > 1.0
-        if clipped_mask.any():
-            action = np.clip(action, -1.0, 1.0)
-        torque = self.config.max_torque * action
-        cfg = self.config
-        w = self.omega
-        if (w * w).sum(axis=-1).max() > cfg.substep_rule[2] * (1.0 - 1e-12):  # some body may need more substeps
-            counts = substep_counts(w, torque, *cfg.substep_rule, cfg.substeps)
-            self.quat, self.omega = integrate_adaptive(
-                self.quat, self.omega, torque, self.inertia, self.inertia_inv, cfg.dt, counts, cfg.substeps
-            )
-        else:
-            self.quat, self.omega = integrate(
-                self.quat, self.omega, torque, self.inertia, self.inertia_inv, cfg.dt, cfg.substeps
-            )
-        self.steps += 1
-        b = body_vectors(self.quat, cfg.ref_vectors)
-        self.obs = self._observe(None, b)
-        reward, info = self._reward(b, torque)
-        info["clipped"] = clipped_mask.sum(axis=-1)
-        self._peak_rate = float(info["max_omega"].max())
-        truncated = self.steps >= self.horizon
-        return self.obs, reward, truncated, info
+    def _draw_noise(self, idx: NDArray | range) -> None:
+        if self._noisy:
+            shape = self._noise.shape[1:]
+            rngs = self.rngs
+            for b in idx:
+                self._noise[b] = rngs[b].standard_normal(shape)
 
-    def _step_fast(self, action: NDArray) -> tuple[NDArray, NDArray, NDArray, dict[str, NDArray]]:
-        """:meth:`step` through the fused kernel; same outputs, same info keys in the same order."""
+    def _step(self, action: NDArray) -> tuple[NDArray, NDArray, NDArray, dict[str, NDArray]]:
+        """:meth:`step` after validation: the random inputs of the stages, then the pipeline.
+
+        Per copy the draws come in this order: disturbance, measurement noise, link jitter, losses,
+        random switching (each only when configured)."""
         cfg = self.config
-        B, N, m = self.n_envs, self.n_agents, cfg.n_vectors
-        quat, omega = np.empty_like(self.quat), np.empty_like(self.omega)
-        bvec = np.empty((B, N, m, 3))
-        obs = np.empty((B, N, self.obs_dim))
-        agent_out = np.empty((_fast.N_AGENT_OUT, B, N))
-        copy_out = np.zeros((_fast.N_COPY_OUT, B))
-        clipped = np.empty((B, N), dtype=np.int64)
-        self._peak_rate = _fast.step_kernel(
-            _writable_c(self.quat),
-            _writable_c(self.omega),
-            _writable_c(action),
-            self._fast_inertia,
-            self._fast_inertia_inv,
-            self._fast_params,
-            self._fast_edges,
-            self._fast_nbr,
-            self._fast_mask,
-            self._fast_slot_edge,
-            self._fast_leader_flag,
-            self._fast_ref,
-            self._fast_weights,
-            _writable_c(self.quat_d),
-            quat,
-            omega,
-            bvec,
-            obs,
-            agent_out,
-            copy_out,
-            clipped,
-        )
-        self.quat, self.omega = quat, omega
+        B, N = self.n_envs, self.n_agents
+        rngs = self.rngs if self._draws else []
+        disturbance = self.plant.draw(rngs) if self.plant.disturbed else self.plant.torque
         self.steps += 1
-        if cfg.measurement_noise_std > 0.0:
-            obs = self._observe(None, bvec)  # noise drawn from each copy's generator, as the plain path does
+        if self.plant.moving_reference:
+            self.quat_d = self.plant.reference(self._quat_d0, self.steps)
+        self._draw_noise(range(B))
+        ch = self.channel
+        if ch.active:
+            ch.draw(rngs)
+        ch.schedule(self.steps, rngs)
+        quat, omega = np.empty_like(self.quat), np.empty_like(self.omega)
+        torque_ctrl, torque = np.empty((B, N, 3)), np.empty((B, N, 3))
+        obs = np.empty((B, N, self.obs_dim))
+        agent_out = np.empty((5, B, N))
+        copy_out = np.zeros((4, B))
+        clipped = np.empty((B, N), dtype=np.int64)
+        self._peak_rate = pipeline.step_kernel(
+            _writable_c(self.quat), _writable_c(self.omega), _writable_c(action), disturbance,
+            _writable_c(self.quat_d), self.steps, self._noise, self.bias,
+            self.inertia, self.inertia_inv, self._rule, self._ref, self._weights, self._nbr, self._edges,
+            self._leader_flag, self._fp, self._fl,
+            ch.hist, ch.delay, ch.lost, ch.slot_mask, ch.received, ch.sent_time, ch.age,
+            quat, omega, torque_ctrl, torque, self._exact, self._measured, self._ref_b, obs, agent_out, copy_out,
+            clipped,
+        )  # fmt: skip
+        self.quat, self.omega = quat, omega
         self.obs = obs
         info: dict[str, NDArray] = {}
         if cfg.leader_follower:
-            info["leader_angle_deg"] = copy_out[_fast.C_LEADER_ANGLE]
-            info["max_angle_to_ref_deg"] = copy_out[_fast.C_MAX_REF]
-        info["reward_attitude"] = agent_out[_fast.A_ATT]
-        info["reward_leader"] = agent_out[_fast.A_LEAD]
-        info["reward_kinetic"] = agent_out[_fast.A_KIN]
-        info["reward_effort"] = agent_out[_fast.A_EFF]
-        info["max_edge_angle_deg"] = copy_out[_fast.C_MAX_EDGE]
-        info["max_omega"] = copy_out[_fast.C_MAX_OMEGA]
+            info["leader_angle_deg"] = copy_out[pipeline.C_LEADER_ANGLE]
+            info["max_angle_to_ref_deg"] = copy_out[pipeline.C_MAX_REF]
+        info["reward_attitude"] = agent_out[pipeline.A_ATT]
+        info["reward_leader"] = agent_out[pipeline.A_LEAD]
+        info["reward_kinetic"] = agent_out[pipeline.A_KIN]
+        info["reward_effort"] = agent_out[pipeline.A_EFF]
+        info["max_edge_angle_deg"] = copy_out[pipeline.C_MAX_EDGE]
+        info["max_omega"] = copy_out[pipeline.C_MAX_OMEGA]
         info["clipped"] = clipped
         truncated = self.steps >= self.horizon
-        return obs, agent_out[_fast.A_REWARD], truncated, info
+        return obs, agent_out[pipeline.A_REWARD], truncated, info
 
     def check_env_indices(self, env_indices: Any) -> NDArray:
         """``env_indices`` as an int64 array of distinct copies in [0, B); None means all copies."""
@@ -505,70 +426,17 @@ class Simulator:
         qd = self.quat_d if env_indices is None else self.quat_d[env_indices]
         return body_vectors(qd, self.config.ref_vectors)
 
-    def _observe(self, env_indices: NDArray | None, b: NDArray | None = None) -> NDArray:
-        cfg = self.config
-        lay = self.layout
-        if b is None:
-            b = self.measurements(env_indices)
-        if cfg.measurement_noise_std > 0.0:
-            idx = range(self.n_envs) if env_indices is None else env_indices
-            b = np.stack([add_noise(b[k], cfg.measurement_noise_std, self.rngs[e]) for k, e in enumerate(idx)])
-        nb = b.shape[0]
-        N, m = self.n_agents, cfg.n_vectors
-        obs = np.empty((nb, N, lay.dim))
-        flat = b.reshape(nb, N, 3 * m)
-        obs[..., lay.own] = flat
-        slots = flat[:, self._nbr_index] * self._nbr_mask[None, :, :, None]  # (nb, N, D, 3m)
-        obs[..., lay.neighbors] = slots.reshape(nb, N, -1)
-        obs[..., lay.mask] = self._nbr_mask
-        obs[..., lay.leader_flag] = self._leader_flag[:, None]
-        obs[..., lay.reference] = 0.0
-        if cfg.leader_follower:
-            obs[:, 0, lay.reference] = self.reference_vectors(env_indices).reshape(nb, 3 * m)
-        if cfg.include_angular_velocity:
-            om = self.omega if env_indices is None else self.omega[env_indices]
-            obs[..., lay.omega] = np.clip(om, -cfg.omega_obs_bound, cfg.omega_obs_bound)
-        return obs
-
-    def _reward(self, b: NDArray, torque: NDArray) -> tuple[NDArray, dict[str, NDArray]]:
-        cfg = self.config
-        c = cfg.reward_vector_weights
-        e_edges = edge_terms(b, self._src, self._dst, c)  # (B, M)
-        # each edge's term split evenly between its two ends, added slot by slot in neighbour order:
-        # only elementwise adds, so copy b of a batch stays bit-identical to a single environment
-        # seeded seed + b (a BLAS matmul e_edges @ share, or np.sum over the edge axis, sums in an
-        # order that depends on the batch size)
-        half = np.concatenate((0.5 * e_edges, np.zeros((e_edges.shape[0], 1))), axis=-1)  # (B, M + 1)
-        att = np.zeros((e_edges.shape[0], self.n_agents))  # (B, N)
-        for s_ in range(self._slot_edge.shape[1]):
-            att = att + half[:, self._slot_edge[:, s_]]
-        bad = ~np.isfinite(e_edges).all(axis=-1)
-        if bad.any():  # a diverged copy: like the dense product (0 * inf = NaN), NaN for every agent
-            att[bad] = e_edges[bad] @ self._edge_share
-        lead = np.zeros_like(att)
-        info: dict[str, NDArray] = {}
-        if cfg.leader_follower:
-            b_d = self.reference_vectors()
-            lead[:, 0] = leader_term(b[:, 0], b_d, c)
-            ang_ref = np.rad2deg(angles_to_reference(self.quat, self.quat_d))
-            info["leader_angle_deg"] = ang_ref[:, 0]
-            info["max_angle_to_ref_deg"] = ang_ref.max(axis=-1)
-        kin = kinetic_energy(self.omega, self.inertia)
-        eff = np.sum(torque * torque, axis=-1)
-        s = -cfg.dt
-        info["reward_attitude"] = s * cfg.w_attitude * att
-        info["reward_leader"] = s * cfg.w_leader * lead
-        info["reward_kinetic"] = s * cfg.w_kinetic * kin
-        info["reward_effort"] = s * cfg.w_effort * eff
-        reward = info["reward_attitude"] + info["reward_leader"] + info["reward_kinetic"] + info["reward_effort"]
-        if cfg.shared_reward:
-            reward = np.broadcast_to(reward.mean(axis=-1, keepdims=True), reward.shape).copy()
-        if self.graph.n_edges:
-            info["max_edge_angle_deg"] = np.rad2deg(edge_angles(self.quat, self._src, self._dst).max(axis=-1))
-        else:
-            info["max_edge_angle_deg"] = np.zeros(self.n_envs)
-        info["max_omega"] = np.linalg.norm(self.omega, axis=-1).max(axis=-1)
-        return reward, info
+    def _observe(self, idx: NDArray) -> None:
+        """Fresh observations of the copies ``idx`` into :attr:`obs` (measure, reference, the channel's
+        restart, observe; noise drawn from each copy's generator)."""
+        self._draw_noise(idx)
+        ch = self.channel
+        pipeline.observe_kernel(
+            np.asarray(idx, dtype=np.int64), _writable_c(self.quat), _writable_c(self.omega),
+            _writable_c(self.quat_d), self._noise, self.bias, self._ref, self._nbr, self._leader_flag,
+            self._fp, self._fl, ch.hist, ch.slot_mask, ch.received, ch.sent_time, ch.age,
+            self._exact, self._measured, self._ref_b, self.obs,
+        )  # fmt: skip
 
     # ----------------------------------------------------------------------------------------
     def state(self) -> NDArray:

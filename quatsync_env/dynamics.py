@@ -20,8 +20,11 @@ Measured accuracy (``pytest -s tests/test_dynamics.py`` prints these), dt = 0.01
   0.02, 0.01 s: 5.1e-6, 3.1e-7, 1.9e-8);
 - ``| |Q| - 1 | < 1e-12`` after 10^5 steps (1000 s) at rates up to 5 rad/s (measured 2.2e-16).
 
-All functions are batched over any leading shape; ``inertia`` (N, 3, 3) broadcasts against
-``omega`` (..., N, 3).
+Written once: the scalar functions :func:`deriv`, :func:`substep_count` and :func:`rk4_body` are
+the formulas; the simulator's transition stage :func:`transition` and the batched array functions
+below (:func:`integrate`, :func:`euler_rates`, ...) are loops over them, compiled by numba
+(:mod:`quatsync_env._jit`). The array functions are batched over any leading shape; ``inertia``
+(N, 3, 3) broadcasts against ``omega`` (..., N, 3).
 
 High spin rates (``docs/reliability.md``). RK4 steps of length ``h`` at rate ``w`` make an attitude
 error of about ``C w (s w h)^4`` per second of simulated time, with ``C`` measured by
@@ -37,10 +40,12 @@ period (the torque is held), so one body's substeps change nobody else's result.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
-from .so3 import cross
+from ._jit import njit
 
 ATTITUDE_ERROR_PER_SECOND = 1e-6
 """Target attitude error [rad] per second of simulated time of the adaptive substep rule."""
@@ -75,81 +80,213 @@ def adaptive_rule(inertia: NDArray, dt: float, max_torque: float, substeps: int)
     return float(k), float(dw), float(w_fixed * w_fixed), float(c)
 
 
+@njit(inline="always")
+def deriv(q0, q1, q2, q3, w0, w1, w2, t0, t1, t2, J, Ji):
+    """Right-hand side of eqs. (1)-(2) for one body, ``(dQ/dt (4 values), dw/dt (3 values))``.
+
+    ``J``, ``Ji`` (3, 3): the body's inertia [kg m^2] and its inverse; torque ``t`` [N m] in body axes.
+    """
+    # eq. (1): dq/dt = 1/2 (eta w + q x w), d eta/dt = -1/2 q.w
+    dq0 = 0.5 * (q3 * w0 + (q1 * w2 - q2 * w1))
+    dq1 = 0.5 * (q3 * w1 + (q2 * w0 - q0 * w2))
+    dq2 = 0.5 * (q3 * w2 + (q0 * w1 - q1 * w0))
+    dq3 = -0.5 * (q0 * w0 + q1 * w1 + q2 * w2)
+    # eq. (2): dw/dt = J^-1 (tau - w x J w)
+    j0 = J[0, 0] * w0 + J[0, 1] * w1 + J[0, 2] * w2
+    j1 = J[1, 0] * w0 + J[1, 1] * w1 + J[1, 2] * w2
+    j2 = J[2, 0] * w0 + J[2, 1] * w1 + J[2, 2] * w2
+    r0 = t0 - (w1 * j2 - w2 * j1)
+    r1 = t1 - (w2 * j0 - w0 * j2)
+    r2 = t2 - (w0 * j1 - w1 * j0)
+    dw0 = Ji[0, 0] * r0 + Ji[0, 1] * r1 + Ji[0, 2] * r2
+    dw1 = Ji[1, 0] * r0 + Ji[1, 1] * r1 + Ji[1, 2] * r2
+    dw2 = Ji[2, 0] * r0 + Ji[2, 1] * r1 + Ji[2, 2] * r2
+    return dq0, dq1, dq2, dq3, dw0, dw1, dw2
+
+
+@njit(inline="always")
+def kinetic_body(w0, w1, w2, J):
+    """``1/2 w^T J w`` [J] of one body."""
+    j0 = J[0, 0] * w0 + J[0, 1] * w1 + J[0, 2] * w2
+    j1 = J[1, 0] * w0 + J[1, 1] * w1 + J[1, 2] * w2
+    j2 = J[2, 0] * w0 + J[2, 1] * w1 + J[2, 2] * w2
+    return 0.5 * (w0 * j0 + w1 * j1 + w2 * j2)
+
+
+@njit(inline="always")
+def substep_count(w0, w1, w2, t0, t1, t2, substeps, rate_k, rate_fixed2, rate_c):
+    """RK4 substeps of one body for one control period: ``ceil(k r^(5/4))`` for ``r = |w| + c |tau|``
+    (the rate at the start of the period plus what the held torque can add), at least ``substeps``, at
+    most :data:`MAX_SUBSTEPS`; a non-finite rate gets ``substeps``. Constants from :func:`adaptive_rule`."""
+    wsq = w0 * w0 + w1 * w1 + w2 * w2
+    if wsq > rate_fixed2:  # False for NaN
+        r = math.sqrt(wsq) + rate_c * math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+        want = rate_k * r * math.sqrt(math.sqrt(r))
+        if want > substeps:
+            return min(math.ceil(want), MAX_SUBSTEPS)
+    return substeps
+
+
+@njit(inline="always")
+def rk4_body(q0, q1, q2, q3, w0, w1, w2, t0, t1, t2, J, Ji, h, n):
+    """``n`` classical RK4 steps of length ``h`` [s] of eqs. (1)-(2) for one body with constant torque,
+    each followed by ``Q <- Q / |Q|``; returns the new ``(q0, q1, q2, q3, w0, w1, w2)``."""
+    hh = 0.5 * h
+    h6 = h / 6.0
+    for _ in range(n):
+        k1 = deriv(q0, q1, q2, q3, w0, w1, w2, t0, t1, t2, J, Ji)
+        k2 = deriv(
+            q0 + hh * k1[0], q1 + hh * k1[1], q2 + hh * k1[2], q3 + hh * k1[3],
+            w0 + hh * k1[4], w1 + hh * k1[5], w2 + hh * k1[6], t0, t1, t2, J, Ji,
+        )  # fmt: skip
+        k3 = deriv(
+            q0 + hh * k2[0], q1 + hh * k2[1], q2 + hh * k2[2], q3 + hh * k2[3],
+            w0 + hh * k2[4], w1 + hh * k2[5], w2 + hh * k2[6], t0, t1, t2, J, Ji,
+        )  # fmt: skip
+        k4 = deriv(
+            q0 + h * k3[0], q1 + h * k3[1], q2 + h * k3[2], q3 + h * k3[3],
+            w0 + h * k3[4], w1 + h * k3[5], w2 + h * k3[6], t0, t1, t2, J, Ji,
+        )  # fmt: skip
+        q0 = q0 + h6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
+        q1 = q1 + h6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
+        q2 = q2 + h6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
+        q3 = q3 + h6 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3])
+        w0 = w0 + h6 * (k1[4] + 2.0 * (k2[4] + k3[4]) + k4[4])
+        w1 = w1 + h6 * (k1[5] + 2.0 * (k2[5] + k3[5]) + k4[5])
+        w2 = w2 + h6 * (k1[6] + 2.0 * (k2[6] + k3[6]) + k4[6])
+        nq = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+        q0, q1, q2, q3 = q0 / nq, q1 / nq, q2 / nq, q3 / nq
+    return q0, q1, q2, q3, w0, w1, w2
+
+
+@njit(inline="always")
+def transition(b, quat, omega, torque, inertia, inertia_inv, dt, substeps, rule, quat_out, omega_out):
+    """The transition stage for copy ``b``: every body over one control period ``dt`` [s] with its
+    torque held (zero-order hold), adaptive substeps per body (:func:`substep_count`).
+
+    Args:
+        quat (B, N, 4), omega (B, N, 3) [rad/s], torque (B, N, 3) [N m]: state and held torque;
+        inertia, inertia_inv (N, 3, 3); rule (4,): :func:`adaptive_rule`'s ``(k, dw, w_fixed^2, c)``.
+    Outputs:
+        quat_out (B, N, 4), omega_out (B, N, 3) for copy ``b``.
+    """
+    h_fixed = dt / substeps
+    for i in range(quat.shape[1]):
+        t0, t1, t2 = torque[b, i, 0], torque[b, i, 1], torque[b, i, 2]
+        w0, w1, w2 = omega[b, i, 0], omega[b, i, 1], omega[b, i, 2]
+        n = substep_count(w0, w1, w2, t0, t1, t2, substeps, rule[0], rule[2], rule[3])
+        h = h_fixed if n == substeps else dt / n
+        s = rk4_body(
+            quat[b, i, 0], quat[b, i, 1], quat[b, i, 2], quat[b, i, 3], w0, w1, w2, t0, t1, t2,
+            inertia[i], inertia_inv[i], h, n,
+        )  # fmt: skip
+        quat_out[b, i, 0], quat_out[b, i, 1], quat_out[b, i, 2], quat_out[b, i, 3] = s[0], s[1], s[2], s[3]
+        omega_out[b, i, 0], omega_out[b, i, 1], omega_out[b, i, 2] = s[4], s[5], s[6]
+
+
+# ------------------------------------------------------------------------------------------------
+# batched array functions (analysis, tests, scripts): loops over the scalar formulas above
+@njit
+def _flat_loop(quat, omega, torque, inertia, inertia_inv, dt, counts, quat_out, omega_out, derivative):
+    """Row ``k`` of the outputs: :func:`deriv` (``derivative``) or ``counts[k]`` RK4 steps over ``dt``."""
+    for k in range(quat.shape[0]):
+        q0, q1, q2, q3 = quat[k, 0], quat[k, 1], quat[k, 2], quat[k, 3]
+        w0, w1, w2, t0, t1, t2 = omega[k, 0], omega[k, 1], omega[k, 2], torque[k, 0], torque[k, 1], torque[k, 2]
+        if derivative:
+            s = deriv(q0, q1, q2, q3, w0, w1, w2, t0, t1, t2, inertia[k], inertia_inv[k])
+        else:
+            n = counts[k]
+            s = rk4_body(q0, q1, q2, q3, w0, w1, w2, t0, t1, t2, inertia[k], inertia_inv[k], dt / n, n)
+        for c in range(4):
+            quat_out[k, c] = s[c]
+        for c in range(3):
+            omega_out[k, c] = s[4 + c]
+
+
+@njit
+def _kinetic_flat(omega, inertia, out):
+    for k in range(omega.shape[0]):
+        out[k] = kinetic_body(omega[k, 0], omega[k, 1], omega[k, 2], inertia[k])
+
+
+@njit
+def _counts_flat(omega, torque, substeps, k_, w_fixed_sq, c, out):
+    for k in range(omega.shape[0]):
+        out[k] = substep_count(
+            omega[k, 0], omega[k, 1], omega[k, 2], torque[k, 0], torque[k, 1], torque[k, 2], substeps, k_, w_fixed_sq, c
+        )
+
+
+def _flat(x: NDArray, lead: tuple[int, ...], width: int) -> NDArray:
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=np.float64), lead + (width,)).reshape(-1, width))
+
+
+def _flat_inertia(inertia: NDArray, lead: tuple[int, ...]) -> NDArray:
+    j = np.asarray(inertia, dtype=np.float64)
+    return np.ascontiguousarray(np.broadcast_to(j, lead + (3, 3)).reshape(-1, 3, 3))
+
+
+def _lead(*arrays: NDArray) -> tuple[int, ...]:
+    return np.broadcast_shapes(*(np.shape(a)[:-1] for a in arrays))
+
+
 def substep_counts(
     omega: NDArray, torque: NDArray, k: float, dw: float, w_fixed_sq: float, c: float, substeps: int
 ) -> NDArray:
-    """RK4 substeps per body, shape ``omega.shape[:-1]``: ``ceil(k r^(5/4))`` for ``r = |w| + c |tau|``
-    (the rate at the start of the period plus what the held torque can add), at least ``substeps``, at
-    most :data:`MAX_SUBSTEPS` (non-finite rates get ``substeps``); ``k, dw, w_fixed_sq, c`` from
-    :func:`adaptive_rule` (``dw`` is implied by ``w_fixed_sq`` and unused here).
-
-    Written out like the numba kernel (``quatsync_env._fast``), so that both pick the same counts.
-    """
-    w0, w1, w2 = omega[..., 0], omega[..., 1], omega[..., 2]
-    wsq = w0 * w0 + w1 * w1 + w2 * w2
-    n = np.full(wsq.shape, substeps, dtype=np.int64)
-    fast = wsq > w_fixed_sq  # False for NaN
-    if fast.any():
-        t = torque[fast]
-        t0, t1, t2 = t[..., 0], t[..., 1], t[..., 2]
-        r = np.sqrt(wsq[fast]) + c * np.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
-        want = k * r * np.sqrt(np.sqrt(r))
-        n[fast] = np.where(want > substeps, np.minimum(np.ceil(want), MAX_SUBSTEPS), substeps).astype(np.int64)
-    return n
+    """:func:`substep_count` per body, shape ``omega.shape[:-1]`` (``dw`` is implied by ``w_fixed_sq``)."""
+    lead = _lead(omega, torque)
+    out = np.empty(int(np.prod(lead)), dtype=np.int64)
+    _counts_flat(_flat(omega, lead, 3), _flat(torque, lead, 3), int(substeps), k, w_fixed_sq, c, out)
+    return out.reshape(lead)
 
 
 def quat_kinematics(quat: NDArray, omega: NDArray) -> NDArray:
-    """Quaternion kinematics, eq. (1): ``dQ/dt = 1/2 Q (x) [omega, 0]``.
-
-    Args:
-        quat: unit quaternions, scalar-last ``[q, eta]``, shape (..., 4).
-        omega: body angular velocity [rad/s], shape (..., 3).
-    Returns:
-        dQ/dt, shape (..., 4): ``(1/2 (eta w + q x w), -1/2 q.w)``.
-    """
-    v, e = quat[..., :3], quat[..., 3:]
-    dv = 0.5 * (e * omega + cross(v, omega))
-    de = -0.5 * np.sum(v * omega, axis=-1, keepdims=True)
-    return np.concatenate((dv, de), axis=-1)
-
-
-def _matvec(m: NDArray, x: NDArray) -> NDArray:
-    """(N, 3, 3) @ (..., N, 3) -> (..., N, 3), written out (faster than matmul on 3-vectors)."""
-    return m[..., 0] * x[..., 0:1] + m[..., 1] * x[..., 1:2] + m[..., 2] * x[..., 2:3]
+    """Quaternion kinematics, eq. (1): ``dQ/dt = 1/2 Q (x) [omega, 0]``, shapes (..., 4), (..., 3) -> (..., 4)."""
+    lead = _lead(quat, omega)
+    eye = np.eye(3)
+    return _derivs(quat, omega, np.zeros(3), eye, eye, lead)[0]
 
 
 def euler_rates(omega: NDArray, torque: NDArray, inertia: NDArray, inertia_inv: NDArray) -> NDArray:
     """Euler's equations, eq. (2): ``dw/dt = J^-1 (-w x J w + tau)``.
 
     Args:
-        omega: body rates [rad/s], shape (..., N, 3).
-        torque: body torque [N m], shape (..., N, 3).
-        inertia: ``J_i`` [kg m^2], shape (N, 3, 3).
-        inertia_inv: ``J_i^-1``, shape (N, 3, 3).
+        omega: body rates [rad/s], shape (..., N, 3); torque [N m], shape (..., N, 3);
+        inertia, inertia_inv: ``J_i`` [kg m^2] and its inverse, shape (N, 3, 3).
     """
-    jw = _matvec(inertia, omega)
-    return _matvec(inertia_inv, torque - cross(omega, jw))
+    lead = _lead(omega, torque)
+    return _derivs(np.array([0.0, 0.0, 0.0, 1.0]), omega, torque, inertia, inertia_inv, lead)[1]
 
 
-def rk4_step(
-    quat: NDArray, omega: NDArray, torque: NDArray, inertia: NDArray, inertia_inv: NDArray, h: float
+def _derivs(quat, omega, torque, inertia, inertia_inv, lead):
+    return _run_flat(quat, omega, torque, inertia, inertia_inv, 0.0, np.int64(1), lead, True)
+
+
+def _run_flat(quat, omega, torque, inertia, inertia_inv, dt, counts, lead, derivative):
+    """:func:`_flat_loop` over arrays of leading shape ``lead``; returns the two outputs reshaped."""
+    K = int(np.prod(lead))
+    q_out, w_out = np.empty((K, 4)), np.empty((K, 3))
+    n = np.ascontiguousarray(np.broadcast_to(np.asarray(counts, dtype=np.int64), lead).reshape(-1))
+    _flat_loop(
+        _flat(quat, lead, 4), _flat(omega, lead, 3), _flat(torque, lead, 3),
+        _flat_inertia(inertia, lead), _flat_inertia(inertia_inv, lead), float(dt), n, q_out, w_out, derivative,
+    )  # fmt: skip
+    return q_out.reshape(lead + (4,)), w_out.reshape(lead + (3,))
+
+
+def integrate_adaptive(
+    quat: NDArray,
+    omega: NDArray,
+    torque: NDArray,
+    inertia: NDArray,
+    inertia_inv: NDArray,
+    dt: float,
+    counts: NDArray,
+    substeps: int | None = None,
 ) -> tuple[NDArray, NDArray]:
-    """One classical RK4 step of eqs. (1)-(2) with constant torque, then ``Q <- Q / |Q|``."""
-    k1q = quat_kinematics(quat, omega)
-    k1w = euler_rates(omega, torque, inertia, inertia_inv)
-    q2, w2 = quat + 0.5 * h * k1q, omega + 0.5 * h * k1w
-    k2q = quat_kinematics(q2, w2)
-    k2w = euler_rates(w2, torque, inertia, inertia_inv)
-    q3, w3 = quat + 0.5 * h * k2q, omega + 0.5 * h * k2w
-    k3q = quat_kinematics(q3, w3)
-    k3w = euler_rates(w3, torque, inertia, inertia_inv)
-    q4, w4 = quat + h * k3q, omega + h * k3w
-    k4q = quat_kinematics(q4, w4)
-    k4w = euler_rates(w4, torque, inertia, inertia_inv)
-    quat_new = quat + (h / 6.0) * (k1q + 2.0 * (k2q + k3q) + k4q)
-    omega_new = omega + (h / 6.0) * (k1w + 2.0 * (k2w + k3w) + k4w)
-    quat_new /= np.linalg.norm(quat_new, axis=-1, keepdims=True)
-    return quat_new, omega_new
+    """Advance eqs. (1)-(2) over ``dt`` [s] with the torque held, ``counts[..., i]`` RK4 substeps for
+    body ``i`` (:func:`rk4_body`). Shapes as :func:`integrate`; returns new arrays."""
+    return _run_flat(quat, omega, torque, inertia, inertia_inv, dt, counts, _lead(quat, omega, torque), False)
 
 
 def integrate(
@@ -161,7 +298,8 @@ def integrate(
     dt: float,
     substeps: int = 1,
 ) -> tuple[NDArray, NDArray]:
-    """Advance eqs. (1)-(2) over one control period ``dt`` [s] with the torque held constant.
+    """Advance eqs. (1)-(2) over one control period ``dt`` [s] with the torque held constant,
+    ``substeps`` fixed RK4 substeps.
 
     Args:
         quat: (..., N, 4) unit quaternions; omega: (..., N, 3) [rad/s]; torque: (..., N, 3) [N m];
@@ -169,43 +307,19 @@ def integrate(
     Returns:
         new ``(quat, omega)``; inputs are not modified.
     """
-    h = dt / substeps
-    for _ in range(substeps):
-        quat, omega = rk4_step(quat, omega, torque, inertia, inertia_inv, h)
-    return quat, omega
+    return integrate_adaptive(quat, omega, torque, inertia, inertia_inv, dt, np.int64(substeps))
 
 
-def integrate_adaptive(
-    quat: NDArray,
-    omega: NDArray,
-    torque: NDArray,
-    inertia: NDArray,
-    inertia_inv: NDArray,
-    dt: float,
-    counts: NDArray,
-    substeps: int,
+def rk4_step(
+    quat: NDArray, omega: NDArray, torque: NDArray, inertia: NDArray, inertia_inv: NDArray, h: float
 ) -> tuple[NDArray, NDArray]:
-    """:func:`integrate` with ``counts[..., i]`` substeps for body ``i`` (see :func:`substep_counts`).
-
-    Bodies with ``substeps`` substeps go through one batched :func:`integrate`; the others, grouped by
-    count, through one call per count. Every operation is elementwise per body, so a body's result
-    does not depend on the others.
-    """
-    quat_new, omega_new = integrate(quat, omega, torque, inertia, inertia_inv, dt, substeps)
-    if not (counts != substeps).any():
-        return quat_new, omega_new
-    lead = quat.shape[:-2]
-    n_agents = quat.shape[-2]
-    agent = np.broadcast_to(np.arange(n_agents), lead + (n_agents,))
-    for n in np.unique(counts[counts != substeps]):
-        sel = counts == n
-        jj = agent[sel]
-        quat_new[sel], omega_new[sel] = integrate(
-            quat[sel], omega[sel], torque[sel], inertia[jj], inertia_inv[jj], dt, int(n)
-        )
-    return quat_new, omega_new
+    """One classical RK4 step of length ``h`` [s] of eqs. (1)-(2) with constant torque, then ``Q <- Q / |Q|``."""
+    return integrate(quat, omega, torque, inertia, inertia_inv, h, 1)
 
 
 def kinetic_energy(omega: NDArray, inertia: NDArray) -> NDArray:
-    """``1/2 w^T J w`` [J] per agent, shape (..., N)."""
-    return 0.5 * np.sum(omega * _matvec(inertia, omega), axis=-1)
+    """``1/2 w^T J w`` [J] per agent (:func:`kinetic_body`), shape (..., N)."""
+    lead = np.shape(omega)[:-1]
+    out = np.empty(int(np.prod(lead)))
+    _kinetic_flat(_flat(omega, lead, 3), _flat_inertia(inertia, lead), out)
+    return out.reshape(lead)

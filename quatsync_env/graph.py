@@ -40,24 +40,42 @@ class NotATreeWarning(UserWarning):
 
 @dataclass(frozen=True, eq=False)
 class Graph:
-    """A validated undirected graph on ``n_agents`` vertices.
+    """A validated graph on ``n_agents`` vertices, undirected (the paper's) or directed.
+
+    Stored as edge and neighbour tables only (memory linear in N + M; no dense matrix is built
+    unless :meth:`incidence_matrix` or :meth:`adjacency_matrix` is called).
 
     Attributes:
         n_agents: number of vertices N.
-        edges: (M, 2) int array of ``(src, dst)`` pairs, in the order given.
-        neighbor_index: (N, D_max) int array, the neighbours of each agent in ascending order,
-            padded with ``-1``.
+        edges: (M, 2) int array of ``(src, dst)`` pairs, in the order given. Directed: ``dst``
+            receives from ``src``.
+        neighbor_index: (N, D_max) int array, the agents each agent receives from (undirected: its
+            neighbours; directed: its in-neighbours) in ascending order, padded with ``-1``.
         neighbor_mask: (N, D_max) float array, 1.0 for a used slot.
+        directed: whether links carry information one way only.
     """
 
     n_agents: int
     edges: NDArray
     neighbor_index: NDArray = field(repr=False)
     neighbor_mask: NDArray = field(repr=False)
+    directed: bool = False
 
     @classmethod
-    def from_edges(cls, n_agents: int, edges: Iterable[Iterable[int]], *, warn_not_tree: bool = True) -> Graph:
-        """Validate and build. Raises ``ValueError`` naming the offending edge or vertex."""
+    def from_edges(
+        cls,
+        n_agents: int,
+        edges: Iterable[Iterable[int]],
+        *,
+        warn_not_tree: bool = True,
+        directed: bool = False,
+        connected: bool = True,
+    ) -> Graph:
+        """Validate and build. Raises ``ValueError`` naming the offending edge or vertex.
+
+        A graph must be connected (directed: weakly, ignoring directions). An undirected graph with a
+        cycle (or a directed one whose links, ignoring directions, have one) warns with
+        :class:`NotATreeWarning` unless ``warn_not_tree=False``."""
         if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) or n_agents < 1:
             raise ValueError(f"n_agents must be a positive integer, got {n_agents!r}")
         n_agents = int(n_agents)
@@ -81,11 +99,11 @@ class Graph:
                     raise ValueError(f"graph edge ({u}, {v}): agent index {x} out of range [0, {n_agents - 1}]")
             if u == v:
                 raise ValueError(f"graph edge ({u}, {v}) is a self-loop")
-            key = frozenset((u, v))
+            key = (u, v) if directed else frozenset((u, v))
             if key in seen:
                 raise ValueError(f"graph edge ({u}, {v}) is a duplicate")
             seen.add(key)
-        if n_agents > 1 and not pairs:
+        if connected and n_agents > 1 and not pairs:
             raise ValueError(f"graph with {n_agents} agents has no edges; it must be connected")
         # connectivity by union-find
         parent = list(range(n_agents))
@@ -99,20 +117,22 @@ class Graph:
         for u, v in pairs:
             parent[find(u)] = find(v)
         roots = {find(x) for x in range(n_agents)}
-        if len(roots) > 1:
+        if connected and len(roots) > 1:
             isolated = sorted(x for x in range(n_agents) if find(x) != find(0))
             raise ValueError(f"graph is not connected: agents {isolated} cannot be reached from agent 0")
-        if warn_not_tree and len(pairs) != n_agents - 1:
+        n_links = len({frozenset(e) for e in pairs})
+        if warn_not_tree and n_links != n_agents - 1:
             warnings.warn(
-                f"graph has {len(pairs)} edges for {n_agents} agents, so it has a cycle: the paper's "
+                f"graph has {n_links} links for {n_agents} agents, so it has a cycle: the paper's "
                 "stability guarantees assume an undirected tree (Assumption 2)",
                 NotATreeWarning,
                 stacklevel=2,
             )
         nbrs: list[list[int]] = [[] for _ in range(n_agents)]
         for u, v in pairs:
-            nbrs[u].append(v)
             nbrs[v].append(u)
+            if not directed:
+                nbrs[u].append(v)
         d_max = max((len(x) for x in nbrs), default=0)
         index = np.full((n_agents, max(d_max, 1)), -1, dtype=np.int64)
         for i, lst in enumerate(nbrs):
@@ -123,7 +143,7 @@ class Graph:
         edge_arr = np.array(pairs, dtype=np.int64).reshape(-1, 2)
         for arr in (edge_arr, index, mask):
             arr.setflags(write=False)
-        return cls(n_agents, edge_arr, index, mask)
+        return cls(n_agents, edge_arr, index, mask, bool(directed))
 
     @property
     def n_edges(self) -> int:
@@ -152,8 +172,25 @@ class Graph:
         """Neighbours of agent ``i`` in slot order (ascending index)."""
         return [int(j) for j in self.neighbor_index[i] if j >= 0]
 
+    def slot_mask_of(self, edges: Iterable[Iterable[int]]) -> NDArray:
+        """(N, D_max) float: 1.0 for the slots whose link is among ``edges`` (a subgraph's edges, in
+        this graph's direction convention), 0.0 otherwise."""
+        up = set()
+        for e in edges:
+            u, v = (int(x) for x in e)
+            up.add((u, v))
+            if not self.directed:
+                up.add((v, u))
+        out = np.zeros(self.neighbor_index.shape)
+        for i, row in enumerate(self.neighbor_index):
+            for k, j in enumerate(row):
+                if j >= 0 and (int(j), i) in up:
+                    out[i, k] = 1.0
+        return out
+
     def incidence_matrix(self) -> NDArray:
-        """Incidence matrix ``H`` (N, M) of eq. (7): +1 at the head (dst), -1 at the tail (src)."""
+        """Incidence matrix ``H`` (N, M) of eq. (7): +1 at the head (dst), -1 at the tail (src).
+        Dense: for analysis of small graphs (the simulator never builds it)."""
         h = np.zeros((self.n_agents, self.n_edges))
         k = np.arange(self.n_edges)
         h[self.dst, k] = 1.0
@@ -203,7 +240,14 @@ def random_tree_edges(n_agents: int, seed: int | np.random.Generator | None = 0)
     return tuple(sorted(edges, key=lambda e: (e[1], e[0])))
 
 
-GRAPH_KINDS = ("default", "paper_tree", "path", "star", "random_tree")
+def ring_edges(n_agents: int) -> tuple[tuple[int, int], ...]:
+    """The cycle ``0 - 1 - ... - (N-1) - 0`` (N >= 3): not a tree, so outside Assumption 2."""
+    if n_agents < 3:
+        raise ValueError(f"graph='ring' needs n_agents >= 3, got {n_agents}")
+    return path_edges(n_agents) + ((0, n_agents - 1),)
+
+
+GRAPH_KINDS = ("default", "paper_tree", "path", "star", "random_tree", "ring")
 
 
 def make_edges(kind: str, n_agents: int, seed: int = 0) -> tuple[tuple[int, int], ...]:
@@ -220,4 +264,6 @@ def make_edges(kind: str, n_agents: int, seed: int = 0) -> tuple[tuple[int, int]
         return star_edges(n_agents)
     if kind == "random_tree":
         return random_tree_edges(n_agents, seed)
+    if kind == "ring":
+        return ring_edges(n_agents)
     raise ValueError(f"unknown graph {kind!r}; expected one of {GRAPH_KINDS} or explicit edges")

@@ -77,15 +77,8 @@ def merge_max_cycles(max_cycles: Any, config: SyncConfig | None, overrides: dict
 
 
 def observation_space_for(sim: Simulator) -> gymnasium.spaces.Box:
-    """Per-agent observation Box: measurements lie in [-1, 1], the rate in +-omega_obs_bound."""
-    low = -np.ones(sim.obs_dim, dtype=np.float32)
-    high = np.ones(sim.obs_dim, dtype=np.float32)
-    lay = sim.layout
-    low[lay.mask], low[lay.leader_flag] = 0.0, 0.0
-    if sim.config.include_angular_velocity:
-        low[lay.omega] = -sim.config.omega_obs_bound
-        high[lay.omega] = sim.config.omega_obs_bound
-    return gymnasium.spaces.Box(low, high, dtype=np.float32)
+    """Per-agent observation Box (:meth:`quatsync_env.layout.ObsLayout.space`)."""
+    return sim.layout.space(sim.config)
 
 
 def per_agent_info(info: dict[str, NDArray], b: int, i: int) -> dict[str, Any]:

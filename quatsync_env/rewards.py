@@ -26,10 +26,14 @@ going from 0.1 deg to 0.01 deg as from 10 deg to 1 deg, and for damping its rate
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
-from .so3 import angle, quat_inv, quat_mul
+from ._jit import njit
+from .dynamics import kinetic_body
+from .so3 import angle, quat_inv, quat_mul, relative_parts
 
 
 def edge_terms(b: NDArray, src: NDArray, dst: NDArray, c: NDArray) -> NDArray:
@@ -62,3 +66,106 @@ def precision_term(attitude_cost: NDArray, eps: float) -> NDArray:
         eps: the cost at which the term saturates (> 0).
     """
     return -np.log10(1.0 + attitude_cost / eps)
+
+
+# ------------------------------------------------------------------------------------------------
+# the reward and metrics stages of the step (quatsync_env.pipeline), for copy b
+
+
+@njit(inline="always")
+def _weighted_sq_diff(x, b, i, y, b2, j, weights):
+    """``sum_l c_l |x[b, i, l] - y[b2, j, l]|^2``."""
+    term = 0.0
+    for l_ in range(weights.shape[0]):
+        d0 = x[b, i, l_, 0] - y[b2, j, l_, 0]
+        d1 = x[b, i, l_, 1] - y[b2, j, l_, 1]
+        d2 = x[b, i, l_, 2] - y[b2, j, l_, 2]
+        term += (d0 * d0 + d1 * d1 + d2 * d2) * weights[l_]
+    return term
+
+
+@njit(inline="always")
+def reward_stage(b, exact, ref_b, omega, torque_ctrl, inertia, nbr_index, weights, k, shared, leader_follower, out):
+    """The reward stage for copy ``b`` (module docstring): ``out[0..4, b, :]`` = reward and its
+    attitude, leader, kinetic and effort terms (B, N each).
+
+    Args:
+        exact (B, N, m, 3): exact measurements (eq. 3); ref_b (B, 1, m, 3): the leader's ``b_d`` (eq. 4);
+        omega (B, N, 3) after the step; torque_ctrl (B, N, 3): the commanded torque (disturbances excluded);
+        nbr_index (N, D) int64 (-1 padded); weights (m,) the ``c_l``; k (4,): ``-dt`` times the weights
+        ``w_attitude, w_leader, w_kinetic, w_effort``.
+    """
+    N = exact.shape[1]
+    total = 0.0
+    for i in range(N):
+        # half of each link's term sum_l c_l |b_i - b_j|^2, added slot by slot in neighbour order
+        att = 0.0
+        for s in range(nbr_index.shape[1]):
+            j = nbr_index[i, s]
+            if j >= 0:
+                att += 0.5 * _weighted_sq_diff(exact, b, i, exact, b, j, weights)
+        lead = 0.0
+        if leader_follower and i == 0:
+            lead = _weighted_sq_diff(exact, b, 0, ref_b, b, 0, weights)
+        t0, t1, t2 = torque_ctrl[b, i, 0], torque_ctrl[b, i, 1], torque_ctrl[b, i, 2]
+        ra, rl = k[0] * att, k[1] * lead
+        rk = k[2] * kinetic_body(omega[b, i, 0], omega[b, i, 1], omega[b, i, 2], inertia[i])
+        re = k[3] * (t0 * t0 + t1 * t1 + t2 * t2)
+        out[1, b, i], out[2, b, i], out[3, b, i], out[4, b, i] = ra, rl, rk, re
+        r = ra + rl + rk + re
+        out[0, b, i] = r
+        total += r
+    if shared:
+        mean = total / N
+        for i in range(N):
+            out[0, b, i] = mean
+
+
+@njit(inline="always")
+def _keep_larger_angle(y_best, x_best, y, x, first):
+    """Keep the pair ``(y, x)`` of larger ``atan2(y, x)`` (y, x >= 0) without calling atan2; NaN, once
+    seen, is kept (as ``np.max``)."""
+    if first or y != y or x != x:
+        return y, x
+    if y_best != y_best or x_best != x_best:
+        return y_best, x_best
+    if y * x_best > y_best * x:
+        return y, x
+    return y_best, x_best
+
+
+@njit(inline="always")
+def metrics_stage(b, quat, omega, edges, quat_d, leader_follower, out):
+    """The metrics stage for copy ``b``: ``out[:, b]`` = max edge angle [deg] (0 without edges), max
+    ``|omega_i|`` [rad/s] (NaN once any is NaN), and in leader-follower mode the leader's angle to
+    ``Q_d`` and the largest angle to ``Q_d`` [deg]. Returns the max rate."""
+    deg = 180.0 / math.pi
+    y_best, x_best = 0.0, 1.0
+    for e in range(edges.shape[0]):
+        u, v = edges[e, 0], edges[e, 1]
+        y, x = relative_parts(
+            quat[b, u, 0], quat[b, u, 1], quat[b, u, 2], quat[b, u, 3],
+            quat[b, v, 0], quat[b, v, 1], quat[b, v, 2], quat[b, v, 3],
+        )  # fmt: skip
+        y_best, x_best = _keep_larger_angle(y_best, x_best, y, x, e == 0)
+    out[0, b] = 2.0 * math.atan2(y_best, x_best) * deg if edges.shape[0] > 0 else 0.0
+    max_w = 0.0
+    for i in range(quat.shape[1]):
+        nw = math.sqrt(
+            omega[b, i, 0] * omega[b, i, 0] + omega[b, i, 1] * omega[b, i, 1] + omega[b, i, 2] * omega[b, i, 2]
+        )
+        if i == 0 or nw != nw:
+            max_w = nw
+        elif max_w == max_w and nw > max_w:
+            max_w = nw
+    out[1, b] = max_w
+    if leader_follower:
+        p0, p1, p2, p3 = quat_d[b, 0], quat_d[b, 1], quat_d[b, 2], quat_d[b, 3]
+        y_best, x_best = 0.0, 1.0
+        for i in range(quat.shape[1]):
+            y, x = relative_parts(p0, p1, p2, p3, quat[b, i, 0], quat[b, i, 1], quat[b, i, 2], quat[b, i, 3])
+            if i == 0:
+                out[2, b] = 2.0 * math.atan2(y, x) * deg
+            y_best, x_best = _keep_larger_angle(y_best, x_best, y, x, i == 0)
+        out[3, b] = 2.0 * math.atan2(y_best, x_best) * deg
+    return max_w

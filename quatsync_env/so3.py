@@ -10,8 +10,12 @@ Cross products are written out by hand: ``np.cross`` is several times slower on 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
+
+from ._jit import njit
 
 IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
 
@@ -99,6 +103,34 @@ def rotate_inv(q: NDArray, a: NDArray) -> NDArray:
     return (e * e - np.sum(v * v, axis=-1, keepdims=True)) * a + 2.0 * (
         np.sum(v * a, axis=-1, keepdims=True) * v - e * cross(v, a)
     )
+
+
+@njit(inline="always")
+def rotate_inv_scalar(q0, q1, q2, q3, x0, x1, x2):
+    """:func:`rotate_inv` for one quaternion and one vector (the compiled stages' form, eq. 3)."""
+    d = q3 * q3 - (q0 * q0 + q1 * q1 + q2 * q2)
+    vx = q0 * x0 + q1 * x1 + q2 * x2
+    y0 = d * x0 + 2.0 * (vx * q0 - q3 * (q1 * x2 - q2 * x1))
+    y1 = d * x1 + 2.0 * (vx * q1 - q3 * (q2 * x0 - q0 * x2))
+    y2 = d * x2 + 2.0 * (vx * q2 - q3 * (q0 * x1 - q1 * x0))
+    return y0, y1, y2
+
+
+@njit(inline="always")
+def mul_scalar(a0, a1, a2, a3, b0, b1, b2, b3):
+    """:func:`quat_mul` ``Q_a (x) Q_b`` for one pair (the compiled stages' form)."""
+    v0 = a3 * b0 + b3 * a0 + (a1 * b2 - a2 * b1)
+    v1 = a3 * b1 + b3 * a1 + (a2 * b0 - a0 * b2)
+    v2 = a3 * b2 + b3 * a2 + (a0 * b1 - a1 * b0)
+    return v0, v1, v2, a3 * b3 - (a0 * b0 + a1 * b1 + a2 * b2)
+
+
+@njit(inline="always")
+def relative_parts(a0, a1, a2, a3, b0, b1, b2, b3):
+    """``(|v|, |eta|)`` of ``Q_a (x) Q_b^-1``: :func:`relative_angle` is ``2 atan2(|v|, |eta|)``,
+    increasing in ``|v| / |eta|``, so a maximum over pairs needs a single ``atan2``."""
+    v0, v1, v2, s = mul_scalar(a0, a1, a2, a3, -b0, -b1, -b2, b3)
+    return math.sqrt(v0 * v0 + v1 * v1 + v2 * v2), abs(s)
 
 
 def exp_map(v: NDArray) -> NDArray:

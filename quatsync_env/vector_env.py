@@ -34,7 +34,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
-from . import _fast
+from . import pipeline
 from .config import SyncConfig
 from .core import TERMINATION_REASON, ResetNeededError
 from .front_end import check_state_dtype, global_state
@@ -45,10 +45,10 @@ AUTORESET_MODES = tuple(m.value for m in AutoresetMode)
 
 # rows of the fused kernel's (K, B, N) per-agent output (``reward`` is a view of its A_REWARD row)
 _KERNEL_TERMS = {
-    "reward_attitude": _fast.A_ATT,
-    "reward_leader": _fast.A_LEAD,
-    "reward_kinetic": _fast.A_KIN,
-    "reward_effort": _fast.A_EFF,
+    "reward_attitude": pipeline.A_ATT,
+    "reward_leader": pipeline.A_LEAD,
+    "reward_kinetic": pipeline.A_KIN,
+    "reward_effort": pipeline.A_EFF,
 }
 
 

@@ -15,7 +15,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import quatsync_env as qs
-from quatsync_env import _fast
 
 PAPER_J = np.diag([0.021, 0.018, 0.032])
 
@@ -71,9 +70,9 @@ def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
 
 
-# Simulator.step has a plain numpy path (the reference) and a fused numba kernel (the default when
-# numba imports); tests of the step's outputs run on both.
-BACKENDS = ["numpy"] + (["numba"] if _fast.AVAILABLE else [])
+# Simulator.step has one implementation (quatsync_env.pipeline); tests/test_pipeline.py checks it
+# against an independent numpy oracle and as plain Python (NUMBA_DISABLE_JIT=1).
+BACKENDS = ["auto"]
 
 
 @pytest.fixture(params=BACKENDS)

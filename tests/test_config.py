@@ -76,7 +76,7 @@ def test_frozen_and_read_only():
         (dict(init_omega=np.zeros((10, 2))), r"init_omega must have shape \(10, 3\)"),
         (dict(quat_d=(0, 0, 0, 2.0)), "quat_d must hold unit quaternions"),
         (dict(aux_quat0=np.zeros((10, 4))), "aux_quat0 must hold unit quaternions"),
-        (dict(graph="ring"), "unknown graph 'ring'"),
+        (dict(graph="wheel"), "unknown graph 'wheel'"),
         (dict(controller_gains=3), "controller_gains must be a mapping"),
     ],
 )

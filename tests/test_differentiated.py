@@ -20,7 +20,7 @@ def test_least_squares_rate_is_exact_for_exact_derivatives(rng):
     np.testing.assert_allclose(omega_from_vector_rates(b, d), w, rtol=1e-10, atol=1e-12)
 
 
-@pytest.mark.parametrize("backend", ["numpy", "numba"])
+@pytest.mark.parametrize("backend", ["auto"])
 def test_estimate_from_the_frame_difference_is_first_order_in_dt(backend, rng):
     """The controller's omega_hat after one period equals the true rate to O(dt): the error halves with dt."""
     errs = []

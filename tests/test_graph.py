@@ -58,8 +58,11 @@ def test_generators():
     assert g.make_edges("star", 3) == g.star_edges(3)
     with pytest.raises(ValueError, match="paper_tree.*10 agents.*n_agents=6"):
         g.make_edges("paper_tree", 6)
-    with pytest.raises(ValueError, match="unknown graph 'ring'"):
-        g.make_edges("ring", 6)
+    assert g.make_edges("ring", 4) == ((0, 1), (1, 2), (2, 3), (0, 3))
+    with pytest.raises(ValueError, match="ring.*n_agents >= 3"):
+        g.make_edges("ring", 2)
+    with pytest.raises(ValueError, match="unknown graph 'wheel'"):
+        g.make_edges("wheel", 4)
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 5, 10, 31])

@@ -200,7 +200,7 @@ def test_parallel_env_infos_hold_every_term_and_metric():
     assert infos["agent_0"]["reward_leader"] < 0 and infos["agent_1"]["reward_leader"] == 0.0
 
 
-@pytest.mark.parametrize("backend", ["numpy", "numba"])
+@pytest.mark.parametrize("backend", ["auto"])
 @pytest.mark.parametrize("shared", [False, True])
 def test_precision_term_is_the_log_of_the_attitude_cost_and_off_by_default(backend, shared):
     from quatsync_env.rewards import precision_term

@@ -126,7 +126,7 @@ def test_gym_env_terminates_and_refuses_to_step_past_the_end() -> None:
         env.step(np.zeros(6, dtype=np.float32))
 
 
-@pytest.mark.parametrize("backend", ["numba", "numpy"])
+@pytest.mark.parametrize("backend", ["auto"])
 def test_terminated_copy_coasts_torque_free_until_reset(backend: str) -> None:
     cfg = SyncConfig(n_agents=2, graph="path", max_rate=20.0)
     sim = Simulator(cfg, n_envs=2, backend=backend)
@@ -191,27 +191,3 @@ def test_sb3_adapter_marks_termination_without_time_limit() -> None:
     for bad in (1.5, "7", True, -1):
         with pytest.raises(ValueError, match="seed"):
             venv.seed(bad)
-
-
-@pytest.mark.parametrize(
-    "overrides", [{}, {"substeps": 3}, {"max_rate": 50.0, "inertia": INERTIAS[[0, 1, 2] * 3 + [0]]}]
-)
-def test_adaptive_steps_bit_identical_on_both_backends(overrides) -> None:
-    """At up to about 60 rad/s, where most bodies take adaptive substeps (and some copies terminate when
-    max_rate is 50), the numba kernel and the numpy path give the same state bit for bit."""
-    cfg = SyncConfig(**overrides)
-    sims = [Simulator(cfg, 8, backend=b) for b in ("numpy", "numba")]
-    rng = np.random.default_rng(3)
-    omega = rng.uniform(-25.0, 25.0, (8, 10, 3))
-    for s in sims:
-        s.reset(seed=1)
-        s.set_state(omega=omega)
-    for _ in range(30):
-        act = rng.uniform(-0.3, 1.2, (8, 10, 3))  # mostly spinning up, some entries clipped
-        for s in sims:
-            s.step(act)
-        np.testing.assert_array_equal(sims[0].quat, sims[1].quat)
-        np.testing.assert_array_equal(sims[0].omega, sims[1].omega)
-        np.testing.assert_array_equal(sims[0].terminated, sims[1].terminated)
-    if "max_rate" in overrides:
-        assert sims[0].terminated.any()
