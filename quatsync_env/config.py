@@ -357,15 +357,18 @@ class SyncConfig:
             j = np.broadcast_to(j, (n, 3, 3))
         if j.shape != (n, 3, 3):
             raise ValueError(f"inertia must have shape (3, 3) or ({n}, 3, 3), got {j.shape}")
-        for i in range(n):
-            # relative tolerance: an inertia of 1e-12 kg m^2 may not be asymmetric by 1e-12
-            if not np.allclose(j[i], j[i].T, rtol=0, atol=1e-12 * np.abs(j[i]).max()):
-                raise ValueError(f"inertia of agent {i} is not symmetric: {j[i].tolist()}")
-            ev = np.linalg.eigvalsh(j[i])
-            if ev.min() <= 0:
-                raise ValueError(
-                    f"inertia of agent {i} is not positive definite (eigenvalues {ev.tolist()}): {j[i].tolist()}"
-                )
+        # all agents at once (vectorised: 10^6 agents validate in a second); the first bad one is named
+        # relative tolerance: an inertia of 1e-12 kg m^2 may not be asymmetric by 1e-12
+        asym = np.abs(j - np.swapaxes(j, -1, -2)).max(axis=(-2, -1)) > 1e-12 * np.abs(j).max(axis=(-2, -1))
+        if asym.any():
+            i = int(np.argmax(asym))
+            raise ValueError(f"inertia of agent {i} is not symmetric: {j[i].tolist()}")
+        evs = np.linalg.eigvalsh(j)
+        if not (evs.min(axis=-1) > 0).all():
+            i = int(np.argmax(~(evs.min(axis=-1) > 0)))
+            raise ValueError(
+                f"inertia of agent {i} is not positive definite (eigenvalues {evs[i].tolist()}): {j[i].tolist()}"
+            )
         j = 0.5 * (j + np.swapaxes(j, -1, -2))  # exactly symmetric (rounding-level asymmetry removed)
         set_(self, "inertia", _readonly(j))
         rule = dynamics.adaptive_rule(j, self.dt, self.max_torque, self.substeps)
