@@ -7,7 +7,7 @@ children below, no crossing edges) and each triad is the orthographic projection
 ``R_i e_k`` seen from a fixed camera (azimuth -60 deg, elevation 20 deg; inertial z is up on screen),
 axes pointing towards the camera drawn thicker. The static part (edges, labels) is drawn once and
 each frame only redraws the triads and the title onto a saved background (blitting), so a frame
-costs a few milliseconds (``python -m quatsync_env.benchmark --render``).
+costs a few milliseconds (the ``record a 40 s episode`` row of ``python -m benchmarks.benchmark``).
 
 Two targets: an off-screen Agg canvas (``rgb_array``) and, for ``human``, a pyplot window, which
 needs an interactive matplotlib backend (TkAgg, QtAgg, ...); with a non-interactive one (``agg``,

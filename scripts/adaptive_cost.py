@@ -4,7 +4,7 @@ Default scenario, 64 copies x 10 agents, torque-free bodies all spinning at one 
 raised to 2000 rad/s so that none terminates), numba path: agent-steps per CPU second, the mean
 substeps per body and control period, and the ratio to the rate of an ordinary episode (0.15 rad/s),
 all measured in one run (best of 5 windows each). Then the rates the standard benchmark's workload
-(``quatsync_env.benchmark``: a zero-mean pool of 64 random full-scale actions, cycled) reaches over
+(``benchmarks/benchmark.py``: a zero-mean pool of 64 random full-scale actions, cycled) reaches over
 one default episode of 64 copies, and the share of its agent-steps that need more than one substep.
 """
 
@@ -57,12 +57,12 @@ def main() -> None:
 
 
 def benchmark_workload() -> None:
-    from quatsync_env.benchmark import _antithetic
+    from benchmarks.benchmark import antithetic_pool
 
     cfg = SyncConfig()
     sim = Simulator(cfg, n_envs=64)
     sim.reset(seed=0)
-    pool = _antithetic(np.random.default_rng(2), (64, cfg.n_agents, 3), 64)
+    pool = antithetic_pool(np.random.default_rng(2), (64, cfg.n_agents, 3), 64)
     more, peaks = [], []
     for k in range(cfg.horizon):
         torque = cfg.max_torque * pool[k % len(pool)]

@@ -4,7 +4,7 @@ Every output of ``Simulator.step`` (state, observations, rewards, reward terms, 
 counts, truncation) must agree to 1e-12 between ``backend="numba"`` and ``backend="numpy"`` over
 many steps, in both modes, with and without the rate in the observation, on several graphs; the
 front ends' optimised glue (ParallelEnv dicts, Gymnasium env) must return what the plain path
-gives. No timing is asserted here: speed is measured by ``python -m quatsync_env.benchmark``.
+gives. No timing is asserted here: speed is measured by ``python -m benchmarks.benchmark``.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import warnings
 import numpy as np
 import pytest
 
-from quatsync_env import _fast, benchmark, dynamics
+from quatsync_env import _fast, dynamics
 from quatsync_env.config import SyncConfig
 from quatsync_env.core import Simulator
 from quatsync_env.gym_env import QuatSyncEnv
@@ -256,18 +256,3 @@ def test_gym_env_matches_plain_path() -> None:
         assert list(i1) == list(i0)
         for k, v in i0.items():
             assert type(i1[k]) is type(v) and abs(i1[k] - v) <= TOL, k
-
-
-@pytest.mark.slow
-def test_benchmark_runs_and_reports_every_row() -> None:
-    """A tiny-budget run of the benchmark: every row is measured (no timing is asserted)."""
-    res = benchmark.run(budget=0.005, repeats=1, with_compile=False, with_plain=False, record_seconds=0.4)
-    assert res["parallel_env_steps_per_s"] > 0 and res["gym_env_steps_per_s"] > 0
-    assert res["vector_env_b64_agent_steps_per_s"] > 0 and res["ratios"]["vector_env_vs_core_b64"] > 0
-    assert res["record_episode"]["frames"] == 10 and res["record_episode"]["cpu_s"] > 0  # 0.4 s at 25 fps
-    for key in ("B1_N10", "B64_N10", "B1024_N10", "B100_N100", "B10_N1000"):
-        assert res["core"][key]["agent_steps_per_s"] > 0
-    assert res["memory_b4096_mb_tracemalloc"] > 0
-    md = benchmark.to_markdown(res)
-    assert "| core Simulator" in md and "nproc" in md and "parallel_env env-steps/s / MPE2" in md
-    assert "native Gymnasium vector env / bare core" in md and "record a 0.4 s episode at 25 fps" in md
