@@ -35,6 +35,7 @@ def main() -> None:
     from baselines import VelocityFreeController
     from quatsync_env.core import Simulator
     from train import common, ppo
+    from train.policy import LoadedPolicy
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--run", help="a train.ppo run folder (default: train a tiny one)")
@@ -59,7 +60,7 @@ def main() -> None:
     zeros = np.zeros((B, N, 3))
     rows = {"simulator step": per_agent_step(lambda: sim.step(zeros), B * N)}
     rows["paper's controller act_batch"] = per_agent_step(lambda: ctrl.act_batch(obs), B * N)
-    pol = common.LoadedPolicy(run, which="final", n_envs=B, torch_threads=1)
+    pol = LoadedPolicy(run, which="final", n_envs=B, torch_threads=1)
     rows["LoadedPolicy.act_batch, 1 torch thread"] = per_agent_step(lambda: pol.act_batch(obs), B * N)
     torch.set_num_threads(default_threads)
     rows[f"LoadedPolicy.act_batch, {default_threads} torch threads"] = per_agent_step(lambda: pol.act_batch(obs), B * N)

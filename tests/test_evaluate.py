@@ -128,3 +128,39 @@ def test_rollout_matches_the_simulator_metrics():
         res["error_deg"][:, -1], np.maximum(info["max_edge_angle_deg"], info["max_angle_to_ref_deg"])
     )
     assert res["saturation"].tolist() == [0.0, 0.0, 0.0]
+
+
+class _Constant:
+    """A policy with a fixed action, optionally declaring its own bound (a learned policy's action_scale)."""
+
+    def __init__(self, value: float, bound: float | None = None):
+        self.value = value
+        if bound is not None:
+            self.action_bound = bound
+
+    def reset(self, env_indices=None):
+        pass
+
+    def act_batch(self, obs):
+        return np.full(obs.shape[:2] + (3,), self.value)
+
+
+def test_saturation_counts_at_the_policys_own_bound():
+    """A policy trained with action_scale 0.5 saturates at |a| = 0.5 (not 1: it never gets there)."""
+    from quatsync_env import SyncConfig
+
+    cfg = SyncConfig(n_agents=3, graph="path", max_steps=5)
+    assert ev.rollout(_Constant(0.5, bound=0.5), cfg, 2)["saturation"].tolist() == [1.0, 1.0]
+    assert ev.rollout(_Constant(0.5), cfg, 2)["saturation"].tolist() == [0.0, 0.0]
+    assert ev.rollout(_Constant(-1.0), cfg, 2)["saturation"].tolist() == [1.0, 1.0]
+    with pytest.raises(ValueError, match="action_bound"):
+        ev.rollout(_Constant(0.5, bound=0.0), cfg, 2)
+
+
+def test_settle_from_last_is_the_settling_rule():
+    """The one settling rule, given the last sample not below (-1: none): the next sample's time, inf if none."""
+    t = np.array([0.0, 0.5, 1.0, 1.5])
+    np.testing.assert_array_equal(ev.settle_from_last(np.array([-1, 0, 2, 3]), 4, t), [0.0, 0.5, 1.5, np.inf])
+    assert float(ev.settle_from_last(2, 4, 0.5)) == 1.5 and float(ev.settle_from_last(3, 4, 0.5)) == np.inf
+    series = np.array([[2.0, 0.5, 2.0, 0.5], [0.5, 0.5, 0.5, 0.5], [0.5, np.nan, 0.5, 0.5], [0.5, 0.5, 0.5, 1.0]])
+    np.testing.assert_array_equal(ev.settle_time(series, t, 1.0), [1.5, 0.0, 1.0, np.inf])

@@ -147,3 +147,17 @@ def test_tracker_closes_terminated_episodes():
     assert len(eps) == 1 and eps[0]["saturation"] == 1.0  # every torque component of copy 0 at the bound
     assert np.isfinite(eps[0]["final_error_deg"])
     assert tracker._steps.tolist() == [0, steps]  # copy 0 starts over, copy 1 runs on
+
+
+def test_tracker_counts_saturation_at_the_envs_action_scale():
+    """With action_scale 0.5 the simulator gets |a| <= 0.5; full-scale policy actions are saturated."""
+    venv = QuatSyncVecEnv(SyncConfig(n_agents=2, graph="path", max_steps=4), n_copies=1, seed=0, action_scale=0.5)
+    tracker = attach_tracker(venv)
+    assert tracker.action_bound == 0.5
+    venv.reset()
+    act = np.ones((2, 3), dtype=np.float32)
+    act[1] = 0.25  # agent 1 below the bound
+    for _ in range(4):
+        venv.step(act)
+    (ep,) = tracker.pop_finished()
+    assert ep["saturation"] == 0.5

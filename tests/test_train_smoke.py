@@ -9,6 +9,7 @@ import pytest
 from stable_baselines3 import PPO
 
 from train import common, compare, ppo, sac
+from train.policy import LoadedPolicy
 
 OV = ["--override", "n_agents=4", "max_steps=30"]
 TINY_PPO = [
@@ -94,7 +95,7 @@ def test_saved_model_reloads_and_acts_identically(ppo_run):
         cfg, 2, 99, 3, True, True, 0.99, training=False, vecnormalize_path=ppo_run / "vecnormalize.pkl", frame_diff=True
     )
     model = PPO.load(str(ppo_run / "final_model.zip"), device="cpu")
-    pol = common.LoadedPolicy(ppo_run, which="final", n_envs=2)
+    pol = LoadedPolicy(ppo_run, which="final", n_envs=2)
     assert pol.frame_stack == 3 and pol.frame_diff and pol.obs_rms is not None
     base = env.unwrapped if hasattr(env, "unwrapped") else env
     while hasattr(base, "venv"):
@@ -206,7 +207,7 @@ def test_recurrent_ppo_tiny(tmp_path):
             str(tmp_path / "lstm"),
         ]
     )
-    pol = common.LoadedPolicy(run, n_envs=2)
+    pol = LoadedPolicy(run, n_envs=2)
     assert pol.recurrent
     obs = np.zeros((2, 4, pol.obs_dim))
     a1 = pol.act_batch(obs)
@@ -252,7 +253,7 @@ def test_error_scaled_model_reloads_and_applies_the_same_torques(es_run):
     assert es.gain == 0.3
     env = common.build_env(cfg, 2, 99, 1, False, False, 0.99, training=False, frame_diff=True, error_scaling=es)
     model = PPO.load(str(es_run / "final_model.zip"), device="cpu")
-    pol = common.LoadedPolicy(es_run, which="final", n_envs=2)
+    pol = LoadedPolicy(es_run, which="final", n_envs=2)
     base = env.unwrapped
     obs = env.reset()
     pol.reset()
@@ -305,7 +306,7 @@ def test_residual_model_drives_the_same_trajectory_as_its_training_stack(tmp_pat
         residual="paper",
     )
     model = PPO.load(str(run / "final_model.zip"), device="cpu")
-    pol = common.LoadedPolicy(run, which="final", n_envs=2)
+    pol = LoadedPolicy(run, which="final", n_envs=2)
     sim = Simulator(cfg, 2)
     obs_ref = env.reset()
     obs = sim.reset(seed=5)
@@ -345,11 +346,11 @@ def test_pretrain_clones_the_expert_and_keeps_the_clone(tmp_path, capsys):
             str(tmp_path / "bc"),
         ]
     )
-    pol = common.LoadedPolicy(run, which="pretrained", n_envs=2)
+    pol = LoadedPolicy(run, which="pretrained", n_envs=2)
     assert pol.model_path.name == "pretrained_model.zip"
     assert np.all(np.abs(pol.act_batch(np.zeros((2, 4, pol.obs_dim)))) <= 1)
     with pytest.raises(ValueError, match="no pretrained_model.zip"):
-        common.LoadedPolicy(_no_pretrain_run(tmp_path), which="pretrained")
+        LoadedPolicy(_no_pretrain_run(tmp_path), which="pretrained")
     for bad, msg in (
         (["--pretrain", "diff"], "needs --error-scaling"),
         (["--error-scaling", "--pretrain", "expert"], "--pretrain 'expert': must be one of"),
@@ -453,3 +454,55 @@ def test_integer_flags_take_scientific_notation_and_scenarios_are_listed(capsys)
     with pytest.raises(SystemExit):
         common.parse_args(ppo.Args, ["--help"], "x")
     assert "default_leader_follower" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("run_name", ["ppo_run", "es_run"])
+def test_loaded_policy_features_are_the_training_stacks(run_name, request):
+    """Per step, LoadedPolicy's policy input equals (bit for bit) what the training wrapper stack
+    (frame difference, error scaling, frame stack, frozen VecNormalize) makes of the same observations,
+    across an episode boundary (a per-copy reset for one run, a full reset for the other)."""
+    run = request.getfixturevalue(run_name)
+    meta = common.read_config_json(run)
+    args = meta["args"]
+    cfg = common.SyncConfig.from_dict(meta["sync_config"])
+    vn = run / "vecnormalize.pkl"
+    env = common.build_env(
+        cfg,
+        2,
+        99,
+        args["frame_stack"],
+        False,
+        False,
+        0.99,
+        training=False,
+        vecnormalize_path=vn if vn.is_file() else None,
+        frame_diff=args["frame_diff"],
+        error_scaling=common.error_scaling_of(args),
+    )
+    pol = LoadedPolicy(run, which="final", n_envs=2)
+    sim = env.unwrapped.sim if hasattr(env.unwrapped, "sim") else env.venv.unwrapped.sim
+    rng = np.random.default_rng(0)
+    obs = env.reset()
+    pol.reset()
+    for _ in range(cfg.horizon + 3):
+        pol.act_batch(sim.obs)
+        assert pol.last_features.dtype == obs.dtype and np.array_equal(pol.last_features, obs)
+        obs, _, done, _ = env.step(rng.uniform(-1, 1, (env.num_envs, 3)).astype(np.float32))
+        if done[0]:
+            pol.reset(np.arange(2)) if run_name == "ppo_run" else pol.reset()
+
+
+def test_loaded_policy_action_bound_is_the_runs_action_scale(ppo_run, tmp_path):
+    """A run trained with action_scale 0.5 outputs at most 0.5, and that is the bound its saturation counts at."""
+    import shutil
+
+    run = tmp_path / "scaled"
+    shutil.copytree(ppo_run, run)
+    meta = json.loads((run / "config.json").read_text())
+    meta["args"]["action_scale"] = 0.5
+    (run / "config.json").write_text(json.dumps(meta))
+    pol = LoadedPolicy(run, which="final", n_envs=2)
+    full = LoadedPolicy(ppo_run, which="final", n_envs=2)
+    assert pol.action_bound == 0.5 and full.action_bound == 1.0
+    obs = np.random.default_rng(1).normal(size=(2, 4, pol.obs_dim))
+    np.testing.assert_array_equal(pol.act_batch(obs), 0.5 * full.act_batch(obs))

@@ -28,14 +28,10 @@ import zipfile
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-from numpy.typing import NDArray
-
 from quatsync_env.config import SyncConfig
 from quatsync_env.scenarios import SCENARIOS, make_scenario
 
 from .atomic import write_atomic
-from .features import error_scaled, scaled_action
 
 # ----------------------------------------------------------------------------------------------
 # Args dataclass -> argparse
@@ -153,6 +149,18 @@ def make_config(scenario: str, overrides: list[str] | dict[str, Any] | None = No
         raise ValueError(f"unknown scenario {scenario!r}; expected one of {sorted(SCENARIOS)}")
     ov = parse_overrides(overrides) if isinstance(overrides, list) else dict(overrides or {})
     return make_scenario(scenario, **ov)
+
+
+MAX_SUBSTEP_S = 0.01
+"""The longest RK4 substep [s] the comparisons at another control period use (the paper's step)."""
+
+
+def substeps_for(dt: float, max_substep: float = MAX_SUBSTEP_S) -> int:
+    """The fewest RK4 substeps per control period ``dt`` that keep each substep ``dt / n <= max_substep``
+    (``dt = 0.025`` gives 3 substeps of 0.0083 s; a ratio within 1e-9 of an integer counts as that integer)."""
+    if not (dt > 0 and max_substep > 0):
+        raise ValueError(f"dt and max_substep must be positive, got {dt!r}, {max_substep!r}")
+    return max(1, math.ceil(dt / max_substep - 1e-9))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -280,27 +288,6 @@ def checkpoint_problem(path: str | os.PathLike) -> str | None:
 
 
 # ----------------------------------------------------------------------------------------------
-# frame difference (shared by VecFrameDelta, LoadedPolicy and the RLlib env)
-
-
-def frame_delta_space(space: Any, dt: float) -> Any:
-    """The Box of ``[o_t, (o_t - o_{t-1}) / dt]`` for observations in ``space`` (a Box)."""
-    import gymnasium
-
-    if not dt > 0:
-        raise ValueError(f"dt must be positive, got {dt!r}")
-    span = (space.high - space.low) / dt
-    low = np.concatenate((space.low, -span)).astype(np.float32)
-    high = np.concatenate((space.high, span)).astype(np.float32)
-    return gymnasium.spaces.Box(low, high, dtype=np.float32)
-
-
-def with_frame_delta(obs: NDArray, prev: NDArray, dt: float) -> NDArray:
-    """``[o_t, (o_t - o_{t-1}) / dt]`` along the last axis, float32 (``prev = obs`` gives a zero delta)."""
-    return np.concatenate((obs, (obs - prev) / np.float32(dt)), axis=-1).astype(np.float32)
-
-
-# ----------------------------------------------------------------------------------------------
 # env stacks
 
 
@@ -412,175 +399,6 @@ def build_env(
             clip_obs=10.0,
         )
     return env
-
-
-# ----------------------------------------------------------------------------------------------
-# loading a trained policy for batched evaluation
-
-
-class LoadedPolicy:
-    """A trained SB3 policy from a run folder, acting on raw simulator observations (B, N, obs_dim).
-
-    Applies the run's frame stack and observation normalisation (frozen VecNormalize statistics)
-    exactly as ``VecFrameStack`` + ``VecNormalize`` do (zeros before the first frame), and carries
-    the LSTM state of a recurrent policy, and the run's error scaling (:mod:`train.features`).
-    Deterministic actions (the Gaussian mean, clipped to [-1, 1]).
-
-    ``torch_threads`` (default 1) is applied with :func:`set_torch_threads`, which also flushes
-    subnormals (None leaves torch's settings alone).
-    """
-
-    def __init__(
-        self,
-        run_dir: str | os.PathLike,
-        which: str = "best",
-        n_envs: int = 1,
-        device: str = "cpu",
-        n_agents: int | None = None,
-        torch_threads: int | None = 1,
-    ):
-        self.run_dir = Path(run_dir)
-        if torch_threads is not None:
-            # one thread: a small MLP on a few hundred rows is fastest so, and on a loaded 2-core machine
-            # torch's default (one thread per core) made each linear/tanh call 10-20x slower (spinning threads)
-            set_torch_threads(int(torch_threads))
-        meta = read_config_json(self.run_dir)
-        self.meta = meta
-        self.algo = meta["algo"]
-        args = meta["args"]
-        self.frame_stack = int(args.get("frame_stack", 1))
-        self.recurrent = bool(args.get("recurrent", False))
-        self.frame_diff = bool(args.get("frame_diff", False))
-        self.action_scale = float(args.get("action_scale", 1.0))
-        self.error_scaling = error_scaling_of(args)
-        self.config = SyncConfig.from_dict(meta["sync_config"])
-        from quatsync_env.core import ObsLayout
-
-        self.layout = ObsLayout.from_config(self.config)
-        self.residual = args.get("residual")
-        # one shared per-agent policy: it can drive another network size with the same observation layout
-        self.n_agents = self.config.n_agents if n_agents is None else int(n_agents)
-        self.n_envs = n_envs
-        self._base = None
-        if self.residual is not None:
-            if self.n_agents != self.config.n_agents:
-                raise ValueError(
-                    f"residual model {str(self.run_dir)!r} drives the paper's law of its own "
-                    f"{self.config.n_agents}-agent scenario, not {self.n_agents} agents"
-                )
-            self._base = residual_base(self.residual, self.config, n_envs)
-        model_path, vn_path = self._pick(which)
-        self.model_path = model_path
-        cls = self._algo_class()
-        flush_subnormals()
-        self.model = cls.load(str(model_path), device=device)
-        self.obs_rms = None
-        self.clip_obs = 10.0
-        self.epsilon = 1e-8
-        if vn_path is not None:
-            import pickle
-
-            with open(vn_path, "rb") as fh:
-                vn = pickle.load(fh)
-            if vn.norm_obs:
-                self.obs_rms = vn.obs_rms
-                self.clip_obs = vn.clip_obs
-                self.epsilon = vn.epsilon
-        self.reset()
-
-    def _algo_class(self):
-        if self.algo == "ppo" and self.recurrent:
-            from sb3_contrib import RecurrentPPO
-
-            return RecurrentPPO
-        if self.algo == "ppo":
-            from stable_baselines3 import PPO
-
-            return PPO
-        if self.algo == "sac":
-            from stable_baselines3 import SAC
-
-            return SAC
-        raise ValueError(f"unknown algo {self.algo!r} in {self.run_dir}/config.json")
-
-    def _pick(self, which: str) -> tuple[Path, Path | None]:
-        d = self.run_dir
-        cands = {
-            "best": (d / "best_model.zip", d / "best_vecnormalize.pkl"),
-            "final": (d / "final_model.zip", d / "vecnormalize.pkl"),
-            "pretrained": (d / "pretrained_model.zip", d / "no_vecnormalize"),
-        }
-        if which not in cands:
-            raise ValueError(f"which must be 'best', 'final' or 'pretrained', got {which!r}")
-        if which == "pretrained" and not cands[which][0].is_file():
-            raise ValueError(f"{str(d)!r} has no pretrained_model.zip (trained without --pretrain)")
-        order = [which] + [k for k in ("best", "final") if k != which]
-        for k in order:
-            m, v = cands[k]
-            if m.is_file():
-                return m, (v if v.is_file() else None)
-        m, v, _ = latest_checkpoint(d)
-        return m, v
-
-    def reset(self, env_indices: NDArray | None = None) -> None:
-        """Start new episodes (all copies by default): clears the frame stack and LSTM state."""
-        n = self.n_envs * self.n_agents
-        frame = self.model.observation_space.shape[0] // self.frame_stack  # one (delta-augmented) frame
-        obs_dim = frame // 2 if self.frame_diff else frame
-        if self.error_scaling is not None:
-            obs_dim = self.layout.dim
-        if getattr(self, "_base", None) is not None:
-            self._base.reset(env_indices)
-        if env_indices is None or not hasattr(self, "_stack"):
-            self._stack = np.zeros((n, frame * self.frame_stack), dtype=np.float32)
-            self._prev = np.zeros((n, obs_dim), dtype=np.float32)
-            self._starts = np.ones(n, dtype=bool)
-            self._lstm = None
-        else:
-            slots = (np.asarray(env_indices)[:, None] * self.n_agents + np.arange(self.n_agents)).ravel()
-            self._stack[slots] = 0.0
-            self._starts[slots] = True
-        self.obs_dim = obs_dim
-
-    def _normalize(self, obs: NDArray) -> NDArray:
-        if self.obs_rms is None:
-            return obs
-        out = np.clip(
-            (obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + self.epsilon), -self.clip_obs, self.clip_obs
-        )
-        return out.astype(np.float32)
-
-    def act_batch(self, obs: NDArray) -> NDArray:
-        """(B, N, obs_dim) raw observations -> (B, N, 3) actions in [-1, 1]."""
-        B, N, d = obs.shape
-        if B != self.n_envs or N != self.n_agents or d != self.obs_dim:
-            raise ValueError(f"obs must have shape ({self.n_envs}, {self.n_agents}, {self.obs_dim}), got {obs.shape}")
-        flat = obs.reshape(B * N, d).astype(np.float32)
-        if self.frame_diff:
-            prev = np.where(self._starts[:, None], flat, self._prev)
-            self._prev = flat
-            flat = with_frame_delta(flat, prev, self.config.dt)
-        scale = None
-        if self.error_scaling is not None:
-            flat, scale = error_scaled(flat, self.layout, self.error_scaling)
-        if self.frame_stack > 1:
-            f = flat.shape[-1]
-            self._stack[:, :-f] = self._stack[:, f:]
-            self._stack[:, -f:] = flat
-            flat = self._stack
-        x = self._normalize(flat)
-        if self.recurrent:
-            act, self._lstm = self.model.predict(x, state=self._lstm, episode_start=self._starts, deterministic=True)
-        else:
-            act, _ = self.model.predict(x, deterministic=True)
-        self._starts[:] = False
-        act = np.clip(act, -1.0, 1.0)
-        if scale is not None:
-            act = scaled_action(act, scale, self.error_scaling)
-        act = act.reshape(B, N, 3)
-        if self._base is not None:
-            act = np.clip(self._base.act_batch(obs) + act, -1.0, 1.0)
-        return self.action_scale * act
 
 
 def ensure_runs_root(path: str | os.PathLike) -> Path:

@@ -196,7 +196,7 @@ def evaluate_scenario(
     config: SyncConfig, groups: dict[str, list[str]], labels: dict[str, str], args: Args
 ) -> tuple[list[dict[str, Any]], dict[str, dict[str, NDArray]]]:
     """Rows (ranked) and per-policy pooled results of every policy on one scenario."""
-    from .common import LoadedPolicy
+    from .policy import LoadedPolicy
 
     rows: list[dict[str, Any]] = []
     series: dict[str, dict[str, NDArray]] = {}

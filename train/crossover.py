@@ -102,10 +102,11 @@ def _policies(config, episodes: int, models: list[str]) -> dict[str, Any]:
             LOWPASS: DifferentiatedRateController(config, filter_time=DEFAULT_FILTER_TIME, n_envs=episodes),
         }
     from .compare import model_spec
+    from .policy import LoadedPolicy
 
     for spec in models:
         path, which = model_spec(spec, "best")
-        out[f"learned {Path(path).name} [{which}]"] = common.LoadedPolicy(
+        out[f"learned {Path(path).name} [{which}]"] = LoadedPolicy(
             path, which=which, n_envs=episodes, n_agents=config.n_agents
         )
     return out
@@ -134,7 +135,7 @@ def sweep(args: Args, scenario: str, key: str, values: list[float]) -> list[dict
     for v in values:
         cfg = common.make_config(scenario, [*args.override, f"{key}={json.dumps(v)}"])
         if key == "dt":  # the same simulated time, RK4 steps of at most 0.01 s
-            cfg = cfg.replace(max_steps=max(1, round(seconds / v)), substeps=max(1, int(np.ceil(v / 0.01 - 1e-9))))
+            cfg = cfg.replace(max_steps=max(1, round(seconds / v)), substeps=common.substeps_for(v))
         row: dict[str, Any] = {key: v, "policies": {}}
         finals = {}
         t0 = time.time()

@@ -13,7 +13,8 @@ is not a success; one that stays below from ``t`` counts with time ``t``.
 Per episode: ``final_error_deg`` (last sample), ``time_to_1deg_s``, ``time_to_0.1deg_s``, the paper's
 quadratic ``return`` (sum over the episode of the agents' mean reward ``-dt * cost``, always without
 the optional precision term), ``effort`` ``(1/N) sum_i int |tau_i|^2 dt`` [N^2 m^2 s] and
-``saturation`` (fraction of torque components at the torque bound, ``|action| = 1``).
+``saturation`` (fraction of torque components at the policy's torque bound: ``|action| = 1``, or
+``|action| = action_scale`` for a learned policy trained with a reduced torque authority).
 
 **Ranking** (:func:`rank`): success rate at 1 deg first, then success rate at 0.1 deg, then the median
 time to 1 deg, then the mean return; a policy that never synchronises cannot outrank one that does,
@@ -97,6 +98,32 @@ def step_error_deg(info: dict[str, NDArray], leader_follower: bool) -> NDArray:
     return np.maximum(err, info["max_angle_to_ref_deg"]) if leader_follower else err
 
 
+SATURATED = 1.0 - 1e-9
+"""An action component with ``|a| >= SATURATED * bound`` counts as at the torque bound (the saturation metric)."""
+
+
+def not_below(error: NDArray, threshold: float) -> NDArray:
+    """Samples that are not strictly below ``threshold`` (NaN counts as not below): they break settling."""
+    return ~(np.asarray(error) < threshold)
+
+
+def settle_from_last(last_not_below: NDArray | int, n_samples: NDArray | int, t: NDArray | float) -> NDArray:
+    """The settling rule: the time to a threshold from the index of the last sample not below it.
+
+    Args:
+        last_not_below: index of the last sample not below the threshold (-1: none), any shape.
+        n_samples: the number of samples of the series (broadcast with ``last_not_below``).
+        t: the sample times (T,) [s], or a uniform spacing dt [s] (sample k at ``k dt``).
+    Returns:
+        the time of the sample after the last one not below, ``inf`` where the last sample is not below.
+    """
+    last = np.asarray(last_not_below)
+    ok = last < np.asarray(n_samples) - 1
+    k = np.where(ok, last + 1, 0)
+    at = np.asarray(t, dtype=float)[k] if np.ndim(t) else float(t) * k
+    return np.where(ok, at, np.inf)
+
+
 def settle_time(series: NDArray, t: NDArray, threshold: float) -> NDArray:
     """First sample time from which ``series`` stays strictly below ``threshold`` to the end.
 
@@ -109,14 +136,10 @@ def settle_time(series: NDArray, t: NDArray, threshold: float) -> NDArray:
     t = np.asarray(t, dtype=float)
     if series.ndim != 2 or series.shape[1] != t.shape[0] or t.shape[0] == 0:
         raise ValueError(f"series must be (B, T) with T = len(t) > 0, got {series.shape} and {t.shape}")
-    not_below = ~(series < threshold)  # NaN counts as not below
+    nb = not_below(series, threshold)
     T = series.shape[1]
-    any_nb = not_below.any(axis=1)
-    last_nb = np.where(any_nb, T - 1 - np.argmax(not_below[:, ::-1], axis=1), -1)
-    out = np.full(series.shape[0], np.inf)
-    ok = last_nb < T - 1
-    out[ok] = t[last_nb[ok] + 1]
-    return out
+    last_nb = np.where(nb.any(axis=1), T - 1 - np.argmax(nb[:, ::-1], axis=1), -1)
+    return settle_from_last(last_nb, T, t)
 
 
 def episode_metrics(
@@ -135,6 +158,15 @@ def episode_metrics(
         out[f"time_to_{k}_s"] = t_thr
         out[f"success_{k}"] = np.isfinite(t_thr).astype(float)
     return out
+
+
+def action_bound(policy: Any) -> float:
+    """The largest ``|action|`` ``policy`` can output: its ``action_bound`` attribute (a learned policy
+    trained with ``action_scale < 1`` has that scale) or 1. Saturation counts components at this bound."""
+    bound = float(getattr(policy, "action_bound", 1.0))
+    if not 0.0 < bound <= 1.0:
+        raise ValueError(f"the policy's action_bound must be in (0, 1], got {bound!r}")
+    return bound
 
 
 def rollout(policy: Any, config: SyncConfig, episodes: int, seed: int = EVAL_SEED) -> dict[str, NDArray]:
@@ -157,9 +189,10 @@ def rollout(policy: Any, config: SyncConfig, episodes: int, seed: int = EVAL_SEE
     sat = np.zeros(episodes)
     error = np.empty((episodes, T + 1))
     error[:, 0] = sync_error_deg(sim)
+    bound = action_bound(policy)
     for k in range(T):
         act = np.clip(np.asarray(policy.act_batch(obs), dtype=np.float64), -1.0, 1.0)
-        sat += (np.abs(act) >= 1.0 - 1e-9).sum(axis=(1, 2))
+        sat += (np.abs(act) >= SATURATED * bound).sum(axis=(1, 2))
         tau = config.max_torque * act
         effort += dt * (tau * tau).sum(axis=(1, 2)) / N
         obs, r, _trunc, info = sim.step(act)

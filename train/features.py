@@ -23,7 +23,7 @@ the velocity-free observation and its frame difference (the same inputs the pape
 
 A policy of this form is still a function of the agent's own observation row and the previous one
 (decentralised, velocity-free); it is an inductive bias (a gain-scheduled, homogeneous policy), not
-extra information. ``train.ppo --error-scaling`` uses it; :class:`train.common.LoadedPolicy` applies
+extra information. ``train.ppo --error-scaling`` uses it; :class:`train.policy.LoadedPolicy` applies
 the same two functions at evaluation.
 """
 
@@ -156,3 +156,24 @@ def scaled_action(a: NDArray, scale: NDArray, p: ErrorScaling) -> NDArray:
     """The applied action ``clip(gain * min(s, scale_cap) * clip(a, -1, 1), -1, 1)``; a (..., 3), scale (...,)."""
     a = np.clip(np.asarray(a, dtype=np.float64), -1.0, 1.0)
     return np.clip(p.gain * np.minimum(scale, p.scale_cap)[..., None] * a, -1.0, 1.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# frame difference (shared by VecFrameDelta and the RLlib env)
+
+
+def frame_delta_space(space: Any, dt: float) -> Any:
+    """The Box of ``[o_t, (o_t - o_{t-1}) / dt]`` for observations in ``space`` (a Box)."""
+    import gymnasium
+
+    if not dt > 0:
+        raise ValueError(f"dt must be positive, got {dt!r}")
+    span = (space.high - space.low) / dt
+    low = np.concatenate((space.low, -span)).astype(np.float32)
+    high = np.concatenate((space.high, span)).astype(np.float32)
+    return gymnasium.spaces.Box(low, high, dtype=np.float32)
+
+
+def with_frame_delta(obs: NDArray, prev: NDArray, dt: float) -> NDArray:
+    """``[o_t, (o_t - o_{t-1}) / dt]`` along the last axis, float32 (``prev = obs`` gives a zero delta)."""
+    return np.concatenate((obs, (obs - prev) / np.float32(dt)), axis=-1).astype(np.float32)

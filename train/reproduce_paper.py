@@ -31,7 +31,7 @@ from quatsync_env import Simulator, SyncConfig, parallel_env, so3
 from quatsync_env.rewards import angles_to_reference, edge_angles
 from quatsync_env.scenarios import make_scenario
 from train.atomic import save_atomic, write_atomic
-from train.common import fresh_dir
+from train.common import fresh_dir, substeps_for
 
 
 def make_run_dir(out: str | os.PathLike, name: str) -> Path:
@@ -102,6 +102,7 @@ def summarise(config: SyncConfig, run: dict[str, Any], checkpoints: tuple[float,
     out: dict[str, Any] = {
         "duration_s": float(t[-1]),
         "dt_s": config.dt,
+        "rk4_substeps": config.substeps,
         "final_max_edge_angle_deg": float(edge[-1]),
         "final_max_omega_rad_s": float(w[-1]),
         "time_to_1deg_edges_s": settle_time(t, edge, 1.0),
@@ -216,7 +217,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if not args.duration > 0 or not args.dt > 0:
         raise ValueError(f"--duration and --dt must be positive, got {args.duration}, {args.dt}")
     run_dir = make_run_dir(args.out, args.name)
-    substeps = max(1, int(round(args.dt / 0.01)))
+    substeps = substeps_for(args.dt)  # RK4 substeps of at most 0.01 s
     summary: dict[str, Any] = {
         "choices_not_in_paper": {
             "graph": "tree 1-2, 1-3, 2-4, 2-5, 3-6, 3-7, 4-8, 5-9, 6-10 (1-based; agent 1 = agent_0 = leader)",

@@ -47,7 +47,7 @@ from quatsync_env.config import SyncConfig
 from quatsync_env.core import Simulator, agent_name
 from quatsync_env.parallel_env import observation_space_for
 
-from . import common
+from . import common, features
 
 ALGO = "rllib_ppo"
 POLICY_ID = "shared"
@@ -120,7 +120,7 @@ class QuatSyncMultiAgentEnv(MultiAgentEnv):
         self.frame_diff = bool(env_config.get("frame_diff", True))
         self.sim = Simulator(self.config, n_envs=1)
         base = observation_space_for(self.sim)
-        space = common.frame_delta_space(base, self.config.dt) if self.frame_diff else base
+        space = features.frame_delta_space(base, self.config.dt) if self.frame_diff else base
         self.possible_agents = [agent_name(i) for i in range(self.config.n_agents)]
         self.agents = list(self.possible_agents)
         self.observation_spaces = dict.fromkeys(self.possible_agents, space)
@@ -134,7 +134,7 @@ class QuatSyncMultiAgentEnv(MultiAgentEnv):
         if self.frame_diff:
             prev = o if self._prev is None else self._prev
             self._prev = o
-            o = common.with_frame_delta(o, prev, self.config.dt)
+            o = features.with_frame_delta(o, prev, self.config.dt)
         return dict(zip(self.possible_agents, o, strict=True))
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -387,7 +387,7 @@ class RLlibPolicy:
     ``which="final"`` (the end of training) or ``"latest"`` (the newest checkpoint); ``"final"`` falls
     back to the newest checkpoint when the run was interrupted. ``"best"`` (``train.compare``'s default)
     means ``"final"``: RLlib runs have no periodic evaluation to pick a best model from. The attributes
-    ``frame_stack``, ``recurrent`` and ``action_scale`` mirror :class:`train.common.LoadedPolicy`'s.
+    ``frame_stack``, ``recurrent`` and ``action_scale`` mirror :class:`train.policy.LoadedPolicy`'s.
     Loads only the RLModule (torch), no Ray cluster.
     """
 
@@ -437,7 +437,7 @@ class RLlibPolicy:
         if self.frame_diff:
             prev = np.where(self._starts[:, None, None], x, self._prev)
             self._prev = x
-            x = common.with_frame_delta(x, prev, self.config.dt)
+            x = features.with_frame_delta(x, prev, self.config.dt)
         self._starts[:] = False
         with torch.no_grad():
             out = self.module.forward_inference({Columns.OBS: torch.from_numpy(x.reshape(B * N, -1))})

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import common
-from .ppo import _callbacks, _finish, _prepare
+from .recipe import callbacks, check_args, finish, prepare
 
 
 @dataclass
@@ -63,7 +63,7 @@ def train(args: Args) -> Path:
     from stable_baselines3 import SAC
 
     t0 = time.time()
-    args, config, _eval_config, run_dir, env, eval_env, ckpt, _resumed = _prepare(args, ALGO)
+    args, config, _eval_config, run_dir, env, eval_env, ckpt, _resumed = prepare(args, ALGO)
     if ckpt is not None:
         # the replay buffer is not checkpointed (size); SAC refills it after resuming
         model = SAC.load(str(ckpt), env=env, device="cpu", tensorboard_log=str(run_dir / "tb"))
@@ -88,7 +88,7 @@ def train(args: Args) -> Path:
             verbose=args.verbose,
         )
         steps_before, remaining, reset = 0, args.total_timesteps, True
-    cbs = _callbacks(args, run_dir, env, eval_env, config.n_agents)
+    cbs = callbacks(args, run_dir, env, eval_env, config.n_agents)
     model.learn(
         total_timesteps=remaining,
         callback=cbs,
@@ -96,12 +96,10 @@ def train(args: Args) -> Path:
         reset_num_timesteps=reset,
         tb_log_name=ALGO,
     )
-    return _finish(model, run_dir, args, t0, steps_before, algo=ALGO)
+    return finish(model, run_dir, args, t0, steps_before, algo=ALGO)
 
 
 def main(argv: list[str] | None = None) -> Path:
-    from .ppo import check_args
-
     args = common.parse_args(Args, argv, __doc__, validate=check_args)
     return train(args)
 

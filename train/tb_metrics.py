@@ -9,7 +9,8 @@ runs on the evaluation env):
 - ``success_1deg``: the fraction of episodes whose error stays below 1 deg (``threshold_deg``) from some
   time to the end (:func:`train.evaluate.settle_time`);
 - ``time_to_1deg_s``: that time, over the successful episodes (not logged when none succeeded);
-- ``saturation``: the fraction of torque components at the action bound (``|a| = 1``) over the episode;
+- ``saturation``: the fraction of torque components at the action bound over the episode (``|a| = 1``, or
+  ``|a| = action_scale`` for a run trained with a reduced torque authority);
 - ``final_max_angle_to_ref_deg`` (leader-follower): the largest angle to ``Q_d`` at the episode end.
 
 They are the definitions of :mod:`train.evaluate` (``tests/test_tb_metrics.py`` checks them equal).
@@ -27,20 +28,22 @@ import numpy as np
 from numpy.typing import NDArray
 from stable_baselines3.common.callbacks import BaseCallback
 
-from .evaluate import step_error_deg, sync_error_deg
-
-SATURATED = 1.0 - 1e-9
-"""``|action| >= SATURATED`` counts as at the bound (as :func:`train.evaluate.rollout`)."""
+from .evaluate import SATURATED, not_below, settle_from_last, step_error_deg, sync_error_deg
 
 
 class SyncEpisodeTracker:
     """Accumulates the metrics of each copy's current episode from a ``QuatSyncVecEnv`` (a listener:
     ``on_reset``/``on_step``) and keeps the finished episodes until :meth:`pop_finished`."""
 
-    def __init__(self, n_copies: int, n_agents: int, dt: float, threshold_deg: float = 1.0) -> None:
+    def __init__(
+        self, n_copies: int, n_agents: int, dt: float, threshold_deg: float = 1.0, action_bound: float = 1.0
+    ) -> None:
         if not threshold_deg > 0:
             raise ValueError(f"threshold_deg must be positive, got {threshold_deg!r}")
+        if not 0 < action_bound <= 1:
+            raise ValueError(f"action_bound must be in (0, 1], got {action_bound!r}")
         self.n_agents, self.dt, self.threshold_deg = n_agents, dt, float(threshold_deg)
+        self.action_bound = float(action_bound)  # the largest |action| the simulator gets (the env's action_scale)
         self._steps = np.zeros(n_copies, dtype=np.int64)
         self._last_not_below = np.full(n_copies, -1, dtype=np.int64)  # last sample index not below the threshold
         self._saturated = np.zeros(n_copies, dtype=np.int64)
@@ -51,7 +54,7 @@ class SyncEpisodeTracker:
         idx = np.arange(self._steps.size) if env_indices is None else np.asarray(env_indices)
         err0 = sync_error_deg(sim)[idx]
         self._steps[idx] = 0
-        self._last_not_below[idx] = np.where(err0 < self.threshold_deg, -1, 0)
+        self._last_not_below[idx] = np.where(not_below(err0, self.threshold_deg), 0, -1)
         self._saturated[idx] = 0
 
     def on_step(self, action: NDArray, info: dict[str, NDArray], ended: NDArray) -> None:
@@ -60,17 +63,18 @@ class SyncEpisodeTracker:
         lf = "max_angle_to_ref_deg" in info
         err = step_error_deg(info, lf)
         self._steps += 1
-        not_below = ~(err < self.threshold_deg)
-        self._last_not_below[not_below] = self._steps[not_below]
-        self._saturated += np.count_nonzero(np.abs(action) >= SATURATED, axis=(1, 2))
+        nb = not_below(err, self.threshold_deg)
+        self._last_not_below[nb] = self._steps[nb]
+        self._saturated += np.count_nonzero(np.abs(action) >= SATURATED * self.action_bound, axis=(1, 2))
         for b in np.flatnonzero(ended):
-            steps, last = int(self._steps[b]), int(self._last_not_below[b])
+            steps = int(self._steps[b])
+            # samples k = 0 .. steps at k dt (k = 0: the initial state)
+            t_settle = float(settle_from_last(self._last_not_below[b], steps + 1, self.dt))
             ep = {
                 "final_error_deg": float(err[b]),
                 "final_max_edge_deg": float(info["max_edge_angle_deg"][b]),
-                "success_1deg": float(last < steps),
-                # sample k is at time k dt (k = 0: the initial state): settled from the sample after the last one
-                "time_to_1deg_s": self.dt * (last + 1) if last < steps else float("inf"),
+                "success_1deg": float(np.isfinite(t_settle)),
+                "time_to_1deg_s": t_settle,
                 "saturation": self._saturated[b] / (steps * self.n_agents * 3),
             }
             if lf:
@@ -107,7 +111,7 @@ def quatsync_vec_env(env: Any) -> Any:
 def attach_tracker(env: Any, threshold_deg: float = 1.0) -> SyncEpisodeTracker:
     """A :class:`SyncEpisodeTracker` listening to the ``QuatSyncVecEnv`` inside ``env``."""
     vec = quatsync_vec_env(env)
-    tracker = SyncEpisodeTracker(vec.n_copies, vec.n_agents, vec.config.dt, threshold_deg)
+    tracker = SyncEpisodeTracker(vec.n_copies, vec.n_agents, vec.config.dt, threshold_deg, vec.action_scale)
     vec.listeners.append(tracker)
     return tracker
 

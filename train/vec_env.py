@@ -37,8 +37,7 @@ from quatsync_env.config import SyncConfig
 from quatsync_env.core import TERMINATION_REASON, Simulator, check_seed
 from quatsync_env.parallel_env import observation_space_for
 
-from .common import frame_delta_space, with_frame_delta
-from .features import error_scaled, feature_dim, scaled_action
+from .features import error_scaled, feature_dim, frame_delta_space, scaled_action, with_frame_delta
 
 
 class QuatSyncVecEnv(VecEnv):
@@ -130,7 +129,7 @@ class QuatSyncVecEnv(VecEnv):
             raise ValueError(f"actions must have shape ({self.num_envs}, 3), got {shape}")
         action = self._actions.reshape(B, N, 3)
         if self.action_scale != 1.0:
-            action = self.action_scale * np.clip(action, -1.0, 1.0)
+            action = with_authority(action, self.action_scale)
         self._actions = None
         obs, reward, truncated, info = self.sim.step(action)
         terminated = self.sim.terminated.copy()  # sim.reset() below clears the reset copies' flags
@@ -220,6 +219,17 @@ class QuatSyncVecEnv(VecEnv):
 
     def env_is_wrapped(self, wrapper_class: type[gymnasium.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
         return [False for _ in self._indices(indices)]
+
+
+def with_authority(action: NDArray, action_scale: float) -> NDArray:
+    """The action the simulator gets from a learner with torque authority ``action_scale``:
+    ``action_scale * clip(action, -1, 1)`` (torque = ``max_torque * action_scale * action``)."""
+    return action_scale * np.clip(action, -1.0, 1.0)
+
+
+def residual_action(base: NDArray, correction: NDArray) -> NDArray:
+    """Residual control: ``clip(base + correction, -1, 1)`` in float64 (the analytic law plus the learner's action)."""
+    return np.clip(base + np.asarray(correction, dtype=np.float64), -1.0, 1.0)
 
 
 def make_vec_env(
@@ -326,7 +336,7 @@ class VecResidual(VecEnvWrapper):
     def step_async(self, actions: NDArray) -> None:
         B, N = self._sim.n_envs, self._sim.n_agents
         base = self.base.act_batch(self._sim.obs).reshape(B * N, 3)
-        self.venv.step_async(np.clip(base + np.asarray(actions, dtype=np.float64).reshape(B * N, 3), -1.0, 1.0))
+        self.venv.step_async(residual_action(base, np.asarray(actions).reshape(B * N, 3)))
 
     def step_wait(self) -> VecEnvStepReturn:
         obs, rew, done, infos = self.venv.step_wait()

@@ -2,7 +2,7 @@
 
 Left: the paper's velocity-free controller (``baselines.VelocityFreeController``, eqs. 16/30).
 Right: a policy trained by :mod:`train.ppo` or :mod:`train.sac` (``--policy RUN_FOLDER``, loaded with
-``train.common.LoadedPolicy``: frame stack, VecNormalize statistics) or, by default, zero torque.
+``train.policy.LoadedPolicy``: frame stack, VecNormalize statistics) or, by default, zero torque.
 
 Both run in their own ``Simulator`` reset with the same seed, so they start from the same attitudes,
 rates and ``Q_d``. Frames are drawn every ``frame_interval(dt, fps)`` control periods (4 at dt = 0.01 s
@@ -56,12 +56,13 @@ def _policies(args: argparse.Namespace) -> tuple[SyncConfig, list[tuple[str, Any
     from baselines import VelocityFreeController, ZeroTorquePolicy
 
     from . import common
+    from .policy import LoadedPolicy
 
     loaded = None
     if args.policy is not None:
         if not Path(args.policy, "config.json").is_file():
             raise FileNotFoundError(f"--policy {args.policy!r} is not a run folder (no config.json in it)")
-        loaded = common.LoadedPolicy(args.policy, which=args.which, n_envs=1)
+        loaded = LoadedPolicy(args.policy, which=args.which, n_envs=1)
     if args.scenario is None and loaded is not None:
         from .compare import evaluation_config  # the run's scenario less its training-only keys (max_steps, ...)
 
@@ -71,7 +72,7 @@ def _policies(args: argparse.Namespace) -> tuple[SyncConfig, list[tuple[str, Any
         config = common.make_config(args.scenario or DEFAULT_SCENARIO, args.override)
     if loaded is not None:
         if loaded.n_agents != config.n_agents:
-            loaded = common.LoadedPolicy(args.policy, which=args.which, n_envs=1, n_agents=config.n_agents)
+            loaded = LoadedPolicy(args.policy, which=args.which, n_envs=1, n_agents=config.n_agents)
         sim_dim = Simulator(config, 1).obs_dim
         if loaded.obs_dim != sim_dim or loaded.config.include_angular_velocity != config.include_angular_velocity:
             raise ValueError(

@@ -1,0 +1,247 @@
+"""A trained SB3 policy from a run folder, acting on raw simulator observations: :class:`LoadedPolicy`.
+
+The observation transforms are the training ones, not copies: the raw observations are fed into the
+same wrapper stack :func:`train.common.build_env` builds (:class:`train.vec_env.VecFrameDelta`,
+:class:`train.vec_env.VecErrorScaling`, SB3's ``VecFrameStack`` and the run's frozen ``VecNormalize``),
+standing on an :class:`ObservationFeed` instead of the simulator; the policy's action goes back down the
+same stack (the error scaling's action map) before the run's torque authority is applied.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import gymnasium
+import numpy as np
+from numpy.typing import NDArray
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
+
+from quatsync_env.config import SyncConfig
+from quatsync_env.core import ObsLayout
+
+from .common import (
+    error_scaling_of,
+    flush_subnormals,
+    latest_checkpoint,
+    read_config_json,
+    residual_base,
+    set_torch_threads,
+)
+from .vec_env import VecErrorScaling, VecFrameDelta, residual_action, with_authority
+
+
+class ObservationFeed(VecEnv):
+    """The bottom of a :class:`LoadedPolicy`'s wrapper stack: a VecEnv whose observations are handed in.
+
+    Set :attr:`obs` (n_slots, obs_dim) float32 before ``reset()``/``step_wait()``; slots marked in
+    :attr:`starts` begin a new episode at the next ``step_wait()`` (reported as done, with the
+    observation as their ``terminal_observation`` so the wrappers restart them without a warning).
+    The action that reaches the feed (after the wrappers' action maps) is kept in :attr:`action`.
+    """
+
+    def __init__(self, n_slots: int, obs_dim: int) -> None:
+        space = gymnasium.spaces.Box(-np.inf, np.inf, (obs_dim,), dtype=np.float32)
+        self.render_mode = None
+        super().__init__(n_slots, space, gymnasium.spaces.Box(-1.0, 1.0, (3,), dtype=np.float32))
+        self.obs = np.zeros((n_slots, obs_dim), dtype=np.float32)
+        self.starts = np.zeros(n_slots, dtype=bool)
+        self.action: NDArray | None = None
+        self._rewards = np.zeros(n_slots, dtype=np.float32)
+
+    def reset(self) -> NDArray:
+        self.starts[:] = False
+        return self.obs
+
+    def step_async(self, actions: NDArray) -> None:
+        self.action = actions
+
+    def step_wait(self) -> VecEnvStepReturn:
+        dones = self.starts.copy()
+        self.starts[:] = False
+        empty: dict[str, Any] = {}
+        infos = [empty] * self.num_envs  # only the done slots' dicts are read or written by the wrappers
+        for k in np.flatnonzero(dones):
+            infos[k] = {"terminal_observation": self.obs[k]}
+        return self.obs, self._rewards, dones, infos
+
+    def close(self) -> None:
+        pass
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        return [getattr(self, attr_name) for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any):
+        raise AttributeError(f"ObservationFeed has no environment method {method_name!r}")
+
+    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
+        return [False for _ in self._get_indices(indices)]
+
+
+class LoadedPolicy:
+    """A trained SB3 policy from a run folder, acting on raw simulator observations (B, N, obs_dim).
+
+    Applies the run's frame difference, error scaling (:mod:`train.features`), frame stack and observation
+    normalisation (frozen VecNormalize statistics) through the training wrappers themselves (see the module
+    docstring), and carries the LSTM state of a recurrent policy. Deterministic actions (the Gaussian mean,
+    clipped to [-1, 1]); a residual run adds the paper's law, and the result is scaled by the run's
+    ``action_scale`` (:attr:`action_bound`). :attr:`last_features` is the policy's input of the last step.
+
+    ``torch_threads`` (default 1) is applied with :func:`train.common.set_torch_threads`, which also flushes
+    subnormals (None leaves torch's settings alone).
+    """
+
+    def __init__(
+        self,
+        run_dir: str | os.PathLike,
+        which: str = "best",
+        n_envs: int = 1,
+        device: str = "cpu",
+        n_agents: int | None = None,
+        torch_threads: int | None = 1,
+    ):
+        self.run_dir = Path(run_dir)
+        if torch_threads is not None:
+            # one thread: a small MLP on a few hundred rows is fastest so, and on a loaded 2-core machine
+            # torch's default (one thread per core) made each linear/tanh call 10-20x slower (spinning threads)
+            set_torch_threads(int(torch_threads))
+        meta = read_config_json(self.run_dir)
+        self.meta = meta
+        self.algo = meta["algo"]
+        args = meta["args"]
+        self.frame_stack = int(args.get("frame_stack", 1))
+        self.recurrent = bool(args.get("recurrent", False))
+        self.frame_diff = bool(args.get("frame_diff", False))
+        self.action_scale = float(args.get("action_scale", 1.0))
+        self.error_scaling = error_scaling_of(args)
+        self.config = SyncConfig.from_dict(meta["sync_config"])
+        self.layout = ObsLayout.from_config(self.config)
+        self.residual = args.get("residual")
+        # one shared per-agent policy: it can drive another network size with the same observation layout
+        self.n_agents = self.config.n_agents if n_agents is None else int(n_agents)
+        self.n_envs = n_envs
+        self._base = None
+        if self.residual is not None:
+            if self.n_agents != self.config.n_agents:
+                raise ValueError(
+                    f"residual model {str(self.run_dir)!r} drives the paper's law of its own "
+                    f"{self.config.n_agents}-agent scenario, not {self.n_agents} agents"
+                )
+            self._base = residual_base(self.residual, self.config, n_envs)
+        model_path, vn_path = self._pick(which)
+        self.model_path = model_path
+        cls = self._algo_class()
+        flush_subnormals()
+        self.model = cls.load(str(model_path), device=device)
+        self._build_stack(vn_path)
+        self.last_features: NDArray | None = None
+        self.reset()
+
+    @property
+    def action_bound(self) -> float:
+        """The largest ``|action|`` this policy outputs: the run's ``action_scale`` (saturation is counted there)."""
+        return self.action_scale
+
+    def _build_stack(self, vn_path: Path | None) -> None:
+        """The run's observation wrappers over an :class:`ObservationFeed` (as :func:`train.common.build_env`)."""
+        from stable_baselines3.common.vec_env import VecFrameStack, VecNormalize
+
+        frame = self.model.observation_space.shape[0] // self.frame_stack  # one (delta-augmented) frame
+        self.obs_dim = frame // 2 if self.frame_diff else frame
+        if self.error_scaling is not None:
+            self.obs_dim = self.layout.dim
+        self._feed = ObservationFeed(self.n_envs * self.n_agents, self.obs_dim)
+        stack: VecEnv = self._feed
+        if self.frame_diff:
+            stack = VecFrameDelta(stack, self.config.dt)
+        self._scaling = None
+        if self.error_scaling is not None:
+            stack = self._scaling = VecErrorScaling(stack, self.layout, self.error_scaling)
+        if self.frame_stack > 1:
+            stack = VecFrameStack(stack, n_stack=self.frame_stack)
+        self.obs_rms = None
+        if vn_path is not None:
+            vn = VecNormalize.load(str(vn_path), stack)
+            if vn.norm_obs:
+                vn.training = False
+                vn.norm_reward = False
+                stack = vn
+                self.obs_rms = vn.obs_rms
+        self._stack = stack
+
+    def _algo_class(self):
+        if self.algo == "ppo" and self.recurrent:
+            from sb3_contrib import RecurrentPPO
+
+            return RecurrentPPO
+        if self.algo == "ppo":
+            from stable_baselines3 import PPO
+
+            return PPO
+        if self.algo == "sac":
+            from stable_baselines3 import SAC
+
+            return SAC
+        raise ValueError(f"unknown algo {self.algo!r} in {self.run_dir}/config.json")
+
+    def _pick(self, which: str) -> tuple[Path, Path | None]:
+        d = self.run_dir
+        cands = {
+            "best": (d / "best_model.zip", d / "best_vecnormalize.pkl"),
+            "final": (d / "final_model.zip", d / "vecnormalize.pkl"),
+            "pretrained": (d / "pretrained_model.zip", d / "no_vecnormalize"),
+        }
+        if which not in cands:
+            raise ValueError(f"which must be 'best', 'final' or 'pretrained', got {which!r}")
+        if which == "pretrained" and not cands[which][0].is_file():
+            raise ValueError(f"{str(d)!r} has no pretrained_model.zip (trained without --pretrain)")
+        order = [which] + [k for k in ("best", "final") if k != which]
+        for k in order:
+            m, v = cands[k]
+            if m.is_file():
+                return m, (v if v.is_file() else None)
+        m, v, _ = latest_checkpoint(d)
+        return m, v
+
+    def reset(self, env_indices: NDArray | None = None) -> None:
+        """Start new episodes (all copies by default): clears the frame stack, the frame difference and
+        the LSTM state of those copies (and the residual law's state)."""
+        if self._base is not None:
+            self._base.reset(env_indices)
+        n = self.n_envs * self.n_agents
+        if env_indices is None:
+            self._fresh = True  # the next act_batch resets the whole stack
+            self._starts = np.ones(n, dtype=bool)
+            self._lstm = None
+        else:
+            slots = (np.asarray(env_indices)[:, None] * self.n_agents + np.arange(self.n_agents)).ravel()
+            self._feed.starts[slots] = True
+            self._starts[slots] = True
+
+    def act_batch(self, obs: NDArray) -> NDArray:
+        """(B, N, obs_dim) raw observations -> (B, N, 3) actions in [-action_bound, action_bound]."""
+        B, N, d = obs.shape
+        if B != self.n_envs or N != self.n_agents or d != self.obs_dim:
+            raise ValueError(f"obs must have shape ({self.n_envs}, {self.n_agents}, {self.obs_dim}), got {obs.shape}")
+        self._feed.obs = obs.reshape(B * N, d).astype(np.float32)
+        if self._fresh:
+            x = self._stack.reset()
+            self._fresh = False
+        else:
+            x = self._stack.step_wait()[0]
+        self.last_features = x
+        if self.recurrent:
+            act, self._lstm = self.model.predict(x, state=self._lstm, episode_start=self._starts, deterministic=True)
+        else:
+            act, _ = self.model.predict(x, deterministic=True)
+        self._starts[:] = False
+        act = np.clip(act, -1.0, 1.0)
+        self._stack.step_async(act)  # down the stack: the error scaling's action map, if any
+        act = np.asarray(self._feed.action).reshape(B, N, 3)
+        if self._base is not None:
+            act = residual_action(self._base.act_batch(obs), act)
+        return with_authority(act, self.action_scale)
