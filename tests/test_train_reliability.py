@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from train import atomic, common, ppo, sac
+from train import atomic, cli, common, ppo, sac
 
 TINY = [
     "--override",
@@ -77,7 +77,7 @@ def test_bad_ppo_arguments_fail_before_any_folder(tmp_path: Path, flags, match, 
     assert e.value.code == 2 and re.search(match, capsys.readouterr().err), match
     assert not (tmp_path / "runs").exists()
     # from Python: the same check raises
-    args = common.parse_args(ppo.Args, [*TINY, *flags, "--runs-root", str(tmp_path / "runs")], "x")
+    args = cli.parse_args(ppo.Args, [*TINY, *flags, "--runs-root", str(tmp_path / "runs")], "x")
     with pytest.raises((ValueError, TypeError), match=match):
         ppo.train(args)
     assert not (tmp_path / "runs").exists()
@@ -99,7 +99,7 @@ def test_bad_sac_arguments_fail_before_any_folder(tmp_path: Path, flags, match, 
 
 
 def test_every_bad_flag_is_listed_at_once(tmp_path: Path, capsys) -> None:
-    args = common.parse_args(
+    args = cli.parse_args(
         ppo.Args, ["--n-copies", "0", "--seed", "-1", "--gamma", "0", "--runs-root", str(tmp_path)], "x"
     )
     with pytest.raises(ValueError) as e:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from stable_baselines3 import PPO
 
-from train import common, compare, ppo, sac
+from train import cli, common, compare, ppo, sac
 from train.policy import LoadedPolicy
 
 OV = ["--override", "n_agents=4", "max_steps=30"]
@@ -443,16 +443,16 @@ def test_video_of_a_trained_policy_on_its_own_scenario(ppo_run, tmp_path, capsys
 
 
 def test_integer_flags_take_scientific_notation_and_scenarios_are_listed(capsys):
-    args = common.parse_args(ppo.Args, ["--total-timesteps", "2e6", "--n-copies", "1_6"], "x")
+    args = cli.parse_args(ppo.Args, ["--total-timesteps", "2e6", "--n-copies", "1_6"], "x")
     assert args.total_timesteps == 2_000_000 and args.n_copies == 16
     with pytest.raises(SystemExit) as e:
-        common.parse_args(ppo.Args, ["--list-scenarios"], "x")
+        cli.parse_args(ppo.Args, ["--list-scenarios"], "x")
     assert e.value.code == 0
     out = capsys.readouterr().out
     for name in common.SCENARIOS:
         assert f"  {name}: " in out
     with pytest.raises(SystemExit):
-        common.parse_args(ppo.Args, ["--help"], "x")
+        cli.parse_args(ppo.Args, ["--help"], "x")
     assert "default_leader_follower" in capsys.readouterr().out
 
 

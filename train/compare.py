@@ -23,26 +23,29 @@ The evaluation (metrics, settling convention, ranking, intervals, held-out seeds
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import sys
-import textwrap
 import time
 import warnings
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from numpy.typing import NDArray
 
 from quatsync_env.config import SyncConfig
 
-from . import common
+from . import cli, common
 from . import evaluate as ev
-from .atomic import save_atomic, write_atomic
+from .compare_report import (
+    learning_curves,
+    markdown_table,
+    plot_learning_curves,
+    plot_success,
+    plot_trajectories,
+    write_outputs,
+)
 
 BASELINE = "velocity-free, paper (eqs. 16/30)"
 DIFF_RAW = "velocity-free by differentiation (raw)"
@@ -254,201 +257,6 @@ def _check_layout(pol: Any, config: SyncConfig, path: str) -> None:
 
 
 # ----------------------------------------------------------------------------------------------
-# tables and plots
-
-
-def _ci(row: dict[str, Any], key: str, fmt: str) -> str:
-    lo, hi = row[key + "_ci"]
-    return f"{fmt.format(row[key])} [{fmt.format(lo)}, {fmt.format(hi)}]"
-
-
-def _pct(row: dict[str, Any], key: str) -> str:
-    lo, hi = row[key + "_ci"]
-    return f"{100 * row[key]:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
-
-
-COLUMNS: list[tuple[str, Any]] = [
-    ("rank", lambda r: str(r["rank"])),
-    ("policy", lambda r: r["policy"]),
-    ("seeds", lambda r: str(r["seeds"])),
-    ("success 1 deg [95% CI]", lambda r: _pct(r, "success_1deg")),
-    ("success 0.1 deg [95% CI]", lambda r: _pct(r, "success_0.1deg")),
-    ("median time to 1 deg [s]", lambda r: _ci(r, "median_time_to_1deg_s", "{:.1f}")),
-    ("final error IQM [deg]", lambda r: _ci(r, "iqm_final_error_deg", "{:.2g}")),
-    ("median final [deg]", lambda r: f"{r['median_final_error_deg']:.2g}"),
-    ("return", lambda r: f"{r['mean_return']:.3f}"),
-    ("score", lambda r: f"{r['score']:.3f}"),
-    ("effort", lambda r: f"{r['mean_effort']:.3g}"),
-    ("saturation", lambda r: f"{r['mean_saturation']:.3f}"),
-]
-
-
-def markdown_table(rows: list[dict[str, Any]]) -> str:
-    lines = ["| " + " | ".join(c[0] for c in COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
-    for r in rows:
-        lines.append("| " + " | ".join(c[1](r) for c in COLUMNS) + " |")
-    return "\n".join(lines)
-
-
-CONVENTION = (
-    "Ranked by success at 1 deg, then success at 0.1 deg, then median time to 1 deg, then return. Success at a "
-    "threshold: the synchronisation error (max edge angle; leader-follower: also the max angle to Q_d) stays "
-    "strictly below it from some time to the episode's end; time to it: the first such time (inf if never; the "
-    "median is inf when half the episodes or more never settle). Intervals: 95% stratified bootstrap (rliable) over "
-    "the pooled episodes (training seeds x initial conditions). Return: the paper's quadratic reward (per-agent "
-    "episode return); score = (R - R_zero) / (R_paper - R_zero), kept as a column only: a policy that never "
-    "synchronises can score above 1."
-)
-
-
-def plot_trajectories(all_series: dict[str, dict[str, dict[str, NDArray]]], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    n = len(all_series)
-    fig, axes = plt.subplots(1, n, figsize=(7 * n, 4.5), squeeze=False)
-    for ax, (scen, series) in zip(axes[0], all_series.items(), strict=True):
-        for k, (name, res) in enumerate(series.items()):
-            e = np.maximum(res["error_deg"], 1e-6)
-            lo, med, hi = np.percentile(e, [25, 50, 75], axis=0)
-            ax.semilogy(res["t"], med, color=f"C{k}", label=textwrap.shorten(name, 60))
-            ax.fill_between(res["t"], lo, hi, color=f"C{k}", alpha=0.15)
-        for thr in ev.THRESHOLDS_DEG:
-            ax.axhline(thr, color="0.5", ls=":", lw=1)
-        ax.set_xlabel("time [s]")
-        ax.set_ylabel("synchronisation error [deg] (floored at 1e-6)")
-        ax.set_title(f"{scen}: median and quartiles over held-out episodes")
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    save_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110), overwrite=False)
-    plt.close(fig)
-
-
-def plot_success(tables: dict[str, list[dict[str, Any]]], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    n = len(tables)
-    fig, axes = plt.subplots(1, n, figsize=(9 * n, 0.5 * max(len(r) for r in tables.values()) + 2), squeeze=False)
-    for ax, (scen, rows) in zip(axes[0], tables.items(), strict=True):
-        y = np.arange(len(rows))
-        for j, (key, lab) in enumerate((("success_1deg", "1 deg"), ("success_0.1deg", "0.1 deg"))):
-            v = np.array([100 * r[key] for r in rows])
-            ci = np.array(
-                [[100 * r[key] - 100 * r[key + "_ci"][0], 100 * r[key + "_ci"][1] - 100 * r[key]] for r in rows]
-            )
-            ax.barh(y + 0.2 * (1 - 2 * j), v, height=0.38, xerr=ci.T, label=f"success at {lab}", color=f"C{j}")
-        ax.set_yticks(y, [textwrap.fill(r["policy"], 36) for r in rows], fontsize=7)
-        ax.invert_yaxis()
-        ax.set_xlabel("held-out episodes that synchronise [%] (95% CI)")
-        ax.set_xlim(0, 105)
-        ax.set_title(f"{scen}: ranked best first")
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    save_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110), overwrite=False)
-    plt.close(fig)
-
-
-def learning_curves(run_dirs: list[str]) -> list[dict[str, Any]]:
-    """Periodic evaluation curves of run folders (``eval/evaluations.npz``: the training reward, precision
-    term included when the run used one)."""
-    curves = []
-    for d in run_dirs:
-        path = Path(d) / "eval" / "evaluations.npz"
-        if not path.is_file():
-            continue  # no periodic evaluation (--eval-freq 0, or an RLlib run)
-        try:
-            with np.load(path) as npz:
-                data = {k: npz[k] for k in ("timesteps", "results")}
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
-            warnings.warn(f"skipping unreadable {str(path)!r} ({type(e).__name__}: {e})", stacklevel=2)
-            continue
-        curves.append(
-            {
-                "run": Path(d).name,
-                "timesteps": data["timesteps"].tolist(),
-                "mean": data["results"].mean(axis=1).tolist(),
-                "min": data["results"].min(axis=1).tolist(),
-                "max": data["results"].max(axis=1).tolist(),
-            }
-        )
-    return curves
-
-
-def plot_learning_curves(curves: list[dict[str, Any]], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for k, c in enumerate(curves):
-        ts, m = np.array(c["timesteps"]), np.array(c["mean"])
-        ax.plot(ts, m, "o-", color=f"C{k}", label=f"{c['run']} (mean; band: min-max)")
-        ax.fill_between(ts, c["min"], c["max"], color=f"C{k}", alpha=0.2)
-    if not curves:
-        ax.text(0.5, 0.5, "no evaluations in the given run folders", ha="center", transform=ax.transAxes)
-    ax.set_xlabel("agent-steps")
-    ax.set_ylabel("per-agent episode return of the training reward (eval)")
-    ax.set_yscale("symlog", linthresh=1.0)
-    ax.set_title("Learning curves (periodic deterministic evaluation during training)")
-    if curves:
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    save_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110), overwrite=False)
-    plt.close(fig)
-
-
-def write_outputs(out: Path, args: Args, tables: dict[str, list[dict[str, Any]]], configs, curves) -> None:
-    def md(fh) -> None:
-        fh.write("# Comparison on held-out initial conditions\n\n")
-        fh.write(f"{args.episodes} episodes per policy and training seed, initial conditions seeded {args.seed} + b, ")
-        fh.write("identical for every policy.\n\n" + CONVENTION + "\n\n")
-        for scen, rows in tables.items():
-            cfg = configs[scen]
-            fh.write(f"## `{scen}` ({cfg.horizon} control periods of {cfg.dt:g} s, {cfg.mode})\n\n")
-            fh.write(markdown_table(rows) + "\n\n")
-            for r in rows:
-                extra = (
-                    f" success at 1 deg per seed: {r['success_1deg_per_seed']}" if "success_1deg_per_seed" in r else ""
-                )
-                if r["note"] or extra:
-                    fh.write(f"- {r['policy']}: {r['note']}{extra}\n")
-            fh.write("\n")
-
-    flat = [{"scenario": s, **{k: v for k, v in r.items()}} for s, rows in tables.items() for r in rows]
-
-    def csv_(fh) -> None:
-        keys = list(dict.fromkeys(k for r in flat for k in r))
-        w = csv.DictWriter(fh, fieldnames=keys)
-        w.writeheader()
-        w.writerows(flat)
-
-    def json_(fh) -> None:
-        json.dump(
-            {
-                "args": {k: getattr(args, k) for k in args.__dataclass_fields__},
-                "convention": CONVENTION,
-                "sync_configs": {s: c.to_dict() for s, c in configs.items()},
-                "tables": tables,
-                "learning_curves": curves,
-            },
-            fh,
-            indent=2,
-            default=str,
-        )
-
-    # each file appears complete or not at all (train/atomic.py); existing ones are never overwritten
-    write_atomic(out / "results.md", md, overwrite=False)
-    write_atomic(out / "results.csv", csv_, overwrite=False, newline="")
-    write_atomic(out / "results.json", json_, overwrite=False)
-
-
-# ----------------------------------------------------------------------------------------------
 
 
 WHICH = ("best", "final", "pretrained")
@@ -540,7 +348,7 @@ def run(args: Args) -> tuple[Path, dict[str, list[dict[str, Any]]]]:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    args = common.parse_args(Args, argv, __doc__, validate=check_args)
+    args = cli.parse_args(Args, argv, __doc__, validate=check_args)
     return run(args)[0]
 
 

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from . import common
+from . import cli, common
 from . import evaluate as ev
 from .atomic import save_atomic, write_atomic
 
@@ -281,7 +281,7 @@ def run(args: Args) -> tuple[Path, dict[str, Any]]:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    return run(common.parse_args(Args, argv, __doc__, validate=check_args))[0]
+    return run(cli.parse_args(Args, argv, __doc__, validate=check_args))[0]
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import common
+from . import cli, common
 from .atomic import save_atomic
 from .recipe import callbacks, check_args, finish, prepare
 
@@ -174,7 +174,7 @@ def train(args: Args) -> Path:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    args = common.parse_args(Args, argv, __doc__, validate=check_args)
+    args = cli.parse_args(Args, argv, __doc__, validate=check_args)
     return train(args)
 
 

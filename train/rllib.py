@@ -47,7 +47,7 @@ from quatsync_env.config import SyncConfig
 from quatsync_env.core import Simulator, agent_name
 from quatsync_env.parallel_env import observation_space_for
 
-from . import common, features
+from . import cli, common, features
 
 ALGO = "rllib_ppo"
 POLICY_ID = "shared"
@@ -478,7 +478,7 @@ def evaluate(run_dir: str | os.PathLike, episodes: int, seed: int, which: str = 
 
 
 def main(argv: list[str] | None = None) -> Path:
-    args = common.parse_args(Args, argv, __doc__.splitlines()[0])
+    args = cli.parse_args(Args, argv, __doc__.splitlines()[0])
     if args.evaluate is not None:
         evaluate(args.evaluate, args.eval_episodes or 20, seed=args.eval_seed)
         return Path(args.evaluate)

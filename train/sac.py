@@ -11,7 +11,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import common
+from . import cli
 from .recipe import callbacks, check_args, finish, prepare
 
 
@@ -100,7 +100,7 @@ def train(args: Args) -> Path:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    args = common.parse_args(Args, argv, __doc__, validate=check_args)
+    args = cli.parse_args(Args, argv, __doc__, validate=check_args)
     return train(args)
 
 
