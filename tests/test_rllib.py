@@ -11,7 +11,7 @@ pytest.importorskip("ray.rllib")
 import ray  # noqa: E402
 
 from quatsync_env.core import Simulator  # noqa: E402
-from train import rllib  # noqa: E402
+from train import rllib, rllib_policy  # noqa: E402
 from train.common import make_config  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -88,10 +88,10 @@ def test_train_checkpoint_resume_and_policy(tmp_path):
     assert meta2["resumed_from"]["timesteps"] == n and meta2["args"]["num_env_runners"] == 1
     assert rllib.latest_rllib_checkpoint(run2)[1] >= n + 300
 
-    assert rllib.RLlibPolicy(run2, which="latest").model_path == rllib.latest_rllib_checkpoint(run2)[0]
+    assert rllib_policy.RLlibPolicy(run2, which="latest").model_path == rllib.latest_rllib_checkpoint(run2)[0]
     with pytest.raises(ValueError, match="'worst'"):
-        rllib.RLlibPolicy(run2, which="worst")
-    pol = rllib.RLlibPolicy(run2, n_envs=2)
+        rllib_policy.RLlibPolicy(run2, which="worst")
+    pol = rllib_policy.RLlibPolicy(run2, n_envs=2)
     assert pol.model_path == run2 / "final"
     sim = Simulator(pol.config, 2)
     obs = sim.reset(seed=0)
@@ -106,7 +106,7 @@ def test_train_checkpoint_resume_and_policy(tmp_path):
         pol.act_batch(obs[:1])
     from train import compare
 
-    rows = rllib.evaluate(run2, episodes=2, seed=5)
+    rows = rllib_policy.evaluate(run2, episodes=2, seed=5)
     by = {r["policy"]: r for r in rows}
     assert len(rows) == 5 and all(r["episodes"] == 2 for r in rows)  # paper, 2 differentiated, zero, the run
     assert by[compare.BASELINE]["score"] == pytest.approx(1.0) and by[compare.ZERO]["score"] == pytest.approx(0.0)
