@@ -541,6 +541,8 @@ def ratios(res: dict[str, Any]) -> dict[str, Any]:
     out["scale_ns_vs_n10"] = {
         str(n): (c["ns_per_agent_step"] / ref["ns_per_agent_step"] if ref else None) for n, c in measured.items()
     }
+    # at B = 1 and N = 10 the per-call overhead dominates: the batched default scenario is the other yardstick
+    out["scale_ns_vs_core_b1024_n10"] = {str(n): c["ns_per_agent_step"] / ns["B1024_N10"] for n, c in measured.items()}
     return out
 
 
@@ -625,19 +627,22 @@ def to_markdown(res: dict[str, Any]) -> str:
         lines += [
             "",
             'Scale: `Simulator(SyncConfig(n_agents=N, graph="random_tree"), 1)`, each N in its own subprocess. '
-            "Targets at N = 10^5: set-up < 10 s, memory < 1 GB, ns per agent-step within 1.5x of N = 10.",
+            "Targets at N = 10^5: set-up < 10 s, memory < 1 GB, ns per agent-step within 1.5x of N = 10 "
+            "(at B = 1, N = 10 is mostly per-call overhead; the last column compares with the batched default).",
             "",
-            "| N | set-up + reset [s] | peak memory [MB] (tracemalloc) | ns per agent-step | / N = 10 |",
-            "|---|---|---|---|---|",
+            "| N | set-up + reset [s] | peak memory [MB] (tracemalloc) | ns per agent-step | / N = 10 | "
+            "/ core 1024 x 10 |",
+            "|---|---|---|---|---|---|",
         ]
         for c in res["scale"]:
             if "skipped" in c:
-                lines.append(f"| {c['N']:,} | skipped: {c['skipped']} | | | |")
+                lines.append(f"| {c['N']:,} | skipped: {c['skipped']} | | | | |")
             else:
                 ratio = r["scale_ns_vs_n10"].get(str(c["N"]))
+                batched = r["scale_ns_vs_core_b1024_n10"][str(c["N"])]
                 lines.append(
                     f"| {c['N']:,} | {c['setup_s']:.3f} | {c['memory_mb']:,.1f} | {c['ns_per_agent_step']:,.1f} | "
-                    f"{_fmt(ratio, '.2f')} |"
+                    f"{_fmt(ratio, '.2f')} | {batched:.2f} |"
                 )
     lines.append(f"\nWall time of the benchmark: {res['wall_s']:.0f} s.")
     return "\n".join(lines)
