@@ -117,6 +117,10 @@ SCENARIOS = {
 }
 """Named scenarios: ``make_scenario(name, **overrides)``; each function's docstring is its description."""
 
+from .hard_scenarios import HARD_SCENARIOS  # noqa: E402 - it builds on default_training above
+
+SCENARIOS.update(HARD_SCENARIOS)
+
 
 def make_scenario(name: str, **overrides: Any) -> SyncConfig:
     """A named scenario (one of :data:`SCENARIOS`) with overrides."""

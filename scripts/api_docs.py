@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 PACKAGES = ("quatsync_env", "baselines", "train")
-SKIP = ("train.rllib", "train.rllib_bench")
+SKIP = ("train.rllib", "train.rllib_bench", "train.rllib_policy")
 
 
 def modules() -> list[str]:
