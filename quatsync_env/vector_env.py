@@ -43,7 +43,7 @@ from .gym_env import QuatSyncEnv
 AUTORESET_MODES = tuple(m.value for m in AutoresetMode)
 
 
-# rows of the fused kernel's (K, B, N) per-agent output (``reward`` is a view of its A_REWARD row)
+# rows of the pipeline's (K, B, N) per-agent output (``reward`` is a view of its A_REWARD row)
 _KERNEL_TERMS = {
     "reward_attitude": pipeline.A_ATT,
     "reward_leader": pipeline.A_LEAD,
@@ -58,7 +58,7 @@ class InfoBatcher:
 
     The reward is summed exactly as the single env sums it (same bits). A reduction over the short agent
     axis costs about 30 ns per row and these sums were most of what the vector env adds to the
-    simulator's step, so the four reward terms, which the fused kernel returns as rows of one (K, B, N)
+    simulator's step, so the four reward terms, which the step kernel returns as rows of one (K, B, N)
     array with the reward, are summed by one matrix product instead: equal to rounding (1 ulp), not bit
     for bit. The plan (which key comes from where) is made once, for the info keys of the first step.
     """

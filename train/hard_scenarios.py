@@ -1,0 +1,89 @@
+"""The analytic laws, and learned policies, on the named hard scenarios: ``python -m train.hard_scenarios``.
+
+Runs :mod:`train.compare` on every scenario of :data:`quatsync_env.hard_scenarios.HARD_SCENARIOS`
+(plus ``default`` as the reference point) with the same held-out initial conditions, the same
+evaluation convention and the same rivals (the paper's law eqs. (13), (16), (17), (30), the
+differentiated laws, zero torque and the rate-feedback reference that observes omega). With
+``--models RUN ...`` each trained run is compared on its own training scenario beside them. Writes
+the full compare results folder and ``summary.md``: one row per scenario, success at 1 deg and the
+median final error per policy.
+
+``--scenarios a b`` restricts the set; ``--episodes`` (default 100) sets the held-out episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from quatsync_env.hard_scenarios import HARD_SCENARIOS
+
+from . import atomic, compare
+
+
+def summary(tables: dict[str, list[dict[str, Any]]], learned: dict[str, str] | None = None) -> str:
+    """A cross-scenario table: per scenario, each policy's success at 1 deg and median final error [deg]."""
+    policies: list[str] = []
+    for rows in tables.values():
+        for r in rows:
+            name = (learned or {}).get(r["policy"], r["policy"])
+            if name not in policies:
+                policies.append(name)
+    head = "| scenario | " + " | ".join(policies) + " |"
+    lines = [head, "|" + "---|" * (len(policies) + 1)]
+    for title, rows in tables.items():
+        cells = dict.fromkeys(policies, "-")
+        for r in rows:
+            name = (learned or {}).get(r["policy"], r["policy"])
+            final = r["median_final_error_deg"]
+            cells[name] = f"{100 * r['success_1deg']:.0f}% / {final:.2g}" if math.isfinite(final) else "diverged"
+        lines.append(f"| {title} | " + " | ".join(cells[p] for p in policies) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> Path:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--scenarios", nargs="+", default=["default", *HARD_SCENARIOS], help="scenario names")
+    p.add_argument("--models", nargs="*", default=[], help="run folders (RUN or RUN::best|final|pretrained)")
+    p.add_argument("--episodes", type=int, default=100, help="held-out episodes per policy and scenario")
+    p.add_argument("--out-root", default="results", help="parent of the results folder")
+    p.add_argument("--no-rate-reference", action="store_true", help="skip the rate-feedback reference")
+    a = p.parse_args(argv)
+    known = set(HARD_SCENARIOS) | {"default"}
+    bad = [s for s in a.scenarios if s not in known]
+    if bad:
+        p.error(f"unknown scenario(s) {bad}; expected some of {sorted(known)}")
+    if a.episodes < 1:
+        p.error(f"--episodes must be >= 1, got {a.episodes}")
+    common_flags = ["--episodes", str(a.episodes), "--out-root", a.out_root]
+    if a.no_rate_reference:
+        common_flags += ["--include-rate-reference", "false"]
+    tables: dict[str, list[dict[str, Any]]] = {}
+    # analytic laws on every scenario in one comparison
+    args = compare.cli.parse_args(compare.Args, ["--scenario", *a.scenarios, *common_flags], compare.__doc__)
+    out, t = compare.run(args)
+    tables.update(t)
+    if a.models:  # each run on its own training scenario, the analytic rows recomputed there (same seeds)
+        args = compare.cli.parse_args(compare.Args, ["--models", *a.models, *common_flags], compare.__doc__)
+        _, t = compare.run(args)
+        for title, rows in t.items():
+            name = title.split()[0]
+            tables[name] = rows if name not in tables else _merge(tables[name], rows)
+    text = summary(tables)
+    head = f"success at 1 deg / median final error [deg], {a.episodes} held-out episodes of 40 s\n\n"
+    atomic.write_atomic(Path(out) / "summary.md", lambda fh: fh.write(head + text + "\n"))
+    print("\n" + text)
+    print(f"\nsummary written to {out}/summary.md")
+    return Path(out)
+
+
+def _merge(base: list[dict[str, Any]], extra: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    names = {r["policy"] for r in base}
+    return base + [r for r in extra if r["policy"] not in names]
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
