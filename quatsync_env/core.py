@@ -21,7 +21,8 @@ from numpy.typing import NDArray
 
 from . import _jit, pipeline, so3
 from .channel import Channel
-from .config import SyncConfig, as_real_array, check_omega, check_quaternions
+from .checks import as_real_array, check_omega, check_quaternions
+from .config import SyncConfig
 from .layout import ObsLayout
 from .measurements import body_vectors
 from .plant import Plant

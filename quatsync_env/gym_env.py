@@ -33,7 +33,8 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from .config import SyncConfig, as_real_array
+from .checks import as_real_array
+from .config import SyncConfig
 from .core import TERMINATION_REASON, ResetNeededError, check_seed
 from .front_end import RENDER_MODES, SimFrontEnd
 from .parallel_env import observation_space_for

@@ -61,7 +61,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pettingzoo import ParallelEnv
 
-from .config import SyncConfig, as_real_array
+from .checks import as_real_array
+from .config import SyncConfig
 from .core import TERMINATION_REASON, ResetNeededError, Simulator, agent_name
 from .front_end import RENDER_MODES, SimFrontEnd, state_space_for
 

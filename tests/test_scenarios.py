@@ -102,7 +102,7 @@ def test_default_training_and_make_scenario():
     assert scenarios.make_scenario("paper_leaderless", dt=0.02).dt == 0.02
     lf = scenarios.paper_leaderless(mode="leader_follower")  # overrides named like _paper's arguments work
     assert lf.leader_follower
-    with pytest.raises(ValueError, match=r"unknown scenario 'paper'; expected one of \['default', "):
+    with pytest.raises(ValueError, match=r"unknown scenario 'paper'; expected one of \[.*'default', .*'ring'"):
         scenarios.make_scenario("paper")
     assert set(scenarios.SCENARIOS) == {
         "default",
