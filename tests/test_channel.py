@@ -282,3 +282,17 @@ def test_observation_space_bounds_the_link_age() -> None:
     for obs, _ in _run(sim, 49):
         for row in obs[0].astype(np.float32):
             assert space.contains(row)
+
+
+@pytest.mark.filterwarnings("ignore::quatsync_env.graph.NotATreeWarning")
+def test_front_ends_pass_their_library_checks_with_every_option() -> None:
+    import gymnasium
+    from gymnasium.utils.env_checker import check_env
+    from pettingzoo.test import parallel_api_test
+
+    import quatsync_env
+
+    kw = {k: v for k, v in ALL_OPTIONS.items() if k != "max_steps"}
+    parallel_api_test(quatsync_env.parallel_env(max_steps=30, **kw), num_cycles=40)
+    env = gymnasium.make("QuatSync-v0", max_steps=30, **kw)
+    check_env(env.unwrapped, skip_render_check=True)
