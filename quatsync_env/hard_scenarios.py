@@ -57,8 +57,8 @@ def disturbed_weak_actuators(**overrides: Any) -> SyncConfig:
 
 
 def noisy_biased_sensors(**overrides: Any) -> SyncConfig:
-    """Measured vectors with Gaussian noise of std 0.01 each period and a per-episode bias of std 0.01."""
-    return _hard({"measurement_noise_std": 0.01, "measurement_bias_std": 0.01}, overrides)
+    """Measured vectors with Gaussian noise of std 0.01 each period and a per-episode bias of std 0.003."""
+    return _hard({"measurement_noise_std": 0.01, "measurement_bias_std": 0.003}, overrides)
 
 
 HARD_SCENARIOS = {

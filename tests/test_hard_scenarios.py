@@ -22,7 +22,7 @@ def test_each_hard_scenario_changes_the_default_as_documented() -> None:
     assert got["rotating_reference"].leader_follower and got["rotating_reference"].quat_d_rate[2] == 0.05
     assert got["disturbed_weak_actuators"].max_torque == 0.02
     assert np.linalg.norm(got["disturbed_weak_actuators"].disturbance_torque) == pytest.approx(2.69e-3, rel=1e-2)
-    assert got["noisy_biased_sensors"].measurement_bias_std == 0.01
+    assert got["noisy_biased_sensors"].measurement_bias_std == 0.003
     for name, cfg in got.items():
         assert cfg.n_agents == base.n_agents and cfg.horizon * cfg.dt == pytest.approx(40.0), name
         sim = Simulator(cfg, 2)
