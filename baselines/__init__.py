@@ -6,20 +6,18 @@
 - :class:`DifferentiatedRateController`: "velocity-free by differentiation": rate feedback with the body
   rate estimated from the frame difference of the agent's own measurements (raw or low-pass filtered).
 - :class:`ZeroTorquePolicy`: the floor.
-- :class:`Gains`: the controller gains with the paper's Section VII values and their validation.
+- :class:`Gains`: the controller gains with the paper's Section VII values and their validation
+  (``Gains.paper(mode)``, ``Gains.for_scenario(name)``: the numbers are plain data in
+  :mod:`quatsync_env.scenarios`).
+- :mod:`baselines.laws`: the edge, leader and auxiliary terms, each written once, compiled (numba).
 - :mod:`baselines.theory`: the continuous-time closed loop, the Lyapunov functions eqs. (22)/(35),
   undesired equilibria and their numerical linearisation (used by ``train.verify_theory``).
 """
 
-from .controllers import (
-    ObservationPolicy,
-    RateFeedbackController,
-    VelocityFreeController,
-    ZeroTorquePolicy,
-    velocity_free_law,
-)
-from .differentiated import DifferentiatedRateController, omega_from_vector_rates
+from .controllers import ObservationPolicy, RateFeedbackController, VelocityFreeController, ZeroTorquePolicy
+from .differentiated import DifferentiatedRateController
 from .gains import Gains, RepeatedEigenvalueWarning
+from .laws import omega_from_vector_rates, velocity_free_law
 
 __all__ = [
     "DifferentiatedRateController",

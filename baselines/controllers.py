@@ -26,53 +26,22 @@ import numpy as np
 from numpy.typing import NDArray
 
 from quatsync_env import so3
-from quatsync_env.config import SyncConfig
+from quatsync_env.config import SyncConfig, check_quaternions
 from quatsync_env.core import ObsLayout, agent_name
-from quatsync_env.measurements import body_vectors
+from quatsync_env.scenarios import make_scenario, reference_controller
 
 from .gains import Gains
+from .laws import flat_parts, gain_arrays, rate_feedback_law, velocity_free_law, velocity_free_step_kernel
 
-
-def _weighted_cross_sum(x: NDArray, y: NDArray, c: NDArray) -> NDArray:
-    """``sum_l c_l (x^l x y^l)``; x, y (..., m, 3), c (m,) -> (..., 3)."""
-    return np.einsum("l,...li->...i", c, so3.cross(x, y))
-
-
-def velocity_free_law(
-    own: NDArray,
-    neighbors: NDArray,
-    mask: NDArray,
-    leader_flag: NDArray,
-    reference: NDArray,
-    aux_vectors: NDArray,
-    gains: Gains,
-) -> tuple[NDArray, NDArray]:
-    """Torque eq. (16) / eq. (30) and auxiliary input eq. (17) from one agent's measurements.
-
-    ``tau_i = k_Q sum_j sum_l c_rho_l (b_j^l x b_i^l) + k_P sum_l c_gamma_l (b~_i^l x b_i^l)
-    + k_1 [i is the leader] sum_l c_d_l (b_d^l x b_i^l)`` and ``beta_i = -sum_l c_gamma_l (b~_i^l x b_i^l)``.
-
-    Args:
-        own: ``b_i^l``, shape (..., m, 3).
-        neighbors: neighbour slots ``b_j^l``, shape (..., D, m, 3).
-        mask: 1 for a used slot, shape (..., D).
-        leader_flag: 1 for the leader in leader-follower mode (the paper's ``k_i = k_1`` for ``i = 1``),
-            shape (...).
-        reference: ``b_d^l`` (zeros for non-leaders), shape (..., m, 3).
-        aux_vectors: ``b~_i^l = R(P_i)^T a_l`` (eq. 15), shape (..., m, 3).
-        gains: the controller gains.
-    Returns:
-        ``(torque [N m], beta [rad/s])``, each (..., 3).
-    """
-    c_rho = np.asarray(gains.c_rho)
-    c_gamma = np.asarray(gains.c_gamma)
-    edge = np.einsum("...d,l,...dli->...i", mask, c_rho, so3.cross(neighbors, own[..., None, :, :]))
-    aux = _weighted_cross_sum(aux_vectors, own, c_gamma)
-    torque = gains.k_q * edge + gains.k_p * aux
-    if gains.k_1 is not None:
-        lead = _weighted_cross_sum(reference, own, np.asarray(gains.c_d))
-        torque = torque + (gains.k_1 * leader_flag)[..., None] * lead
-    return torque, -aux
+__all__ = [
+    "ObservationPolicy",
+    "RateFeedbackController",
+    "VelocityFreeController",
+    "ZeroTorquePolicy",
+    "rate_feedback_gains",
+    "rate_feedback_law",
+    "velocity_free_law",
+]
 
 
 class ObservationPolicy:
@@ -151,9 +120,9 @@ class ObservationPolicy:
         expected = (self.n_envs, self.n_agents, self.obs_dim)
         if o.shape != expected:
             raise ValueError(f"observations must have shape {expected}, got {o.shape}")
-        return self._act(o, np.arange(self.n_agents))
+        return self._act(o, slice(None))
 
-    def _act(self, obs: NDArray, agents: NDArray) -> NDArray:
+    def _act(self, obs: NDArray, agents: NDArray | slice) -> NDArray:
         if not np.all(np.isfinite(obs)):
             raise ValueError("observations must be finite")
         torque = self._torque(self.layout.decode(obs), agents)
@@ -165,8 +134,9 @@ class ObservationPolicy:
             action = np.clip(action, -1.0, 1.0)
         return action
 
-    def _torque(self, parts: dict[str, NDArray], agents: NDArray) -> NDArray:
-        """Torque [N m] (B, K, 3) for the agents ``agents`` (K,) from their decoded observations."""
+    def _torque(self, parts: dict[str, NDArray], agents: NDArray | slice) -> NDArray:
+        """Torque [N m] (B, K, 3) for the agents ``agents`` (K indices, or ``slice(None)`` for all) from
+        their decoded observations."""
         raise NotImplementedError
 
 
@@ -175,7 +145,7 @@ class ZeroTorquePolicy(ObservationPolicy):
 
     label = "zero torque (floor)"
 
-    def _torque(self, parts: dict[str, NDArray], agents: NDArray) -> NDArray:
+    def _torque(self, parts: dict[str, NDArray], agents: NDArray | slice) -> NDArray:
         return np.zeros(parts["own"].shape[:-2] + (3,))
 
 
@@ -184,39 +154,55 @@ class VelocityFreeController(ObservationPolicy):
     eq. (30) (leader-follower), by ``config.mode``; decentralised and measurement-only.
 
     Agent ``i`` keeps its auxiliary quaternion ``P_i`` (``aux_quat``, shape (B, N, 4)), started at
-    ``config.aux_quat0`` (identity when None, as in Section VII). Each control period, at time ``t``:
+    ``aux_quat0`` (identity by default, as in Section VII). Each control period, at time ``t``:
     ``b~_i^l = R(P_i(t))^T a_l`` (eq. 15), ``tau_i`` and ``beta_i`` from the observation at ``t`` and
     ``b~_i``, then ``P_i(t + dt) = P_i(t) (x) exp([beta_i dt / 2, 0])``: the exact flow of eq. (13) with
-    ``beta_i`` held over the period (zero-order hold, as the torque).
+    ``beta_i`` held over the period (zero-order hold, as the torque). One compiled loop over the agents
+    does all three (:func:`baselines.laws.velocity_free_step_kernel`).
 
     Args:
-        config: the scenario.
-        gains: :class:`Gains`, or None for ``config.controller_gains`` when set, else ``Gains.paper(mode)``.
-            Validated (:meth:`Gains.validate`): ``ValueError`` for bad gains, a
+        config: the scenario (the plant: graph, ``a_l``, ``dt``, ``max_torque``, mode).
+        gains: :class:`Gains` (or a dict of its fields), None for ``Gains.paper(config.mode)``, the
+            Section VII values every named scenario comes with (:meth:`for_scenario`). Validated
+            (:meth:`Gains.validate`): ``ValueError`` for bad gains, a
             :class:`~baselines.gains.RepeatedEigenvalueWarning` for ``W`` with repeated eigenvalues.
         n_envs: number of environment copies B.
+        aux_quat0: ``P_i(0)``, unit quaternions (N, 4); None for identity. Every copy starts (and restarts
+            on :meth:`reset`) from it.
     """
 
     label = "velocity-free (paper, eqs. 13, 16, 17, 30)"
 
-    def __init__(self, config: SyncConfig, gains: Gains | None = None, n_envs: int = 1) -> None:
+    def __init__(
+        self, config: SyncConfig, gains: Gains | None = None, n_envs: int = 1, *, aux_quat0: Any = None
+    ) -> None:
         super().__init__(config, n_envs)
         if gains is None:
-            gains = Gains.for_config(config)
+            gains = Gains.paper(config.mode)
         elif isinstance(gains, dict):
             gains = Gains.from_dict(gains)
         elif not isinstance(gains, Gains):
             raise ValueError(f"gains must be a Gains, a dict or None, got {type(gains).__name__}")
         self.gains = gains.validate(config.ref_vectors, config.mode)
         self.ref_vectors = np.asarray(config.ref_vectors)
-        if config.aux_quat0 is not None:
-            self.aux_quat0 = np.array(config.aux_quat0)
-        else:
+        if aux_quat0 is None:
             self.aux_quat0 = np.tile(so3.IDENTITY, (self.n_agents, 1))
+        else:
+            self.aux_quat0 = check_quaternions("aux_quat0", aux_quat0, (self.n_agents, 4))
+        self.aux_quat0.setflags(write=False)
         self.aux_quat = np.tile(self.aux_quat0, (self.n_envs, 1, 1))
         """Auxiliary quaternions ``P_i`` (B, N, 4) at the time of the next observation."""
         self.last_beta = np.zeros((self.n_envs, self.n_agents, 3))
         """``beta_i`` [rad/s] held over the last period, (B, N, 3)."""
+        self._k, self._c = gain_arrays(self.gains)
+
+    @classmethod
+    def for_scenario(cls, name: str, n_envs: int = 1, **overrides: Any) -> VelocityFreeController:
+        """The controller a named scenario comes with: ``make_scenario(name, **overrides)`` driven with the
+        scenario's reference gains and ``P_i(0)`` (:func:`quatsync_env.scenarios.reference_controller`);
+        the config is ``.config``."""
+        ref = reference_controller(name, **overrides)
+        return cls(make_scenario(name, **overrides), gains=ref["gains"], n_envs=n_envs, aux_quat0=ref["aux_quat0"])
 
     def _reset_state(self, idx: NDArray) -> None:
         self.aux_quat[idx] = self.aux_quat0
@@ -231,20 +217,24 @@ class VelocityFreeController(ObservationPolicy):
             raise ValueError(f"aux_quat must hold unit quaternions, got norms {norms.tolist()}")
         self.aux_quat[idx] = p / norms[..., None]
 
-    def _torque(self, parts: dict[str, NDArray], agents: NDArray) -> NDArray:
-        p = self.aux_quat[:, agents]
-        aux_vectors = body_vectors(p, self.ref_vectors)
-        torque, beta = velocity_free_law(
-            parts["own"],
-            parts["neighbors"],
-            parts["mask"],
-            parts["leader_flag"],
-            parts["reference"],
-            aux_vectors,
-            self.gains,
+    def _torque(self, parts: dict[str, NDArray], agents: NDArray | slice) -> NDArray:
+        p = self.aux_quat[:, agents]  # a view for all agents, else a copy written back below
+        torque = np.empty(p.shape[:-1] + (3,))
+        beta = np.empty_like(torque)
+        p_flat = p.reshape(-1, 4)
+        velocity_free_step_kernel(
+            *flat_parts(parts),
+            p_flat,
+            self.ref_vectors,
+            self._k,
+            self._c,
+            self.config.dt,
+            torque.reshape(-1, 3),
+            beta.reshape(-1, 3),
+            p_flat,
         )
-        p_next = so3.quat_mul(p, so3.exp_map(0.5 * self.config.dt * beta))
-        self.aux_quat[:, agents] = so3.quat_normalize(p_next)
+        if not isinstance(agents, slice):
+            self.aux_quat[:, agents] = p
         self.last_beta[:, agents] = beta
         return torque
 
@@ -257,11 +247,9 @@ def rate_feedback_gains(
     k_1: float | None = None,
     c_d: Any = None,
 ) -> tuple[Gains, float]:
-    """Validated gains of the rate-feedback law: ``(Gains, k_w)``; None takes the scenario's (or the
-    paper's) velocity-free gains, and the paper's leader-follower ``k_1, c_d`` when the scenario has none."""
-    base = Gains.for_config(config)
-    if config.leader_follower and base.k_1 is None:
-        base = Gains.paper("leader_follower")
+    """Validated gains of the rate-feedback law: ``(Gains, k_w)``; None takes the value of the paper's
+    velocity-free gains for ``config.mode`` (:meth:`Gains.paper`)."""
+    base = Gains.paper(config.mode)
     lf = config.leader_follower
     gains = Gains(
         k_q=base.k_q if k_q is None else k_q,
@@ -277,29 +265,6 @@ def rate_feedback_gains(
     return gains, float(k_w)
 
 
-def rate_feedback_law(parts: dict[str, NDArray], gains: Gains, k_w: float, omega: NDArray) -> NDArray:
-    """``tau_i = k_q sum_j sum_l c_l (b_j^l x b_i^l) - k_w omega_i`` (+ the eq. (30) leader term
-    ``k_1 sum_l c_d_l (b_d^l x b_i^l)`` when ``gains.k_1`` is set); torque [N m], shape (..., 3).
-
-    Args:
-        parts: decoded observations (:meth:`quatsync_env.core.ObsLayout.decode`).
-        gains: edge (``k_q``, ``c_rho``) and leader (``k_1``, ``c_d``) gains.
-        k_w: rate-damping gain [N m s/rad].
-        omega: the body rate used for damping [rad/s], (..., 3): measured or estimated.
-    """
-    edge = np.einsum(
-        "...d,l,...dli->...i",
-        parts["mask"],
-        np.asarray(gains.c_rho),
-        so3.cross(parts["neighbors"], parts["own"][..., None, :, :]),
-    )
-    torque = gains.k_q * edge - k_w * omega
-    if gains.k_1 is not None:
-        lead = _weighted_cross_sum(parts["reference"], parts["own"], np.asarray(gains.c_d))
-        torque = torque + (gains.k_1 * parts["leader_flag"])[..., None] * lead
-    return torque
-
-
 class RateFeedbackController(ObservationPolicy):
     """Reference **with rate gyros** (not velocity-free): what one would do if ``omega_i`` were measured.
 
@@ -309,13 +274,13 @@ class RateFeedbackController(ObservationPolicy):
 
     Args:
         config: the scenario.
-        k_q: edge gain; None takes ``k_q`` of the scenario's (or the paper's) velocity-free gains.
+        k_q: edge gain; None takes ``k_q`` of the paper's velocity-free gains for the mode.
         k_w: rate-damping gain [N m s/rad]. The default 0.03 is our choice from a scan of
             0.01 to 0.2 on the Section VII network (dt = 0.01 s): time to 1 deg was 7.7 s leaderless and
             11.8 s leader-follower at 0.03 (0.05 is best leaderless, 6.2 s; 0.02 best leader-follower,
             10.9 s); 0.2 is overdamped (never within 1 deg by 40 s leader-follower).
-        c: per-vector edge weights; None takes ``c_rho`` of the scenario's (or the paper's) gains.
-        k_1, c_d: leader gains (leader-follower mode); None takes the scenario's (or the paper's).
+        c: per-vector edge weights; None takes ``c_rho`` of the paper's gains for the mode.
+        k_1, c_d: leader gains (leader-follower mode); None takes the paper's (Section VII).
         n_envs: number of environment copies.
     """
 
@@ -340,5 +305,5 @@ class RateFeedbackController(ObservationPolicy):
         super().__init__(config, n_envs)
         self.gains, self.k_w = rate_feedback_gains(config, k_q=k_q, k_w=k_w, c=c, k_1=k_1, c_d=c_d)
 
-    def _torque(self, parts: dict[str, NDArray], agents: NDArray) -> NDArray:
+    def _torque(self, parts: dict[str, NDArray], agents: NDArray | slice) -> NDArray:
         return rate_feedback_law(parts, self.gains, self.k_w, parts["omega"])

@@ -36,28 +36,14 @@ from numpy.typing import NDArray
 
 from quatsync_env.config import SyncConfig
 
-from .controllers import ObservationPolicy, rate_feedback_gains, rate_feedback_law
+from .controllers import ObservationPolicy, rate_feedback_gains
+from .laws import omega_from_vector_rates, rate_feedback_law
+
+__all__ = ["DEFAULT_FILTER_TIME", "DifferentiatedRateController", "omega_from_vector_rates"]
 
 DEFAULT_FILTER_TIME = 0.05
 """Default low-pass time constant [s] of the filtered form (cut-off about 3.2 Hz at dt = 0.01 s);
 chosen from the noise scan of ``train.crossover`` (see docs/baselines.md)."""
-
-
-def omega_from_vector_rates(b: NDArray, d: NDArray) -> NDArray:
-    """Least-squares body rate from body vectors and their time derivatives.
-
-    ``omega = (sum_l (I - b_l b_l^T))^-1 sum_l (d_l x b_l)``, exact when ``d_l = b_l x omega``.
-
-    Args:
-        b: body vectors ``b_l`` (unit), shape (..., m, 3), m >= 2 and not all collinear.
-        d: their time derivatives ``db_l/dt`` [1/s], shape (..., m, 3).
-    Returns:
-        ``omega`` [rad/s], shape (..., 3).
-    """
-    m = b.shape[-2]
-    gram = m * np.eye(3) - np.einsum("...li,...lj->...ij", b, b)  # sum_l (I - b_l b_l^T)
-    rhs = np.cross(d, b).sum(axis=-2)
-    return np.linalg.solve(gram, rhs[..., None])[..., 0]
 
 
 class DifferentiatedRateController(ObservationPolicy):
@@ -68,8 +54,8 @@ class DifferentiatedRateController(ObservationPolicy):
 
     Args:
         config: the scenario (``include_angular_velocity`` is ignored: the observed rate is never read).
-        k_q, c, k_1, c_d: edge and leader gains; None takes the scenario's (or the paper's) velocity-free
-            gains, as :class:`~baselines.RateFeedbackController` does (k_Q 0.04, c (2, 2) on the default
+        k_q, c, k_1, c_d: edge and leader gains; None takes the paper's velocity-free gains
+            for the mode, as :class:`~baselines.RateFeedbackController` does (k_Q 0.04, c (2, 2) on the default
             leaderless scenario).
         k_w: rate-damping gain [N m s/rad] (0.03, as the rate-feedback reference).
         filter_time: low-pass time constant T [s]; 0 for the raw finite difference.
@@ -113,7 +99,7 @@ class DifferentiatedRateController(ObservationPolicy):
         self._has_prev[idx] = False
         self.omega_hat[idx] = 0.0
 
-    def _torque(self, parts: dict[str, NDArray], agents: NDArray) -> NDArray:
+    def _torque(self, parts: dict[str, NDArray], agents: NDArray | slice) -> NDArray:
         own = parts["own"]  # (B, K, m, 3)
         had = self._has_prev[:, agents]
         d = np.where(had[..., None, None], own - self._prev[:, agents], 0.0) / self.config.dt

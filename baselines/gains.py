@@ -1,5 +1,10 @@
 """Gains of the velocity-free controllers, eqs. (16), (17) and (30), with the Section VII values.
 
+The numbers themselves are plain data in :mod:`quatsync_env.scenarios` (``PAPER_GAINS``, and
+``reference_controller(name)`` for the gains and ``P_i(0)`` a named scenario comes with), beside the
+rest of Section VII; this module turns them into validated :class:`Gains` (:meth:`Gains.paper`,
+:meth:`Gains.for_scenario`). ``quatsync_env`` never imports ``baselines``.
+
 ``k_q`` (the paper's ``k_Q``), ``k_p`` (``k_P``) and ``k_1`` multiply the edge, auxiliary and leader
 terms; ``c_rho``, ``c_gamma``, ``c_d`` hold one positive weight per reference vector ``a_l`` and define
 the weighting matrices of Section IV: ``M_kappa = sum_l c_kappa_l a_l a_l^T``,
@@ -23,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from quatsync_env.config import MODES
+from quatsync_env.scenarios import PAPER_GAINS, reference_controller
 from quatsync_env.so3 import weight_matrix
 
 
@@ -87,19 +93,22 @@ class Gains:
     # ------------------------------------------------------------------------------------------
     @classmethod
     def paper(cls, mode: str) -> Gains:
-        """Section VII gains: leaderless ``k_Q = 0.04, k_P = 0.1, c_rho = c_gamma = (2, 2)``;
-        leader-follower ``k_Q = 0.08, k_P = 0.1, k_1 = 0.16, c_rho = c_d = (1, 1), c_gamma = (2, 2)``."""
-        from quatsync_env.scenarios import PAPER_GAINS_LEADER_FOLLOWER, PAPER_GAINS_LEADERLESS
+        """Section VII gains (:data:`quatsync_env.scenarios.PAPER_GAINS`): leaderless ``k_Q = 0.04, k_P = 0.1,
+        c_rho = c_gamma = (2, 2)``; leader-follower ``k_Q = 0.08, k_P = 0.1, k_1 = 0.16, c_rho = c_d = (1, 1),
+        c_gamma = (2, 2)``."""
+        if mode not in PAPER_GAINS:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        return cls.from_dict(PAPER_GAINS[mode])
 
-        if mode == "leaderless":
-            return cls.from_dict(PAPER_GAINS_LEADERLESS)
-        if mode == "leader_follower":
-            return cls.from_dict(PAPER_GAINS_LEADER_FOLLOWER)
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    @classmethod
+    def for_scenario(cls, name: str, **overrides: Any) -> Gains:
+        """The reference gains named scenario ``name`` (with ``overrides``) comes with
+        (:func:`quatsync_env.scenarios.reference_controller`)."""
+        return cls.from_dict(reference_controller(name, **overrides)["gains"])
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> Gains:
-        """From a ``config.controller_gains``-style dict (keys ``k_q, k_p, c_rho, c_gamma[, k_1, c_d]``)."""
+        """From a dict with the keys ``k_q, k_p, c_rho, c_gamma[, k_1, c_d]`` (as :meth:`to_dict` writes)."""
         if not isinstance(d, Mapping):
             raise ValueError(f"gains must be a mapping, got {d!r}")
         known = {"k_q", "k_p", "k_1", "c_rho", "c_gamma", "c_d"}
@@ -113,10 +122,13 @@ class Gains:
 
     @classmethod
     def for_config(cls, config: Any) -> Gains:
-        """``config.controller_gains`` when set, else :meth:`paper` for ``config.mode``."""
-        if config.controller_gains is not None:
-            return cls.from_dict(config.controller_gains)
-        return cls.paper(config.mode)
+        """Gone with ``SyncConfig.controller_gains`` (a config holds no gains): raises ``TypeError`` naming
+        what replaces it."""
+        raise TypeError(
+            "Gains.for_config is gone: SyncConfig holds no controller gains. Use Gains.paper(config.mode) (what "
+            "VelocityFreeController(config) uses), Gains.for_scenario(name), or pass your own Gains to "
+            "VelocityFreeController(config, gains=...)"
+        )
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -225,10 +226,10 @@ class SyncConfig:
     """Explicit initial rates (N, 3) [rad/s]; overrides the random draw."""
     quat_d: Any = None
     """Reference attitude ``Q_d`` (4,) in leader-follower mode; None draws one uniformly per episode."""
-    aux_quat0: Any = None
-    """Initial auxiliary quaternions ``P_i(0)`` (N, 4) for the velocity-free controller; None = identity."""
-    controller_gains: Mapping[str, Any] | None = field(default=None)
-    """Gains a scenario recommends for the analytic controller (see ``baselines.Gains``)."""
+
+    def __new__(cls, *args: Any, **kwargs: Any) -> SyncConfig:
+        _refuse_moved(kwargs)  # a message naming the new place instead of "unexpected keyword argument"
+        return super().__new__(cls)
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -367,14 +368,6 @@ class SyncConfig:
             set_(self, "init_omega", _readonly(check_omega("init_omega", self.init_omega, n, self.max_rate)))
         if self.quat_d is not None:
             set_(self, "quat_d", _readonly(check_quaternions("quat_d", self.quat_d, (4,))))
-        if self.aux_quat0 is not None:
-            set_(self, "aux_quat0", _readonly(check_quaternions("aux_quat0", self.aux_quat0, (n, 4))))
-        if self.controller_gains is not None:
-            if not isinstance(self.controller_gains, Mapping):
-                raise ValueError(f"controller_gains must be a mapping or None, got {self.controller_gains!r}")
-            # a copy, so that editing the caller's dict later does not change this frozen config
-            # (a MappingProxyType would be read-only but cannot be pickled, and configs must be)
-            set_(self, "controller_gains", dict(self.controller_gains))
 
     # ------------------------------------------------------------------------------------
     @property
@@ -411,11 +404,47 @@ class SyncConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> SyncConfig:
-        """Inverse of :meth:`to_dict`; unknown keys raise ``TypeError``."""
+        """Inverse of :meth:`to_dict`; unknown keys raise ``TypeError``. The controller settings older
+        versions stored (:data:`MOVED_FIELDS`) are dropped, with a warning when they differ from the
+        controller's defaults (identity ``P_i(0)``, the paper's gains for the mode)."""
         d = dict(d)
+        _drop_moved(d)
         if d.get("edges") is not None:
             d["edges"] = tuple(tuple(e) for e in d["edges"])
         return apply_overrides(None, d)
+
+
+MOVED_FIELDS = {
+    "aux_quat0": "baselines.VelocityFreeController(config, aux_quat0=...)",
+    "controller_gains": "baselines.VelocityFreeController(config, gains=...) (the paper's: "
+    "baselines.Gains.paper(mode); a named scenario's: baselines.Gains.for_scenario(name))",
+}
+"""Controller settings that were ``SyncConfig`` fields (the environment never read them), and where they are now."""
+
+
+def _refuse_moved(keys: Any) -> None:
+    moved = [k for k in MOVED_FIELDS if k in keys]
+    if moved:
+        raise TypeError(
+            "; ".join(f"{k} moved to {MOVED_FIELDS[k]}: SyncConfig holds no controller state" for k in moved)
+        )
+
+
+def _drop_moved(d: dict[str, Any]) -> None:
+    """Remove the :data:`MOVED_FIELDS` from a saved config dict, warning when one held a non-default value."""
+    from .scenarios import PAPER_GAINS  # scenarios imports this module
+
+    for k in MOVED_FIELDS:
+        if k not in d:
+            continue
+        v = d.pop(k)
+        if k == "aux_quat0":
+            default = v is None or np.allclose(np.asarray(v, dtype=float), [0.0, 0.0, 0.0, 1.0], rtol=0, atol=1e-12)
+        else:
+            ref = PAPER_GAINS.get(d.get("mode", "leaderless"), {})
+            default = v is None or _plain(v) == _plain(ref)
+        if not default:
+            warnings.warn(f"ignored {k} = {v!r} of a saved config: it moved to {MOVED_FIELDS[k]}", stacklevel=3)
 
 
 def _plain(v: Any) -> Any:
@@ -444,6 +473,7 @@ def apply_overrides(config: SyncConfig | None, overrides: Mapping[str, Any]) -> 
         raise TypeError(f"config must be a SyncConfig or None, got {type(base).__name__}")
     if not isinstance(overrides, Mapping) or not all(isinstance(k, str) for k in overrides):
         raise TypeError(f"overrides must be a mapping with str keys, got {overrides!r}")
+    _refuse_moved(overrides)
     unknown = sorted(set(overrides) - _FIELD_NAMES)
     if unknown:
         raise TypeError(f"unknown SyncConfig key(s) {unknown}; valid keys are {sorted(_FIELD_NAMES)}")
@@ -455,7 +485,7 @@ def apply_overrides(config: SyncConfig | None, overrides: Mapping[str, Any]) -> 
         overrides["edges"] = None  # edges of another size cannot carry over: derive them from `graph`
     if "n_agents" in overrides and _differs(overrides["n_agents"], base.n_agents):
         # per-agent arrays of the old size cannot carry over
-        for name in ("init_quat", "init_omega", "aux_quat0"):
+        for name in ("init_quat", "init_omega"):
             overrides.setdefault(name, None)
         if np.ndim(base.inertia) == 3 and "inertia" not in overrides:
             inertia = np.asarray(base.inertia)

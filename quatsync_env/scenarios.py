@@ -6,6 +6,11 @@ What the paper gives and we copy: ``J_i = diag(0.021, 0.018, 0.032)`` kg m^2 for
 controller gains. What the paper leaves out and we chose (docs/environment.md): the graph, the tree
 ``1-2, 1-3, 2-4, 2-5, 3-6, 3-7, 4-8, 5-9, 6-10`` (1-based; agent 1 = our ``agent_0`` is the
 leader), and the reference attitude ``Q_d = identity``.
+
+A scenario is the plant (a :class:`~quatsync_env.config.SyncConfig`: graph, bodies, sensors, reward); the
+analytic controller it comes with is handed over beside it as plain data, :func:`reference_controller`
+(the gains and ``P_i(0)``), which ``baselines`` reads (``baselines.Gains.for_scenario``,
+``baselines.VelocityFreeController.for_scenario``). ``quatsync_env`` does not import ``baselines``.
 """
 
 from __future__ import annotations
@@ -45,7 +50,7 @@ PAPER_OMEGA0 = (
 )
 PAPER_INERTIA = np.diag([0.021, 0.018, 0.032])
 
-# Section VII gains. c_rho, c_gamma, c_d are per reference vector.
+# Section VII gains (the keys of baselines.Gains). c_rho, c_gamma, c_d are per reference vector.
 PAPER_GAINS_LEADERLESS: dict[str, Any] = {
     "k_q": 0.04,
     "k_p": 0.1,
@@ -60,6 +65,11 @@ PAPER_GAINS_LEADER_FOLLOWER: dict[str, Any] = {
     "c_gamma": (2.0, 2.0),
     "c_d": (1.0, 1.0),
 }
+PAPER_GAINS: dict[str, dict[str, Any]] = {
+    "leaderless": PAPER_GAINS_LEADERLESS,
+    "leader_follower": PAPER_GAINS_LEADER_FOLLOWER,
+}
+"""Section VII gains by mode (plain data; ``baselines.Gains.paper(mode)`` validates them)."""
 
 
 def paper_initial_quat() -> np.ndarray:
@@ -67,8 +77,8 @@ def paper_initial_quat() -> np.ndarray:
     return so3.axis_angle(np.array(PAPER_AXES, dtype=float), np.deg2rad(PAPER_THETA_DEG))
 
 
-def _paper(mode: str, gains: dict[str, Any], /, **overrides: Any) -> SyncConfig:
-    # positional-only, so that overrides named ``mode`` or ``gains`` reach apply_overrides
+def _paper(mode: str, /, **overrides: Any) -> SyncConfig:
+    # positional-only, so that an override named ``mode`` reaches apply_overrides
     base = SyncConfig(
         n_agents=10,
         mode=mode,
@@ -78,22 +88,22 @@ def _paper(mode: str, gains: dict[str, Any], /, **overrides: Any) -> SyncConfig:
         dt=0.01,
         init_quat=paper_initial_quat(),
         init_omega=PAPER_OMEGA0,
-        aux_quat0=np.tile(so3.IDENTITY, (10, 1)),
         quat_d=so3.IDENTITY if mode == "leader_follower" else None,
-        controller_gains=dict(gains),
     )
     return apply_overrides(base, overrides)
 
 
 def paper_leaderless(**overrides: Any) -> SyncConfig:
-    """Section VII, leaderless controller eq. (16): k_Q = 0.04, k_P = 0.1, c_rho = c_gamma = 2."""
-    return _paper("leaderless", PAPER_GAINS_LEADERLESS, **overrides)
+    """Section VII, leaderless: the plant of the paper's simulation of eq. (16) (its gains k_Q = 0.04,
+    k_P = 0.1, c_rho = c_gamma = 2 in :func:`reference_controller`)."""
+    return _paper("leaderless", **overrides)
 
 
 def paper_leader_follower(**overrides: Any) -> SyncConfig:
-    """Section VII, leader-follower controller eq. (30): k_Q = 0.08, k_P = 0.1, k_1 = 0.16,
-    c_rho = c_d = 1, c_gamma = 2, with our choice ``Q_d = identity``."""
-    return _paper("leader_follower", PAPER_GAINS_LEADER_FOLLOWER, **overrides)
+    """Section VII, leader-follower: the plant of the paper's simulation of eq. (30), with our choice
+    ``Q_d = identity`` (its gains k_Q = 0.08, k_P = 0.1, k_1 = 0.16, c_rho = c_d = 1, c_gamma = 2 in
+    :func:`reference_controller`)."""
+    return _paper("leader_follower", **overrides)
 
 
 def default_training(**overrides: Any) -> SyncConfig:
@@ -123,3 +133,18 @@ def make_scenario(name: str, **overrides: Any) -> SyncConfig:
     if name not in SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; expected one of {sorted(SCENARIOS)}")
     return SCENARIOS[name](**overrides)
+
+
+def reference_controller(name: str, **overrides: Any) -> dict[str, Any]:
+    """The analytic controller named scenario ``name`` (with ``overrides``) comes with, as plain data.
+
+    Returns ``{"gains": {k_q, k_p, c_rho, c_gamma[, k_1, c_d]}, "aux_quat0": P_i(0) (N, 4)}``, the keyword
+    arguments of ``baselines.VelocityFreeController(config, gains=..., aux_quat0=...)``. Every named
+    scenario takes the paper's Section VII values (:data:`PAPER_GAINS`) for its mode and
+    ``P_i(0) = identity``; a scenario with other reference gains would return them here.
+    """
+    config = make_scenario(name, **overrides)
+    return {
+        "gains": dict(PAPER_GAINS[config.mode]),
+        "aux_quat0": np.tile(so3.IDENTITY, (config.n_agents, 1)),
+    }

@@ -77,8 +77,8 @@ FIELD_BAD: dict[str, list[Any]] = {
     "init_quat": BAD_ARRAY,
     "init_omega": BAD_ARRAY + [np.full((10, 3), 1e200)],
     "quat_d": BAD_ARRAY,
-    "aux_quat0": BAD_ARRAY,
-    "controller_gains": [3, "k", [1, 2]],
+    "aux_quat0": BAD_ARRAY,  # a field of older checkouts only (moved to baselines.VelocityFreeController)
+    "controller_gains": [3, "k", [1, 2]],  # likewise: skipped below where it is not a field
     "max_rate": BAD_REAL + [0.0, 1e12],
 }
 BAD_ACTION = [

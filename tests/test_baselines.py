@@ -136,10 +136,10 @@ def test_batched_controller_equals_per_agent_reference(mode):
     gains = DISTINCT_LF if mode == "leader_follower" else DISTINCT_LL
     rng = np.random.default_rng(11)
     aux0 = so3.random_quat(rng, n)
-    cfg = SyncConfig(n_agents=n, mode=mode, edges=edges, inertia=PAPER_INERTIA, init_max_rate=0.5, aux_quat0=aux0)
+    cfg = SyncConfig(n_agents=n, mode=mode, edges=edges, inertia=PAPER_INERTIA, init_max_rate=0.5)
     sim = Simulator(cfg, n_envs=b_envs)
     obs = sim.reset(seed=2)
-    ctrl = VelocityFreeController(cfg, gains=gains, n_envs=b_envs)
+    ctrl = VelocityFreeController(cfg, gains=gains, n_envs=b_envs, aux_quat0=aux0)
     p_ref = np.tile(aux0, (b_envs, 1, 1))
     for _ in range(60):
         torque_ref = np.zeros((b_envs, n, 3))
@@ -201,9 +201,9 @@ def test_reset_restores_aux_quat_of_selected_copies_only():
     for _ in range(10):
         obs, _, _, _ = sim.step(ctrl.act_batch(obs))
     moved = ctrl.aux_quat.copy()
-    assert not np.allclose(moved[1], cfg.aux_quat0)
+    assert not np.allclose(moved[1], ctrl.aux_quat0)
     ctrl.reset(env_indices=[0])
-    np.testing.assert_array_equal(ctrl.aux_quat[0], cfg.aux_quat0)
+    np.testing.assert_array_equal(ctrl.aux_quat[0], ctrl.aux_quat0)
     np.testing.assert_array_equal(ctrl.aux_quat[1], moved[1])
     with pytest.raises(ValueError, match="env_indices"):
         ctrl.reset(env_indices=[2])
@@ -238,11 +238,39 @@ def test_paper_gains_and_defaults():
     )
     with pytest.raises(ValueError, match="mode"):
         Gains.paper("leaderfollower")
-    # gains=None: config.controller_gains if set, else the paper's for the mode
+    # gains=None: the paper's for the mode; a dict of Gains fields works too
     cfg = SyncConfig(n_agents=3, mode="leader_follower", graph="path")
     assert _quiet(VelocityFreeController, cfg).gains == lf
-    cfg2 = cfg.replace(controller_gains=DISTINCT_LF.to_dict())
-    assert VelocityFreeController(cfg2).gains == DISTINCT_LF
+    assert VelocityFreeController(cfg, gains=DISTINCT_LF.to_dict()).gains == DISTINCT_LF
+
+
+def test_the_scenario_hands_over_its_reference_controller():
+    """quatsync_env.scenarios holds the reference gains and P_i(0) as plain data; baselines reads them."""
+    for name, mode in (("paper_leaderless", "leaderless"), ("default_leader_follower", "leader_follower")):
+        assert Gains.for_scenario(name) == Gains.paper(mode)
+    assert Gains.for_scenario("default", mode="leader_follower") == Gains.paper("leader_follower")
+    with pytest.raises(TypeError, match=r"Gains.paper\(config.mode\)"):
+        Gains.for_config(paper_leaderless())
+    ctrl = _quiet(VelocityFreeController.for_scenario, "paper_leader_follower", n_envs=2, dt=0.02)
+    assert ctrl.config.dt == 0.02 and ctrl.config.leader_follower and ctrl.n_envs == 2
+    assert ctrl.gains == Gains.paper("leader_follower")
+    np.testing.assert_array_equal(ctrl.aux_quat, np.tile(so3.IDENTITY, (2, 10, 1)))
+
+
+def test_aux_quat0_is_the_controllers_and_validated():
+    cfg = SyncConfig(n_agents=3, graph="path")
+    p0 = so3.random_quat(np.random.default_rng(0), 3)
+    ctrl = _quiet(VelocityFreeController, cfg, n_envs=2, aux_quat0=p0)
+    np.testing.assert_array_equal(ctrl.aux_quat, np.stack([p0, p0]))
+    with pytest.raises(ValueError, match="aux_quat0 must hold unit quaternions"):
+        VelocityFreeController(cfg, aux_quat0=np.zeros((3, 4)))
+    with pytest.raises(ValueError, match=r"aux_quat0 must have shape \(3, 4\)"):
+        VelocityFreeController(cfg, aux_quat0=p0[:2])
+    # the old SyncConfig fields name their new place
+    with pytest.raises(TypeError, match=r"aux_quat0 moved to baselines.VelocityFreeController\(config, aux_quat0="):
+        SyncConfig(aux_quat0=p0)
+    with pytest.raises(TypeError, match="controller_gains moved to baselines.VelocityFreeController"):
+        cfg.replace(controller_gains=DISTINCT_LL.to_dict())
 
 
 def test_gain_validation_errors():

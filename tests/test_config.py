@@ -75,9 +75,7 @@ def test_frozen_and_read_only():
         (dict(init_quat=np.tile([0, 0, 0, 1.0], (9, 1))), r"init_quat must have shape \(10, 4\), got \(9, 4\)"),
         (dict(init_omega=np.zeros((10, 2))), r"init_omega must have shape \(10, 3\)"),
         (dict(quat_d=(0, 0, 0, 2.0)), "quat_d must hold unit quaternions"),
-        (dict(aux_quat0=np.zeros((10, 4))), "aux_quat0 must hold unit quaternions"),
         (dict(graph="ring"), "unknown graph 'ring'"),
-        (dict(controller_gains=3), "controller_gains must be a mapping"),
     ],
 )
 def test_bad_values_raise_naming_them(overrides, match):
@@ -126,6 +124,40 @@ def test_unknown_key_raises_type_error_everywhere():
         apply_overrides({"dt": 0.01}, {})  # type: ignore[arg-type]
 
 
+def test_controller_settings_moved_out_with_a_message_naming_the_new_place():
+    for where in (
+        lambda: SyncConfig(aux_quat0=np.tile([0.0, 0, 0, 1], (10, 1))),
+        lambda: SyncConfig().replace(aux_quat0=None),
+        lambda: scenarios.paper_leaderless(aux_quat0=None),
+        lambda: qs.parallel_env(aux_quat0=None),
+    ):
+        with pytest.raises(TypeError, match=r"aux_quat0 moved to baselines\.VelocityFreeController\(config, aux_"):
+            where()
+    with pytest.raises(TypeError, match=r"controller_gains moved to baselines\.VelocityFreeController\(config, gains="):
+        SyncConfig(controller_gains={"k_q": 1.0})
+    with pytest.raises(TypeError, match="controller_gains moved to"):
+        gymnasium.make("QuatSync-v0", controller_gains=None)
+
+
+def test_saved_configs_with_the_moved_fields_still_load():
+    """Run folders written before the move hold aux_quat0 and controller_gains: they load; a value the
+    controller would no longer pick up by itself is named in a warning."""
+    import warnings
+
+    for mode, gains in scenarios.PAPER_GAINS.items():
+        saved = {**SyncConfig(mode=mode).to_dict(), "aux_quat0": [[0.0, 0.0, 0.0, 1.0]] * 10}
+        saved["controller_gains"] = {k: list(v) if isinstance(v, tuple) else v for k, v in gains.items()}
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            assert SyncConfig.from_dict(json.loads(json.dumps(saved))).mode == mode
+            assert SyncConfig.from_dict({**saved, "aux_quat0": None, "controller_gains": None}).mode == mode
+    custom = {**SyncConfig().to_dict(), "controller_gains": {**scenarios.PAPER_GAINS["leaderless"], "k_q": 0.5}}
+    with pytest.warns(UserWarning, match="ignored controller_gains .* moved to baselines.VelocityFreeController"):
+        SyncConfig.from_dict(custom)
+    with pytest.warns(UserWarning, match="ignored aux_quat0"):
+        SyncConfig.from_dict({**SyncConfig().to_dict(), "aux_quat0": [[1.0, 0.0, 0.0, 0.0]] * 10})
+
+
 def test_bad_value_via_front_ends_raises_value_error():
     with pytest.raises(ValueError, match="dt must be a positive"):
         qs.parallel_env(dt=-1.0)
@@ -137,7 +169,7 @@ def test_overrides_rederive_graph_and_drop_per_agent_arrays():
     base = scenarios.paper_leaderless()
     c = base.replace(n_agents=6)
     assert c.edges == qs.graph.path_edges(6)
-    assert c.init_quat is None and c.init_omega is None and c.aux_quat0 is None
+    assert c.init_quat is None and c.init_omega is None
     assert c.inertia.shape == (6, 3, 3)
     np.testing.assert_array_equal(c.inertia[0], base.inertia[0])
     assert SyncConfig().replace(graph="star").edges == qs.graph.star_edges(10)
@@ -178,8 +210,6 @@ def test_to_dict_from_dict_round_trip_through_json(name):
         a, b = getattr(c, f.name), getattr(c2, f.name)
         if isinstance(a, np.ndarray):
             np.testing.assert_array_equal(a, b)
-        elif f.name == "controller_gains" and a is not None:
-            assert json.dumps(dict(a)) == json.dumps(dict(b))
         else:
             assert a == b, f.name
     assert c2.graph_obj.n_edges == c.graph_obj.n_edges

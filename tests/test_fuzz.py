@@ -40,8 +40,8 @@ arrays = st.one_of(
     st.lists(st.lists(st.floats(-2, 2), min_size=4, max_size=4), min_size=10, max_size=10),
 )
 FIELDS = [f.name for f in dataclasses.fields(SyncConfig)]
-OPTIONAL = {"max_steps", "edges", "init_quat", "init_omega", "quat_d", "aux_quat0", "controller_gains"}
-NOT_NUMERIC = {"mode", "graph", "init_attitude", "controller_gains", "include_angular_velocity", "shared_reward"}
+OPTIONAL = {"max_steps", "edges", "init_quat", "init_omega", "quat_d"}
+NOT_NUMERIC = {"mode", "graph", "init_attitude", "include_angular_velocity", "shared_reward"}
 
 
 def _coercible_junk(value) -> bool:
@@ -81,7 +81,7 @@ def _clean(e: BaseException, name: str) -> None:
 @given(name=st.sampled_from(FIELDS), value=arrays, how=st.sampled_from(["config", "override", "replace", "gym"]))
 def test_config_fields_and_overrides(name: str, value, how: str) -> None:
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # e.g. the controller-gain warning
+        warnings.simplefilter("ignore")  # the property is about errors and results, not warnings
         try:
             if how == "config":
                 cfg = SyncConfig(**{name: value})

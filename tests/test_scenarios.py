@@ -61,26 +61,30 @@ def test_paper_scenarios_match_section_vii(make):
     np.testing.assert_allclose(cfg.init_quat, Rotation.from_rotvec(rv).as_quat(), atol=1e-15)
     np.testing.assert_allclose(np.rad2deg(so3.angle(cfg.init_quat)), THETA_DEG, atol=1e-12)
     np.testing.assert_array_equal(cfg.init_omega, OMEGA0)
-    np.testing.assert_array_equal(cfg.aux_quat0, np.tile([0.0, 0.0, 0.0, 1.0], (10, 1)))  # P_i(0)
+    # P_i(0) comes with the scenario's reference controller, beside the config
+    p0 = scenarios.reference_controller(make.__name__)["aux_quat0"]
+    np.testing.assert_array_equal(p0, np.tile([0.0, 0.0, 0.0, 1.0], (10, 1)))
 
 
 def test_paper_gains():
     ll = scenarios.paper_leaderless()
     assert ll.mode == "leaderless" and ll.quat_d is None
-    g = ll.controller_gains
+    g = scenarios.reference_controller("paper_leaderless")["gains"]
     assert g["k_q"] == 0.04 and g["k_p"] == 0.1
     assert tuple(g["c_rho"]) == (2.0, 2.0) and tuple(g["c_gamma"]) == (2.0, 2.0)
     lf = scenarios.paper_leader_follower()
     assert lf.mode == "leader_follower"
     np.testing.assert_array_equal(lf.quat_d, so3.IDENTITY)  # our choice (docs/environment.md)
-    g = lf.controller_gains
+    g = scenarios.reference_controller("paper_leader_follower")["gains"]
     assert g["k_q"] == 0.08 and g["k_p"] == 0.1 and g["k_1"] == 0.16
     assert tuple(g["c_rho"]) == (1.0, 1.0) and tuple(g["c_d"]) == (1.0, 1.0) and tuple(g["c_gamma"]) == (2.0, 2.0)
-    # the config holds its own copy of the gains
-    mine = dict(scenarios.PAPER_GAINS_LEADER_FOLLOWER)
-    cfg = lf.replace(controller_gains=mine)
-    mine["k_1"] = 99.0
-    assert cfg.controller_gains["k_1"] == 0.16
+    # the caller gets its own copy; the reference follows the scenario's mode and size
+    g["k_1"] = 99.0
+    assert scenarios.PAPER_GAINS_LEADER_FOLLOWER["k_1"] == 0.16
+    ref = scenarios.reference_controller("default", mode="leader_follower", n_agents=4)
+    assert ref["gains"] == scenarios.PAPER_GAINS["leader_follower"] and ref["aux_quat0"].shape == (4, 4)
+    with pytest.raises(ValueError, match="unknown scenario"):
+        scenarios.reference_controller("paper")
 
 
 @pytest.mark.parametrize("name", ["paper_leaderless", "paper_leader_follower"])

@@ -24,7 +24,7 @@ def test_tracker_matches_the_evaluation_metrics(scenario):
     # (leader-follower: Q_d is random, so no episode is within 1 deg of it yet)
     cfg = scenarios.make_scenario(
         scenario,
-        **dict(n_agents=4, graph="star", init_quat=None, init_omega=None, aux_quat0=None),
+        **dict(n_agents=4, graph="star", init_quat=None, init_omega=None),
         **dict(init_attitude="near", init_max_angle_deg=4.0, max_torque=0.3),
         max_steps=600 if scenario == "paper_leaderless" else 1500,
         **({"quat_d": None} if scenario == "paper_leader_follower" else {}),
