@@ -232,8 +232,9 @@ def vector_rates_kernel(b, d, omega):
 def _flat(x: NDArray, lead: tuple[int, ...], tail: int) -> NDArray:
     """``x`` broadcast to ``lead + x.shape[-tail:]`` and flattened to (K, ...) (a view when possible)."""
     x = np.asarray(x, dtype=np.float64)
-    full = np.broadcast_to(x, lead + x.shape[x.ndim - tail :])
-    return full.reshape((-1,) + full.shape[len(lead) :])
+    if x.shape[: x.ndim - tail] != lead:
+        x = np.broadcast_to(x, lead + x.shape[x.ndim - tail :])
+    return x.reshape((-1,) + x.shape[len(lead) :])
 
 
 def flat_parts(parts: dict[str, NDArray]) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
