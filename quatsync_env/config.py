@@ -8,6 +8,7 @@ so a misspelled key raises ``TypeError`` and a bad value raises ``ValueError`` n
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
 from collections.abc import Mapping
@@ -227,10 +228,6 @@ class SyncConfig:
     quat_d: Any = None
     """Reference attitude ``Q_d`` (4,) in leader-follower mode; None draws one uniformly per episode."""
 
-    def __new__(cls, *args: Any, **kwargs: Any) -> SyncConfig:
-        _refuse_moved(kwargs)  # a message naming the new place instead of "unexpected keyword argument"
-        return super().__new__(cls)
-
     def __post_init__(self) -> None:
         set_ = object.__setattr__
         # scalars: checked, then stored as plain Python int / float / bool (numpy scalars are accepted)
@@ -428,6 +425,21 @@ def _refuse_moved(keys: Any) -> None:
         raise TypeError(
             "; ".join(f"{k} moved to {MOVED_FIELDS[k]}: SyncConfig holds no controller state" for k in moved)
         )
+
+
+def _refusing_moved(init: Any) -> Any:
+    """``SyncConfig.__init__`` that names the new place of a moved field instead of Python's bare
+    "unexpected keyword argument" (``functools.wraps`` keeps the signature the dataclass wrote)."""
+
+    @functools.wraps(init)
+    def __init__(self: SyncConfig, *args: Any, **kwargs: Any) -> None:
+        _refuse_moved(kwargs)
+        init(self, *args, **kwargs)
+
+    return __init__
+
+
+SyncConfig.__init__ = _refusing_moved(SyncConfig.__init__)  # type: ignore[method-assign]
 
 
 def _drop_moved(d: dict[str, Any]) -> None:

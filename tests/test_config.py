@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import inspect
 import json
 import pickle
 
@@ -137,6 +138,8 @@ def test_controller_settings_moved_out_with_a_message_naming_the_new_place():
         SyncConfig(controller_gains={"k_q": 1.0})
     with pytest.raises(TypeError, match="controller_gains moved to"):
         gymnasium.make("QuatSync-v0", controller_gains=None)
+    # the check keeps the constructor's signature (help(), IDEs, the API reference)
+    assert list(inspect.signature(SyncConfig).parameters) == [f.name for f in dataclasses.fields(SyncConfig)]
 
 
 def test_saved_configs_with_the_moved_fields_still_load():
