@@ -7,6 +7,7 @@ import dataclasses
 import inspect
 import json
 import pickle
+import warnings
 
 import gymnasium
 import numpy as np
@@ -145,8 +146,6 @@ def test_controller_settings_moved_out_with_a_message_naming_the_new_place():
 def test_saved_configs_with_the_moved_fields_still_load():
     """Run folders written before the move hold aux_quat0 and controller_gains: they load; a value the
     controller would no longer pick up by itself is named in a warning."""
-    import warnings
-
     for mode, gains in scenarios.PAPER_GAINS.items():
         saved = {**SyncConfig(mode=mode).to_dict(), "aux_quat0": [[0.0, 0.0, 0.0, 1.0]] * 10}
         saved["controller_gains"] = {k: list(v) if isinstance(v, tuple) else v for k, v in gains.items()}
