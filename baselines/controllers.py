@@ -1,7 +1,7 @@
 """Analytic reference policies: the paper's velocity-free laws, a rate-feedback law, zero torque.
 
 Every policy reads **only observations** (the env's per-agent vectors, see
-:class:`quatsync_env.core.ObsLayout`) and the known inertial directions ``a_l`` (the paper assumes
+:class:`quatsync_env.layout.ObsLayout`) and the known inertial directions ``a_l`` (the paper assumes
 every agent knows them); agent ``i``'s action depends only on agent ``i``'s observation row and on
 agent ``i``'s own internal state. They share one interface with a learned policy:
 
@@ -27,7 +27,8 @@ from numpy.typing import NDArray
 
 from quatsync_env import so3
 from quatsync_env.config import SyncConfig, check_quaternions
-from quatsync_env.core import ObsLayout, agent_name
+from quatsync_env.core import agent_name
+from quatsync_env.layout import ObsLayout
 from quatsync_env.scenarios import make_scenario, reference_controller
 
 from .gains import Gains

@@ -13,7 +13,7 @@ The laws assemble them per agent: :func:`velocity_free_law` (eqs. 16/30 and 17),
 (edge and leader terms with rate damping) and :func:`omega_from_vector_rates` (the rate from
 differentiated measurements). The numpy-facing functions take arrays with any leading shape (``...``),
 flatten it to one axis of agents and run the compiled loop; the controllers call the kernels directly on
-the views :meth:`quatsync_env.core.ObsLayout.decode` returns. Under ``NUMBA_DISABLE_JIT=1`` the same
+the views :meth:`quatsync_env.layout.ObsLayout.decode` returns. Under ``NUMBA_DISABLE_JIT=1`` the same
 functions run as plain Python (slowly): there is no second copy of a formula to keep in step.
 
 Gains reach the kernels as two arrays: ``k = (k_Q, k_P or k_w, k_1 or 0)`` and ``c`` (3, m) with rows
@@ -239,7 +239,7 @@ def _flat(x: NDArray, lead: tuple[int, ...], tail: int) -> NDArray:
 
 def flat_parts(parts: dict[str, NDArray]) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
     """``(own, neighbors, mask, leader_flag, reference)`` of decoded observations (leading shape ``(...)``,
-    :meth:`quatsync_env.core.ObsLayout.decode`) flattened to K agents, views of the observations."""
+    :meth:`quatsync_env.layout.ObsLayout.decode`) flattened to K agents, views of the observations."""
     lead = np.shape(parts["leader_flag"])
     return (
         _flat(parts["own"], lead, 2),
@@ -307,7 +307,7 @@ def rate_feedback_law(parts: dict[str, NDArray], gains: Gains, k_w: float, omega
     ``k_1 sum_l c_d_l (b_d^l x b_i^l)`` when ``gains.k_1`` is set); torque [N m], shape (..., 3).
 
     Args:
-        parts: decoded observations (:meth:`quatsync_env.core.ObsLayout.decode`), leading shape (...).
+        parts: decoded observations (:meth:`quatsync_env.layout.ObsLayout.decode`), leading shape (...).
         gains: edge (``k_q``, ``c_rho``) and leader (``k_1``, ``c_d``) gains.
         k_w: rate-damping gain [N m s/rad].
         omega: the body rate used for damping [rad/s], (..., 3): measured or estimated.

@@ -77,7 +77,7 @@ def test_frozen_and_read_only():
         (dict(init_quat=np.tile([0, 0, 0, 1.0], (9, 1))), r"init_quat must have shape \(10, 4\), got \(9, 4\)"),
         (dict(init_omega=np.zeros((10, 2))), r"init_omega must have shape \(10, 3\)"),
         (dict(quat_d=(0, 0, 0, 2.0)), "quat_d must hold unit quaternions"),
-        (dict(graph="ring"), "unknown graph 'ring'"),
+        (dict(graph="wheel"), "unknown graph 'wheel'"),
     ],
 )
 def test_bad_values_raise_naming_them(overrides, match):

@@ -40,8 +40,17 @@ arrays = st.one_of(
     st.lists(st.lists(st.floats(-2, 2), min_size=4, max_size=4), min_size=10, max_size=10),
 )
 FIELDS = [f.name for f in dataclasses.fields(SyncConfig)]
-OPTIONAL = {"max_steps", "edges", "init_quat", "init_omega", "quat_d"}
-NOT_NUMERIC = {"mode", "graph", "init_attitude", "include_angular_velocity", "shared_reward"}
+OPTIONAL = {"max_steps", "edges", "init_quat", "init_omega", "quat_d", "switching_edges"}
+NOT_NUMERIC = {
+    "mode",
+    "graph",
+    "init_attitude",
+    "switch_mode",
+    "include_angular_velocity",
+    "shared_reward",
+    "directed",
+    "observe_link_age",
+}
 
 
 def _coercible_junk(value) -> bool:

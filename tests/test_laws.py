@@ -24,7 +24,7 @@ from baselines import (
 )
 from baselines.laws import rate_feedback_law
 from quatsync_env import Simulator, SyncConfig, graph, so3
-from quatsync_env.core import ObsLayout
+from quatsync_env.layout import ObsLayout
 from quatsync_env.measurements import body_vectors
 
 TOL = 1e-12

@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 
 import quatsync_env as qs
 from quatsync_env import scenarios, so3
+from quatsync_env.hard_scenarios import HARD_SCENARIOS
 
 # Section VII, typed in from the paper (1-based agents 1..10 = our agent_0..agent_9)
 THETA_DEG = [35, 25, 45, 30, 20, 50, 28, 42, 22, 38]
@@ -106,14 +107,15 @@ def test_default_training_and_make_scenario():
     assert scenarios.make_scenario("paper_leaderless", dt=0.02).dt == 0.02
     lf = scenarios.paper_leaderless(mode="leader_follower")  # overrides named like _paper's arguments work
     assert lf.leader_follower
-    with pytest.raises(ValueError, match=r"unknown scenario 'paper'; expected one of \['default', "):
+    with pytest.raises(ValueError, match=r"unknown scenario 'paper'; expected one of \[.*'default', "):
         scenarios.make_scenario("paper")
+    # the paper's and the default scenarios, and the hard ones (quatsync_env.hard_scenarios)
     assert set(scenarios.SCENARIOS) == {
         "default",
         "default_leader_follower",
         "paper_leaderless",
         "paper_leader_follower",
-    }
+    } | set(HARD_SCENARIOS)
     lf = scenarios.make_scenario("default_leader_follower", n_agents=5)
     assert lf.mode == "leader_follower" and lf.quat_d is None and lf.n_agents == 5
     assert scenarios.make_scenario("default_leader_follower", mode="leaderless").mode == "leaderless"
