@@ -26,7 +26,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from quatsync_env import so3
-from quatsync_env.config import SyncConfig, check_quaternions
+from quatsync_env.checks import check_quaternions
+from quatsync_env.config import SyncConfig
 from quatsync_env.core import agent_name
 from quatsync_env.layout import ObsLayout
 from quatsync_env.scenarios import make_scenario, reference_controller

@@ -107,7 +107,7 @@ def test_default_training_and_make_scenario():
     assert scenarios.make_scenario("paper_leaderless", dt=0.02).dt == 0.02
     lf = scenarios.paper_leaderless(mode="leader_follower")  # overrides named like _paper's arguments work
     assert lf.leader_follower
-    with pytest.raises(ValueError, match=r"unknown scenario 'paper'; expected one of \[.*'default', "):
+    with pytest.raises(ValueError, match=r"unknown scenario 'paper'; expected one of \[.*'default', .*'ring'"):
         scenarios.make_scenario("paper")
     # the paper's and the default scenarios, and the hard ones (quatsync_env.hard_scenarios)
     assert set(scenarios.SCENARIOS) == {
