@@ -4,8 +4,9 @@ Runs :mod:`train.compare` on every scenario of :data:`quatsync_env.hard_scenario
 (plus ``default`` as the reference point) with the same held-out initial conditions, the same
 evaluation convention and the same rivals (the paper's law eqs. (13), (16), (17), (30), the
 differentiated laws, zero torque and the rate-feedback reference that observes omega). With
-``--models RUN ...`` each trained run is compared on its own training scenario beside them. Writes
-the full compare results folder and ``summary.md``: one row per scenario, success at 1 deg and the
+``--models RUN ...`` each trained run is compared on its own training scenario beside them (those
+scenarios are not run a second time without it). Writes the compare results folder(s) and
+``summary.md`` (in the first): one row per scenario, success at 1 deg and the
 median final error per policy.
 
 ``--scenarios a b`` restricts the set; ``--episodes`` (default 100) sets the held-out episodes.
@@ -21,7 +22,7 @@ from typing import Any
 
 from quatsync_env.hard_scenarios import HARD_SCENARIOS
 
-from . import atomic, compare
+from . import atomic, common, compare
 
 
 def summary(tables: dict[str, list[dict[str, Any]]], learned: dict[str, str] | None = None) -> str:
@@ -62,27 +63,31 @@ def main(argv: list[str] | None = None) -> Path:
     if a.no_rate_reference:
         common_flags += ["--include-rate-reference", "false"]
     tables: dict[str, list[dict[str, Any]]] = {}
-    # analytic laws on every scenario in one comparison
-    args = compare.cli.parse_args(compare.Args, ["--scenario", *a.scenarios, *common_flags], compare.__doc__)
-    out, t = compare.run(args)
-    tables.update(t)
-    if a.models:  # each run on its own training scenario, the analytic rows recomputed there (same seeds)
+    out: Path | None = None
+    # runs on their own training scenarios, with the analytic rivals there (same held-out seeds)
+    covered = set()
+    if a.models:
+        for m in a.models:
+            covered.add(compare.evaluation_config(common.read_config_json(compare.model_spec(m, "best")[0]))[0])
         args = compare.cli.parse_args(compare.Args, ["--models", *a.models, *common_flags], compare.__doc__)
-        _, t = compare.run(args)
+        out, t = compare.run(args)
         for title, rows in t.items():
-            name = title.split()[0]
-            tables[name] = rows if name not in tables else _merge(tables[name], rows)
+            tables[title.split()[0]] = rows
+    rest = [s for s in a.scenarios if s not in covered]
+    if rest:  # the analytic laws alone on the other scenarios
+        args = compare.cli.parse_args(compare.Args, ["--scenario", *rest, *common_flags], compare.__doc__)
+        out_rest, t = compare.run(args)
+        out = out or out_rest
+        tables.update(t)
+    order = [s for s in a.scenarios if s in tables] + [s for s in tables if s not in a.scenarios]
+    tables = {s: tables[s] for s in order}
+    assert out is not None
     text = summary(tables)
     head = f"success at 1 deg / median final error [deg], {a.episodes} held-out episodes of 40 s\n\n"
     atomic.write_atomic(Path(out) / "summary.md", lambda fh: fh.write(head + text + "\n"))
     print("\n" + text)
     print(f"\nsummary written to {out}/summary.md")
     return Path(out)
-
-
-def _merge(base: list[dict[str, Any]], extra: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    names = {r["policy"] for r in base}
-    return base + [r for r in extra if r["policy"] not in names]
 
 
 if __name__ == "__main__":
