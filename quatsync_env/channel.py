@@ -36,7 +36,7 @@ def _record(b, measured, hist, h):
                 hist[b, h, j, l_, c] = measured[b, j, l_, c]
 
 
-@njit(inline="always")
+@njit
 def channel(b, t, measured, hist, nbr_index, delay, lost, slot_mask, received, sent_time, age):
     """The channel stage for copy ``b`` at step ``t`` (after the measurement of step ``t``).
 
@@ -67,7 +67,7 @@ def channel(b, t, measured, hist, nbr_index, delay, lost, slot_mask, received, s
             age[b, i, k] = t - sent_time[b, i, k]
 
 
-@njit(inline="always")
+@njit
 def channel_reset(b, measured, hist, nbr_index, received, sent_time, age):
     """Start copy ``b``'s channel at step 0: every slot holds its neighbour's current report."""
     N, m = measured.shape[1], measured.shape[2]

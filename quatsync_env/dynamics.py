@@ -159,7 +159,7 @@ def rk4_body(q0, q1, q2, q3, w0, w1, w2, t0, t1, t2, J, Ji, h, n):
     return q0, q1, q2, q3, w0, w1, w2
 
 
-@njit(inline="always")
+@njit
 def transition(b, quat, omega, torque, inertia, inertia_inv, dt, substeps, rule, quat_out, omega_out):
     """The transition stage for copy ``b``: every body over one control period ``dt`` [s] with its
     torque held (zero-order hold), adaptive substeps per body (:func:`substep_count`).

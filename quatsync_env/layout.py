@@ -120,7 +120,7 @@ class ObsLayout:
         return gymnasium.spaces.Box(low, high, dtype=np.float32)
 
 
-@njit(inline="always")
+@njit
 def observe(b, measured, received, nbr_index, slot_mask, leader_flag, ref_b, omega, bound, age, dt, flags, obs):
     """The observation stage for copy ``b``: writes ``obs[b]`` (N, dim) in the :class:`ObsLayout` order.
 

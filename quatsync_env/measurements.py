@@ -37,7 +37,7 @@ def add_noise(b: NDArray, std: float, rng: np.random.Generator) -> NDArray:
     return noisy / np.linalg.norm(noisy, axis=-1, keepdims=True)
 
 
-@njit(inline="always")
+@njit
 def measure(b, quat, ref_vectors, noise_std, noise, bias, exact, measured):
     """The measurement stage for copy ``b``: eq. (3) for every agent and reference vector.
 
@@ -68,7 +68,7 @@ def measure(b, quat, ref_vectors, noise_std, noise, bias, exact, measured):
                 measured[b, i, l_, 0], measured[b, i, l_, 1], measured[b, i, l_, 2] = y0 / n, y1 / n, y2 / n
 
 
-@njit(inline="always")
+@njit
 def reference_stage(b, quat_d, ref_vectors, ref_b):
     """The leader's reference vectors for copy ``b``, eq. (4): ``ref_b[b, 0, l] = R(Q_d)^T a_l``."""
     q0, q1, q2, q3 = quat_d[b, 0], quat_d[b, 1], quat_d[b, 2], quat_d[b, 3]

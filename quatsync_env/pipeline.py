@@ -63,7 +63,7 @@ def parameters(config) -> tuple[np.ndarray, np.ndarray]:
     return fp, fl
 
 
-@njit(inline="always")
+@njit
 def actuate(b, action, max_torque, disturbance, disturbed, torque_ctrl, torque, clipped):
     """The actuation stage for copy ``b``: ``torque_ctrl = max_torque * clip(action, -1, 1)`` (B, N, 3)
     [N m], entries outside [-1, 1] counted in ``clipped`` (B, N); ``torque`` adds the disturbance."""

@@ -84,7 +84,7 @@ def _weighted_sq_diff(x, b, i, y, b2, j, weights):
     return term
 
 
-@njit(inline="always")
+@njit
 def reward_stage(b, exact, ref_b, omega, torque_ctrl, inertia, nbr_index, weights, k, shared, leader_follower, out):
     """The reward stage for copy ``b`` (module docstring): ``out[0..4, b, :]`` = reward and its
     attitude, leader, kinetic and effort terms (B, N each).
@@ -134,7 +134,7 @@ def _keep_larger_angle(y_best, x_best, y, x, first):
     return y_best, x_best
 
 
-@njit(inline="always")
+@njit
 def metrics_stage(b, quat, omega, edges, quat_d, leader_follower, out):
     """The metrics stage for copy ``b``: ``out[:, b]`` = max edge angle [deg] (0 without edges), max
     ``|omega_i|`` [rad/s] (NaN once any is NaN), and in leader-follower mode the leader's angle to
