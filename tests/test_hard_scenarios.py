@@ -34,12 +34,16 @@ def test_each_hard_scenario_changes_the_default_as_documented() -> None:
 def test_summary_table_has_a_row_per_scenario_and_a_column_per_policy() -> None:
     from train.hard_scenarios import summary
 
-    rows = lambda s, f: [{"policy": "law", "success_1deg": s, "median_final_error_deg": f}]  # noqa: E731
-    text = summary({"default": rows(1.0, 0.01), "ring": rows(0.6, 36.0), "delayed_links": rows(0.0, math.inf)})
+    law = "velocity-free, paper (eqs. 16/30)"
+    rows = lambda s, f: [{"policy": law, "success_1deg": s, "median_final_error_deg": f}]  # noqa: E731
+    learned = {"policy": "ppo (w_precision=1, pretrain=diff) #2", "success_1deg": 0.5, "median_final_error_deg": 1.0}
+    clone = dict(learned, policy="ppo (w_precision=1) [pretrained] #3")
+    ring = rows(0.6, 36.0) + [learned, clone]
+    text = summary({"default": rows(1.0, 0.01), "ring": ring, "delayed_links": rows(0.0, math.inf)})
     lines = text.splitlines()
-    assert lines[0] == "| scenario | law |"
-    assert lines[2] == "| default | 100% / 0.01 |" and lines[3] == "| ring | 60% / 36 |"
-    assert lines[4] == "| delayed_links | diverged |"
+    assert lines[0] == f"| scenario | {law} | learned: ppo | learned: clone (pretrained) |"
+    assert lines[2] == "| default | 100% / 0.01 | - | - |" and lines[3] == "| ring | 60% / 36 | 50% / 1 | 50% / 1 |"
+    assert lines[4] == "| delayed_links | diverged | - | - |"
 
 
 def test_cli_refuses_unknown_scenarios() -> None:

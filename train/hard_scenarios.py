@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -24,13 +25,24 @@ from quatsync_env.hard_scenarios import HARD_SCENARIOS
 
 from . import atomic, common, compare
 
+ANALYTIC = ("velocity-free", "rate feedback", "zero torque")
 
-def summary(tables: dict[str, list[dict[str, Any]]], learned: dict[str, str] | None = None) -> str:
+
+def column(policy: str) -> str:
+    """The summary's column of a comparison row: analytic rows by name; a learned run's row (labelled by
+    its recipe, ``#n`` when recipes repeat across scenarios) as ``learned: ALGO`` or ``learned: clone``."""
+    if policy.startswith(ANALYTIC):
+        return policy
+    name = re.sub(r" #\d+$", "", policy)
+    return "learned: clone (pretrained)" if "[pretrained]" in name else "learned: " + name.split(" (")[0]
+
+
+def summary(tables: dict[str, list[dict[str, Any]]]) -> str:
     """A cross-scenario table: per scenario, each policy's success at 1 deg and median final error [deg]."""
     policies: list[str] = []
     for rows in tables.values():
         for r in rows:
-            name = (learned or {}).get(r["policy"], r["policy"])
+            name = column(r["policy"])
             if name not in policies:
                 policies.append(name)
     head = "| scenario | " + " | ".join(policies) + " |"
@@ -38,7 +50,7 @@ def summary(tables: dict[str, list[dict[str, Any]]], learned: dict[str, str] | N
     for title, rows in tables.items():
         cells = dict.fromkeys(policies, "-")
         for r in rows:
-            name = (learned or {}).get(r["policy"], r["policy"])
+            name = column(r["policy"])
             final = r["median_final_error_deg"]
             cells[name] = f"{100 * r['success_1deg']:.0f}% / {final:.2g}" if math.isfinite(final) else "diverged"
         lines.append(f"| {title} | " + " | ".join(cells[p] for p in policies) + " |")
