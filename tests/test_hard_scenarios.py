@@ -41,7 +41,7 @@ def test_summary_table_has_a_row_per_scenario_and_a_column_per_policy() -> None:
     ring = rows(0.6, 36.0) + [learned, clone]
     text = summary({"default": rows(1.0, 0.01), "ring": ring, "delayed_links": rows(0.0, math.inf)})
     lines = text.splitlines()
-    assert lines[0] == f"| scenario | {law} | learned: ppo | learned: clone (pretrained) |"
+    assert lines[0] == f"| scenario | {law} | learned: clone (pretrained) | learned: ppo |"
     assert lines[2] == "| default | 100% / 0.01 | - | - |" and lines[3] == "| ring | 60% / 36 | 50% / 1 | 50% / 1 |"
     assert lines[4] == "| delayed_links | diverged | - | - |"
 

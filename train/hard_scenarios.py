@@ -45,6 +45,8 @@ def summary(tables: dict[str, list[dict[str, Any]]]) -> str:
             name = column(r["policy"])
             if name not in policies:
                 policies.append(name)
+    order = ("velocity-free, paper", "velocity-free by differentiation (raw)", "velocity-free by", "rate feedback", "zero")
+    policies.sort(key=lambda p: next((k for k, o in enumerate(order) if p.startswith(o)), len(order)))
     head = "| scenario | " + " | ".join(policies) + " |"
     lines = [head, "|" + "---|" * (len(policies) + 1)]
     for title, rows in tables.items():
