@@ -45,7 +45,8 @@ def summary(tables: dict[str, list[dict[str, Any]]]) -> str:
             name = column(r["policy"])
             if name not in policies:
                 policies.append(name)
-    order = ("velocity-free, paper", "velocity-free by differentiation (raw)", "velocity-free by", "rate", "zero", "learned: clone")
+    order = ("velocity-free, paper", "velocity-free by differentiation (raw)", "velocity-free by", "rate", "zero")
+    order += ("learned: clone",)
     policies.sort(key=lambda p: next((k for k, o in enumerate(order) if p.startswith(o)), len(order)))
     head = "| scenario | " + " | ".join(policies) + " |"
     lines = [head, "|" + "---|" * (len(policies) + 1)]
