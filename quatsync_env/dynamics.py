@@ -1,4 +1,4 @@
-"""Rigid-body dynamics, eqs. (1)-(2), and the integrator.
+r"""Rigid-body dynamics, eqs. (1)-(2) (``\label{eq:followersa}``, ``\label{eq:followersb}``), and the integrator.
 
     dQ/dt = 1/2 Q (x) [omega, 0]                 (1)
     J dw/dt = -w x J w + tau                      (2)

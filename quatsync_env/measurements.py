@@ -1,4 +1,5 @@
-"""Vector measurements, eq. (3) ``b_i^l = R_i^T a_l``, and the leader's reference, eq. (4).
+r"""Vector measurements, eq. (3) ``b_i^l = R_i^T a_l`` (``\label{vector}``), and the leader's reference,
+eq. (4) ``b_d^l = R_d^T a_l`` (``\label{l2}``).
 
 :func:`measure` is the measurement stage of the step (:mod:`quatsync_env.pipeline`): the exact
 vectors (used by the reward) and what the sensor reports, ``(b + bias + noise) / |b + bias + noise|``
