@@ -35,7 +35,7 @@ def aux_error(quat: NDArray, aux: NDArray) -> NDArray:
 
 
 def psi(quat: NDArray, aux: NDArray, w_gamma: NDArray) -> NDArray:
-    """``psi_i = 2 (eps~_i I - p~_i^x) W_gamma p~_i``, eq. (26), shape (..., N, 3)."""
+    """``psi_i = 2 (eps~_i I - p~_i^x) W_gamma p~_i``, eq. (26) ``eq:psi``, shape (..., N, 3)."""
     return so3.chi(aux_error(quat, aux), w_gamma)
 
 
@@ -47,7 +47,8 @@ def lyapunov_terms(
     omega: NDArray,
     quat_d: NDArray | None = None,
 ) -> dict[str, NDArray]:
-    """The terms of the Lyapunov function eq. (22) (leaderless) or eq. (35) (leader-follower) [J].
+    """The terms of the Lyapunov function eq. (22) ``Lyap2`` (leaderless) or eq. (35)
+    ``elf_lyapunov`` (leader-follower) [J].
 
     ``V = 2 k_Q sum_k q~_k^T W_rho q~_k + 2 k_P sum_i p~_i^T W_gamma p~_i [+ 2 k_1 qbar_1^T W_d qbar_1]
     + 1/2 omega^T J omega``, with ``Qbar_1 = Q_d (x) Q_1^-1``. Every term is sign-invariant.
@@ -76,12 +77,12 @@ def lyapunov_terms(
 
 
 def lyapunov(config, gains, quat, aux, omega, quat_d=None) -> NDArray:
-    """``V`` of eq. (22) / eq. (35), shape (...); see :func:`lyapunov_terms`."""
+    """``V`` of eq. (22) ``Lyap2`` / eq. (35) ``elf_lyapunov``, shape (...); see :func:`lyapunov_terms`."""
     return lyapunov_terms(config, gains, quat, aux, omega, quat_d)["V"]
 
 
 def lyapunov_rate(config: SyncConfig, gains: Gains, quat: NDArray, aux: NDArray) -> NDArray:
-    """The paper's ``dV/dt = -k_P |psi|^2``, eqs. (25) and (37), shape (...)."""
+    """The paper's ``dV/dt = -k_P |psi|^2``, eqs. (25) ``v3`` and (37) ``v4l``, shape (...)."""
     w = gains.weight_matrices(config.ref_vectors)["gamma"]
     p = psi(quat, aux, w)
     return -gains.k_p * np.sum(p * p, axis=(-1, -2))
@@ -89,20 +90,38 @@ def lyapunov_rate(config: SyncConfig, gains: Gains, quat: NDArray, aux: NDArray)
 
 # ----------------------------------------------------------------------------------------------
 # the continuous-time closed loop
+def neighbour_slots(config: SyncConfig, b: NDArray) -> tuple[NDArray, NDArray]:
+    """The neighbour slots of every agent's observation from per-agent measurements ``b`` (..., N, m, 3):
+    slot ``s`` of agent ``i`` holds ``b`` of ``graph.neighbor_index[i, s]`` (zeros for an unused slot), as
+    in :class:`quatsync_env.core.ObsLayout`'s ``neighbors`` part. Returns ``(slots (..., N, D, m, 3),
+    mask (..., N, D))``. Works for any graph (trees, rings, graphs with chords)."""
+    g = config.graph_obj
+    idx = np.where(g.neighbor_index >= 0, g.neighbor_index, 0)
+    mask = np.broadcast_to(g.neighbor_mask, b.shape[:-2] + (g.max_degree,))
+    return b[..., idx, :, :] * g.neighbor_mask[..., None, None], mask
+
+
 def closed_loop_inputs(
-    config: SyncConfig, gains: Gains, quat: NDArray, aux: NDArray, quat_d: NDArray | None = None
+    config: SyncConfig,
+    gains: Gains,
+    quat: NDArray,
+    aux: NDArray,
+    quat_d: NDArray | None = None,
+    neighbour_quat: NDArray | None = None,
 ) -> tuple[NDArray, NDArray]:
-    """Torque eq. (16)/(30) and ``beta`` eq. (17) of every agent from the exact measurements of the
-    state (no clipping, no sampling), through the same :func:`velocity_free_law` as the controller.
+    """Torque ``eq:distributed_torque2`` / ``lt`` and ``beta`` ``eq:auxiliary`` of every agent from the
+    exact measurements of the state (no clipping, no sampling), through the same
+    :func:`velocity_free_law` as the controller.
+
+    ``neighbour_quat`` (default ``quat``): the attitudes whose measurements fill the neighbour slots (a
+    delayed copy of the state, for the delayed sampled-data loop); own measurements, ``P_i`` and the
+    leader's reference always come from ``quat``, ``aux`` and ``quat_d``.
 
     Returns ``(torque (..., N, 3) [N m], beta (..., N, 3) [rad/s])``.
     """
-    g = config.graph_obj
     a = np.asarray(config.ref_vectors)
     b = body_vectors(quat, a)  # (..., N, m, 3)
-    idx = np.where(g.neighbor_index >= 0, g.neighbor_index, 0)
-    mask = np.broadcast_to(g.neighbor_mask, quat.shape[:-1] + (g.max_degree,))
-    nbrs = b[..., idx, :, :] * g.neighbor_mask[..., None, None]
+    nbrs, mask = neighbour_slots(config, b if neighbour_quat is None else body_vectors(neighbour_quat, a))
     flag = np.zeros(quat.shape[:-1])
     ref = np.zeros_like(b)
     if config.leader_follower:
@@ -121,8 +140,9 @@ def closed_loop_rhs(
     omega: NDArray,
     quat_d: NDArray | None = None,
 ) -> tuple[NDArray, NDArray, NDArray]:
-    """Continuous-time closed loop: eqs. (1)-(2) with the torque eq. (16)/(30), and eq. (13) with ``beta``
-    eq. (17). Returns ``(dQ/dt, dP/dt, domega/dt)`` with the shapes of the inputs."""
+    """Continuous-time closed loop: ``eq:followersa``-``eq:followersb`` with the torque
+    ``eq:distributed_torque2`` / ``lt``, and ``eq:auxiliary_system_agent`` with ``beta`` ``eq:auxiliary``.
+    Returns ``(dQ/dt, dP/dt, domega/dt)`` with the shapes of the inputs."""
     inertia = np.asarray(config.inertia)
     torque, beta = closed_loop_inputs(config, gains, quat, aux, quat_d)
     zero = np.zeros(omega.shape[:-1] + (1,))
@@ -156,13 +176,18 @@ def numerical_lyapunov_rate(
 # equilibria and linearisation
 @dataclass
 class Equilibrium:
-    """A closed-loop equilibrium (``omega = 0``), with a description of how it was built."""
+    """A closed-loop equilibrium (``omega = 0``), with a description of how it was built.
+
+    ``case`` and the integers ``index`` (the edge or agent at pi, -1 when none) and ``eig`` (which
+    eigenvector, -1 when none) identify it as data; ``detail`` is for people only."""
 
     quat: NDArray  # (N, 4)
     aux: NDArray  # (N, 4)
     quat_d: NDArray | None
     case: str
     detail: str
+    index: int = -1
+    eig: int = -1
 
     @property
     def omega(self) -> NDArray:
@@ -208,9 +233,9 @@ def undesired_equilibrium(
 
     Args:
         case: ``"edge"``: edge ``index`` at ``Q~ = [u, 0]``, ``u`` an eigenvector of ``W_rho`` (the set
-            ``Q_pi^rho``, eq. 20); ``"aux"``: agent ``index``'s ``P~ = [u, 0]``, ``u`` an eigenvector of
-            ``W_gamma`` (``Q_pi^gamma``, eq. 21); ``"leader"``: ``Qbar_1 = Q_d (x) Q_1^-1 = [u, 0]`` with ``u``
-            an eigenvector of ``W_d`` (``Q_pi^d``, leader-follower only); ``"desired"``: all agents at the
+            ``Q_pi^rho``, ``qpho``); ``"aux"``: agent ``index``'s ``P~ = [u, 0]``, ``u`` an eigenvector of
+            ``W_gamma`` (``Q_pi^gamma``, ``qgama``); ``"leader"``: ``Qbar_1 = Q_d (x) Q_1^-1 = [u, 0]`` with ``u``
+            an eigenvector of ``W_d`` (``Q_pi^d``, ``qd``, leader-follower only); ``"desired"``: all agents at the
             common attitude with ``P_i = Q_i``.
         index: the edge (``"edge"``) or agent (``"aux"``).
         eig: which eigenvector (0 = smallest eigenvalue).
@@ -273,7 +298,11 @@ def undesired_equilibrium(
         aux = quat.copy()
     else:
         raise ValueError(f"case must be 'edge', 'aux', 'leader' or 'desired', got {case!r}")
-    return Equilibrium(quat, aux, qd, case, detail)
+    if case == "desired":
+        index, eig = -1, -1
+    elif case == "leader":
+        index = 0
+    return Equilibrium(quat, aux, qd, case, detail, index=int(index), eig=int(eig))
 
 
 def chart_to_state(eq: Equilibrium, x: NDArray) -> tuple[NDArray, NDArray, NDArray]:
@@ -333,8 +362,8 @@ def equilibrium_residual(config: SyncConfig, gains: Gains, eq: Equilibrium) -> f
 
 
 def paper_jacobian(config: SyncConfig, gains: Gains, eq: Equilibrium) -> NDArray:
-    """The paper's analytic Jacobian eq. (37) (leaderless, state ``(delta rho, delta p~, omega)``) or
-    eq. (56) (leader-follower, ``(delta rho, delta p~, delta qbar_1, omega)``), built from its formulas:
+    """The paper's analytic Jacobian ``eq:jacobian_undesired2`` (leaderless, state ``(delta rho, delta p~, omega)``) or
+    ``jacobian_d`` (leader-follower, ``(delta rho, delta p~, delta qbar_1, omega)``), built from its formulas:
     ``B_k* = 2 W_rho`` or ``-2 (mu I + u^x W_rho u^x)``, ``D_i*`` likewise with ``W_gamma``, ``F_d*`` with
     ``W_d``, ``C = R*^T Hbar*``, ``Cbar = R*^T D*``, ``C_d = R*^T A^T F_d*``. An independent check of
     :func:`chart_jacobian`: the two spectra must agree (up to the 3 zero eigenvalues of the common

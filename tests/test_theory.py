@@ -136,4 +136,4 @@ def test_scripts_write_run_folders(tmp_path, capsys):
     assert res["d"]["margin"]["leaderless"] == {"largest_converging_dt": 0.01, "smallest_failing_dt": 0.05}
     assert "results written to" in capsys.readouterr().out
     with pytest.raises(ValueError, match="--only"):
-        verify_theory.main(["--only", "e", "--out", str(tmp_path)])
+        verify_theory.main(["--only", "x", "--out", str(tmp_path)])
