@@ -7,7 +7,7 @@ import pytest
 
 from baselines import Gains
 from baselines import theory as th
-from quatsync_env import Simulator, so3
+from quatsync_env import Simulator, graph, so3
 from quatsync_env.scenarios import make_scenario, paper_leaderless
 from train import verify_theory
 from train.theory import common, leader_far, monte_carlo, rings, stability_map
@@ -222,3 +222,15 @@ def test_cli_runs_the_new_studies(tmp_path):
     assert agree["within_one_step"], agree
     with pytest.raises(ValueError, match="--only"):
         verify_theory.main(["--only", "h", "--out", str(tmp_path)])
+
+
+def test_sampled_margin_shrinks_with_the_maximum_degree():
+    dts = [0.01, 0.02, 0.03, 0.05, 0.06]
+    largest = {}
+    for name, edges in stability_map.DEGREE_TREES.items():
+        rho = stability_map.predicted_map("leaderless", dts, [0], edges)[:, 0]
+        largest[name] = max(dt for dt, r in zip(dts, rho, strict=True) if r < 1.0)
+    assert largest == {"path": 0.05, "paper tree": 0.03, "hub": 0.02, "star": 0.01}
+    star = stability_map.DEGREE_TREES["star"]
+    assert not stability_map.simulate_cell("leaderless", 0.02, 0, 40.0, edges=star)["converged"]
+    assert stability_map.simulate_cell("leaderless", 0.02, 0, 40.0, edges=graph.path_edges(10))["converged"]

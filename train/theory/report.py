@@ -140,6 +140,16 @@ def print_f(r: dict[str, Any], log=print) -> None:
             f"    {a['cells_agree']}/{a['cells']} cells agree; largest boundary gap {a['max_boundary_gap_steps']} grid "
             f"step(s); within one step: {a['within_one_step']}"
         )
+    if "max_degree" in r:
+        log("  leaderless, trees of ten agents by maximum degree: largest stable dt predicted / simulated [s]")
+        for g in r["max_degree"]:
+            pairs = ", ".join(
+                f"k = {k}: {fmt(p)} / {fmt(q)}"
+                for k, p, q in zip(
+                    g["delays"], g["largest_stable_dt_per_delay"], g["largest_converging_dt_per_delay"], strict=True
+                )
+            )
+            log(f"    {g['graph']:<11} (max degree {g['max_degree']}): {pairs}")
 
 
 def print_g(r: dict[str, Any], log=print) -> None:

@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 
 from baselines import Gains
 from baselines import theory as th
-from quatsync_env import ObsLayout, Simulator, SyncConfig, so3
+from quatsync_env import ObsLayout, Simulator, SyncConfig, graph, so3
 from quatsync_env.scenarios import make_scenario
 from train import evaluate
 
@@ -124,9 +124,25 @@ def spectral_radius(a: NDArray, sym: NDArray | None) -> float:
     return float(np.abs(np.linalg.eigvals(comp.T @ a @ comp)).max())
 
 
-def predicted_map(mode: str, dts: list[float], delays: list[int]) -> NDArray:
+DEGREE_TREES: dict[str, tuple[tuple[int, int], ...]] = {
+    "path": graph.path_edges(10),
+    "paper tree": graph.PAPER_TREE_EDGES,
+    "hub": ((0, 1), (0, 2), (0, 3), (0, 4), (0, 5), (1, 6), (2, 7), (3, 8), (4, 9)),
+    "star": graph.star_edges(10),
+}
+"""Ten-agent trees of maximum degree 2, 3, 5 and 9 for the map over the maximum degree."""
+
+
+def scenario(mode: str, dt: float = 0.01, edges=None) -> SyncConfig:
+    """The paper's scenario of ``mode`` at period ``dt`` (RK4 substeps of at most 0.01 s), on ``edges``
+    (default the paper's tree)."""
+    extra = {} if edges is None else {"edges": tuple(edges)}
+    return make_scenario(f"paper_{mode}", dt=dt, substeps=substeps(dt), **extra)
+
+
+def predicted_map(mode: str, dts: list[float], delays: list[int], edges=None) -> NDArray:
     """Spectral radius (len(dts), len(delays)) on the paper scenario of ``mode`` with its gains."""
-    cfg = make_scenario(f"paper_{mode}")
+    cfg = scenario(mode, edges=edges)
     gains = Gains.for_config(cfg)
     kg = input_gains(cfg, gains)
     return np.array([[spectral_radius(*sampled_delay_matrix(cfg, gains, dt, k, kg)) for k in delays] for dt in dts])
@@ -159,14 +175,15 @@ def delayed_loop(config: SyncConfig, delay: int) -> tuple[SyncConfig, Any]:
     return config, DelayedNeighbours(controller(config), config, delay)
 
 
-def simulate_cell(mode: str, dt: float, delay: int, seconds: float, seed: int = 0) -> dict[str, Any]:
+def simulate_cell(mode: str, dt: float, delay: int, seconds: float, seed: int = 0, edges=None) -> dict[str, Any]:
     """Run the paper scenario of ``mode`` at period ``dt`` with neighbour delay ``delay`` from a small
     perturbation of synchronisation. The error is the larger of the synchronisation error of
     :mod:`train.evaluate` and the largest ``P~_i`` angle [deg] (a common mode of ``P`` against ``Q`` moves no
     edge). **Converged**: the error settles below half its initial value (the rule of
     :func:`train.evaluate.settle_time`) and its fitted exponential rate over the second half is negative
-    (a slowly growing mode can still be below half at the end)."""
-    cfg, policy = delayed_loop(make_scenario(f"paper_{mode}", dt=dt, substeps=substeps(dt)), delay)
+    (a slowly growing mode can still be below half at the end). A run stops early above 90 deg. (No early
+    stop when small: the fast modes decay long before a slowly growing one shows.)"""
+    cfg, policy = delayed_loop(scenario(mode, dt, edges), delay)
     ctrl = policy.policy if isinstance(policy, DelayedNeighbours) else policy
     n = cfg.n_agents
     rng = np.random.default_rng(seed)
@@ -192,9 +209,9 @@ def simulate_cell(mode: str, dt: float, delay: int, seconds: float, seed: int = 
         if not np.isfinite(err[k + 1]) or err[k + 1] > 90.0:
             err[k + 1 :] = err[k + 1]  # far from synchronisation: the cell has diverged
             break
-    t = dt * np.arange(steps + 1)
+    t = dt * np.arange(err.size)
     t_half = float(evaluate.settle_time(err[None], t, 0.5 * err[0])[0])
-    second = t >= seconds / 2
+    second = t >= t[-1] / 2
     rate = float(np.polyfit(t[second], np.log(np.maximum(err[second], 1e-12)), 1)[0])
     return {
         "mode": mode,
@@ -203,6 +220,7 @@ def simulate_cell(mode: str, dt: float, delay: int, seconds: float, seed: int = 
         "delay_s": delay * dt,
         "initial_error_deg": float(err[0]),
         "final_error_deg": float(err[-1]),
+        "simulated_s": float(t[-1]),
         "max_error_second_half_deg": float(err[second].max()),
         "time_to_half_s": t_half if np.isfinite(t_half) else None,
         "fitted_rate_second_half": rate,
@@ -231,6 +249,34 @@ def boundary_agreement(stable: NDArray, converged: NDArray) -> dict[str, Any]:
     }
 
 
+def degree_map(dts: list[float], delays: list[int], seconds: float, seed: int = 0) -> list[dict[str, Any]]:
+    """Leaderless: the map over dt x delay on trees of different maximum degree (:data:`DEGREE_TREES`)."""
+    out = []
+    for name, edges in DEGREE_TREES.items():
+        rho = predicted_map("leaderless", dts, delays, edges)
+        conv = np.array(
+            [[simulate_cell("leaderless", dt, k, seconds, seed, edges)["converged"] for k in delays] for dt in dts]
+        )
+        agree = boundary_agreement(rho < 1.0, conv)
+        out.append(
+            {
+                "graph": name,
+                "max_degree": scenario("leaderless", edges=edges).graph_obj.max_degree,
+                "delays": delays,
+                "spectral_radius": rho.tolist(),
+                "converged": conv.tolist(),
+                "largest_stable_dt_per_delay": [
+                    dts[i] if i >= 0 else None for i, _ in agree["dt_boundary_index_per_delay"]
+                ],
+                "largest_converging_dt_per_delay": [
+                    dts[j] if j >= 0 else None for _, j in agree["dt_boundary_index_per_delay"]
+                ],
+                "agreement": agree,
+            }
+        )
+    return out
+
+
 def run(quick: bool, log=print, seed: int = 0) -> dict[str, Any]:
     """Study (f): predicted spectral radius and simulated outcome on the grid, both modes."""
     if quick:
@@ -255,4 +301,11 @@ def run(quick: bool, log=print, seed: int = 0) -> dict[str, Any]:
             "cells": [c for row in cells for c in row],
             "agreement": agree,
         }
+    if not quick:
+        out["max_degree"] = degree_map(dts, [0, 2], secs, seed)
+        for r in out["max_degree"]:
+            log(
+                f"  (f) max degree {r['max_degree']} ({r['graph']}): "
+                f"within one step: {r['agreement']['within_one_step']}"
+            )
     return out
