@@ -12,6 +12,8 @@ from numpy.typing import NDArray
 
 from baselines import Gains, RepeatedEigenvalueWarning, VelocityFreeController
 from quatsync_env import SyncConfig, so3
+from quatsync_env.graph import NotATreeWarning
+from quatsync_env.scenarios import make_scenario
 from train import evaluate
 
 MODES = ("leaderless", "leader_follower")
@@ -36,14 +38,27 @@ def controller(config: SyncConfig, gains: Gains | None = None, n_envs: int = 1) 
 
 
 def with_controller(config: SyncConfig, gains: Gains | None = None, aux_quat0: Any = None) -> SyncConfig:
-    """``config`` carrying the controller's gains and ``P_i(0)``: the one place the studies hand controller
-    settings to a configuration (they move out of ``SyncConfig`` into ``baselines``)."""
+    """``config`` carrying the controller's gains and ``P_i(0)``. With :func:`paper_on_graph`, the only
+    places the studies touch controller settings inside a ``SyncConfig`` (they move into ``baselines``)."""
     changes: dict[str, Any] = {}
     if gains is not None:
         changes["controller_gains"] = gains.to_dict()
     if aux_quat0 is not None:
         changes["aux_quat0"] = np.asarray(aux_quat0, dtype=float)
     return config.replace(**changes) if changes else config
+
+
+def paper_on_graph(mode: str, n_agents: int, edges, **overrides: Any) -> SyncConfig:
+    """The paper's scenario of ``mode`` (inertia, ``a_l``, gains, dt) on another graph: its explicit
+    initial attitudes, rates and ``P_i(0)`` (sized for its ten agents) are dropped, so initial states are
+    drawn (``overrides`` may set the draw). Non-tree graphs are accepted without the NotATreeWarning."""
+    kw: dict[str, Any] = dict(
+        n_agents=n_agents, edges=tuple(tuple(e) for e in edges), init_quat=None, init_omega=None, aux_quat0=None
+    )
+    kw.update(overrides)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NotATreeWarning)
+        return make_scenario(f"paper_{mode}", **kw)
 
 
 def substeps(dt: float) -> int:

@@ -15,7 +15,6 @@ random starts that end twisted rather than synchronised, with a 95% Wilson inter
 
 from __future__ import annotations
 
-import warnings
 from collections import deque
 from typing import Any
 
@@ -24,11 +23,9 @@ import numpy as np
 from baselines import Gains
 from baselines import theory as th
 from quatsync_env import Simulator, SyncConfig, graph, so3
-from quatsync_env.graph import NotATreeWarning
-from quatsync_env.scenarios import make_scenario
 from train import evaluate
 
-from .common import DISTINCT_GAINS, OMEGA_TOL, controller, wilson_interval
+from .common import DISTINCT_GAINS, OMEGA_TOL, controller, paper_on_graph, wilson_interval
 from .equilibria import linearise
 
 TREE_CHORD = (3, 5)
@@ -51,20 +48,9 @@ GRAPHS: dict[str, tuple[int, tuple[tuple[int, int], ...]]] = {
 
 
 def ring_config(n_agents: int, edges, **overrides: Any) -> SyncConfig:
-    """The paper's leaderless scenario (inertia, ``a_l``, gains) on another graph, random initial state."""
-    kw = dict(
-        n_agents=n_agents,
-        edges=tuple(edges),
-        init_quat=None,
-        init_omega=None,
-        aux_quat0=None,
-        init_attitude="uniform",
-        init_max_rate=0.5,
-    )
-    kw.update(overrides)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", NotATreeWarning)
-        return make_scenario("paper_leaderless", **kw)
+    """The paper's leaderless scenario (inertia, ``a_l``, gains) on another graph, random initial state
+    (attitudes uniform on SO(3), rates uniform in the ball of 0.5 rad/s)."""
+    return paper_on_graph("leaderless", n_agents, edges, init_attitude="uniform", init_max_rate=0.5, **overrides)
 
 
 def the_cycle(config: SyncConfig) -> list[int]:

@@ -39,7 +39,7 @@ from quatsync_env import ObsLayout, Simulator, SyncConfig, graph, so3
 from quatsync_env.scenarios import make_scenario
 from train import evaluate
 
-from .common import MODES, aux_error_deg, controller, substeps
+from .common import MODES, aux_error_deg, controller, paper_on_graph, substeps
 
 
 def input_gains(config: SyncConfig, gains: Gains, eps: float = 1e-6) -> tuple[NDArray, NDArray, NDArray]:
@@ -136,8 +136,10 @@ DEGREE_TREES: dict[str, tuple[tuple[int, int], ...]] = {
 def scenario(mode: str, dt: float = 0.01, edges=None) -> SyncConfig:
     """The paper's scenario of ``mode`` at period ``dt`` (RK4 substeps of at most 0.01 s), on ``edges``
     (default the paper's tree)."""
-    extra = {} if edges is None else {"edges": tuple(edges)}
-    return make_scenario(f"paper_{mode}", dt=dt, substeps=substeps(dt), **extra)
+    if edges is None:
+        return make_scenario(f"paper_{mode}", dt=dt, substeps=substeps(dt))
+    n_agents = 1 + max(max(e) for e in edges)
+    return paper_on_graph(mode, n_agents, edges, dt=dt, substeps=substeps(dt))
 
 
 def predicted_map(mode: str, dts: list[float], delays: list[int], edges=None) -> NDArray:
