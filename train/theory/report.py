@@ -229,19 +229,12 @@ def plots(run_dir: Path, results: dict[str, Any], private: dict[str, Any]) -> No
     if "f" in results:
         f = results["f"]
         modes = list(f["modes"])
-        fig, axes = plt.subplots(1, len(modes), figsize=(5.5 * len(modes), 4.5), squeeze=False)
+        fig, axes = plt.subplots(1, len(modes), figsize=(6.0 * len(modes), 4.8), squeeze=False)
         for ax, mode in zip(axes[0], modes, strict=True):
-            rho = np.asarray(f["modes"][mode]["spectral_radius"])
+            rate = np.asarray(f["modes"][mode]["predicted_rate_per_s"])
             conv = np.asarray(f["modes"][mode]["converged"])
-            im = ax.imshow(
-                np.log10(np.maximum(np.abs(np.log(rho)), 1e-6)) * np.sign(np.log(rho)),
-                origin="lower",
-                aspect="auto",
-                cmap="coolwarm",
-                vmin=-3,
-                vmax=3,
-            )
-            ax.contour(rho, levels=[1.0], colors="k", linewidths=1.5)
+            im = ax.imshow(rate, origin="lower", aspect="auto", cmap="RdBu_r", vmin=-0.5, vmax=0.5)
+            ax.contour(rate, levels=[0.0], colors="k", linewidths=1.5)
             for i in range(conv.shape[0]):
                 for j in range(conv.shape[1]):
                     ax.text(j, i, "o" if conv[i, j] else "x", ha="center", va="center", fontsize=7)
@@ -249,7 +242,10 @@ def plots(run_dir: Path, results: dict[str, Any], private: dict[str, Any]) -> No
             ax.set_yticks(range(len(f["dts"])), [f"{d:g}" for d in f["dts"]])
             ax.set_xlabel("neighbour delay k [control periods]")
             ax.set_ylabel("dt [s]")
-            ax.set_title(f"{mode}: line rho = 1; o/x simulated converge/diverge", fontsize=9)
-        fig.colorbar(im, ax=axes[0].tolist(), label="sign(log rho) log10|log rho|")
+            ax.set_title(f"{mode}", fontsize=10)
+        fig.colorbar(im, ax=axes[0].tolist(), label="predicted rate ln(rho) / dt [1/s]")
+        fig.suptitle(
+            "Linearised sampled, delayed loop (line: rho = 1); o / x: simulated converge / diverge", fontsize=10
+        )
         save_atomic(run_dir / "stability_map.png", lambda tmp: fig.savefig(tmp, dpi=110))
         plt.close(fig)
