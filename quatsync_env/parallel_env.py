@@ -61,7 +61,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pettingzoo import ParallelEnv
 
-from .config import SyncConfig, as_real_array
+from .checks import as_real_array
+from .config import SyncConfig
 from .core import TERMINATION_REASON, ResetNeededError, Simulator, agent_name
 from .front_end import RENDER_MODES, SimFrontEnd, state_space_for
 
@@ -77,15 +78,8 @@ def merge_max_cycles(max_cycles: Any, config: SyncConfig | None, overrides: dict
 
 
 def observation_space_for(sim: Simulator) -> gymnasium.spaces.Box:
-    """Per-agent observation Box: measurements lie in [-1, 1], the rate in +-omega_obs_bound."""
-    low = -np.ones(sim.obs_dim, dtype=np.float32)
-    high = np.ones(sim.obs_dim, dtype=np.float32)
-    lay = sim.layout
-    low[lay.mask], low[lay.leader_flag] = 0.0, 0.0
-    if sim.config.include_angular_velocity:
-        low[lay.omega] = -sim.config.omega_obs_bound
-        high[lay.omega] = sim.config.omega_obs_bound
-    return gymnasium.spaces.Box(low, high, dtype=np.float32)
+    """Per-agent observation Box (:meth:`quatsync_env.layout.ObsLayout.space`)."""
+    return sim.layout.space(sim.config)
 
 
 def per_agent_info(info: dict[str, NDArray], b: int, i: int) -> dict[str, Any]:
