@@ -131,8 +131,8 @@ def test_linear_delayed_map_predicts_the_env(mode, delay):
     sim = Simulator(cfg)
     sim.reset()
     obs = sim.set_state(quat=quat[None], omega=omega[None])
-    cfg2, policy = stability_map.delayed_loop(cfg, delay)
-    ctrl = policy.policy
+    ctrl = common.controller(cfg)
+    policy = stability_map.DelayedNeighbours(ctrl, cfg, delay)  # the queue, independent of the env's channel
     ctrl.set_aux_quat(aux)
     z = np.concatenate((x0, np.tile(x0[: 3 * n], delay)))  # the buffer starts at the first measurement
     for _ in range(40):
@@ -234,3 +234,19 @@ def test_sampled_margin_shrinks_with_the_maximum_degree():
     star = stability_map.DEGREE_TREES["star"]
     assert not stability_map.simulate_cell("leaderless", 0.02, 0, 40.0, edges=star)["converged"]
     assert stability_map.simulate_cell("leaderless", 0.02, 0, 40.0, edges=graph.path_edges(10))["converged"]
+
+
+def test_env_link_delay_equals_the_queue_of_observations():
+    cfg = make_scenario("paper_leaderless")
+    queued = stability_map.DelayedNeighbours(common.controller(cfg), cfg, 4)
+    cfg_d, ctrl = stability_map.delayed_loop(cfg, 4)
+    assert cfg_d.link_delay == 4
+    plain = common.controller(cfg)
+    s1, s2, s3 = Simulator(cfg), Simulator(cfg_d), Simulator(cfg)
+    o1, o2, o3 = s1.reset(), s2.reset(), s3.reset()
+    for _ in range(200):
+        o1, *_ = s1.step(queued.act_batch(o1))
+        o2, *_ = s2.step(ctrl.act_batch(o2))
+        o3, *_ = s3.step(plain.act_batch(o3))
+    np.testing.assert_array_equal(s1.quat, s2.quat)
+    assert np.abs(s1.quat - s3.quat).max() > 1e-4  # the delay changes the trajectory

@@ -4,7 +4,7 @@ The paper's analysis (Theorems 1 and 2) is in continuous time with instantaneous
 the one the env runs: torque (``eq:distributed_torque2`` / ``lt``) and ``beta`` (``eq:auxiliary``) computed
 from the measurements at ``t_n = n dt`` and held over ``[t_n, t_n + dt)``, ``P_i <- P_i (x) exp(beta_i dt / 2)``
 (``eq:auxiliary_system_agent``), and every neighbour measurement ``b_j`` arriving k periods late (own
-measurements, ``P_i`` and the leader's reference immediate).
+measurements, ``P_i`` and the leader's reference immediate): the env's ``SyncConfig.link_delay``.
 
 **Prediction.** Linearised at synchronisation in the chart of :mod:`baselines.theory` (body-frame rotation
 vectors ``theta_Q``, ``theta_P`` and ``omega``), with the torque held, the plant (``eq:followersa``-
@@ -20,7 +20,8 @@ Leaderless, the common rotation (every ``theta_Q`` and ``theta_P`` equal, ``omeg
 eigenvalue 1; the spectral radius is taken on the quotient by that subspace. Spectral radius below 1:
 locally asymptotically stable.
 
-**Simulation.** The same grid through the env and ``VelocityFreeController`` (paper scenarios and gains,
+**Simulation.** The same grid through the env (``link_delay = k``) and ``VelocityFreeController`` (paper
+scenarios and gains,
 RK4 substeps of at most 0.01 s), from a small perturbation of synchronisation (every ``theta_Q``,
 ``theta_P`` of up to 5 deg, ``omega = 0``); a cell **converges** by the rule of :func:`simulate_cell`.
 """
@@ -172,9 +173,10 @@ class DelayedNeighbours:
 
 def delayed_loop(config: SyncConfig, delay: int) -> tuple[SyncConfig, Any]:
     """The env configuration and the policy of the loop with every neighbour measurement ``delay`` periods
-    late. (With the env's own delayed channel this becomes ``config.replace(link_delay=delay)`` and the
-    plain controller.)"""
-    return config, DelayedNeighbours(controller(config), config, delay)
+    late: the env's own channel (``SyncConfig.link_delay``) and the plain controller. (:class:`DelayedNeighbours`
+    over ``config`` is the same loop, bit for bit, written independently.)"""
+    cfg = config.replace(link_delay=int(delay))
+    return cfg, controller(cfg)
 
 
 def simulate_cell(mode: str, dt: float, delay: int, seconds: float, seed: int = 0, edges=None) -> dict[str, Any]:
