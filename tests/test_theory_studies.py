@@ -250,3 +250,12 @@ def test_env_link_delay_equals_the_queue_of_observations():
         o3, *_ = s3.step(plain.act_batch(o3))
     np.testing.assert_array_equal(s1.quat, s2.quat)
     assert np.abs(s1.quat - s3.quat).max() > 1e-4  # the delay changes the trajectory
+
+
+def test_paper_start_with_delay_reports_the_marks():
+    no_delay, late = stability_map.paper_start(delays=(0, 8), seconds=30.0)
+    assert list(no_delay["error_at_deg"]) == ["30s"]
+    assert no_delay["error_at_deg"]["30s"] < 0.02  # the paper's reproduction: 0.0086 deg at 30 s
+    assert late["error_at_deg"]["30s"] > 1.0  # 8 periods at dt = 0.01 s: outside the map's stable region
+    r = no_delay
+    assert r["max_last_10s_deg"] >= r["error_at_deg"]["30s"]

@@ -140,6 +140,14 @@ def print_f(r: dict[str, Any], log=print) -> None:
             f"    {a['cells_agree']}/{a['cells']} cells agree; largest boundary gap {a['max_boundary_gap_steps']} grid "
             f"step(s); within one step: {a['within_one_step']}"
         )
+    if "paper_start" in r:
+        log("  leaderless from the paper's initial conditions: max edge angle [deg] at 30 / 60 / 90 / 120 s")
+        for x in r["paper_start"]:
+            at = " / ".join(f"{v:.3g}" for v in x["error_at_deg"].values())
+            log(
+                f"    dt = {x['dt']:g} s, delay {x['delay_periods']:>2} periods: {at}; "
+                f"max over the last 10 s {x['max_last_10s_deg']:.3g}"
+            )
     if "max_degree" in r:
         log("  leaderless, trees of ten agents by maximum degree: largest stable dt predicted / simulated [s]")
         for g in r["max_degree"]:

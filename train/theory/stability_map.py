@@ -281,6 +281,33 @@ def degree_map(dts: list[float], delays: list[int], seconds: float, seed: int = 
     return out
 
 
+def paper_start(delays=(5, 6, 10), seconds: float = 120.0, dt: float = 0.01) -> list[dict[str, Any]]:
+    """The paper's leaderless scenario from its own initial conditions (large angles, so beyond the
+    linearisation) at period ``dt`` with each neighbour delay: the max edge angle at 30, 60, 90 and 120 s
+    and its largest value over the last 10 s [deg]."""
+    out = []
+    for k in delays:
+        cfg, ctrl = delayed_loop(scenario("leaderless", dt), k)
+        sim = Simulator(cfg)
+        obs = sim.reset()
+        steps = int(round(seconds / dt))
+        err = np.empty(steps + 1)
+        err[0] = evaluate.sync_error_deg(sim)[0]
+        for n in range(steps):
+            obs, _, _, info = sim.step(ctrl.act_batch(obs))
+            err[n + 1] = info["max_edge_angle_deg"][0]
+        marks = [s_ for s_ in (30.0, 60.0, 90.0, 120.0) if s_ <= seconds]
+        out.append(
+            {
+                "delay_periods": int(k),
+                "dt": dt,
+                "error_at_deg": {f"{s_:g}s": float(err[int(round(s_ / dt))]) for s_ in marks},
+                "max_last_10s_deg": float(err[-int(round(10.0 / dt)) :].max()),
+            }
+        )
+    return out
+
+
 def run(quick: bool, log=print, seed: int = 0) -> dict[str, Any]:
     """Study (f): predicted spectral radius and simulated outcome on the grid, both modes."""
     if quick:
@@ -306,6 +333,7 @@ def run(quick: bool, log=print, seed: int = 0) -> dict[str, Any]:
             "agreement": agree,
         }
     if not quick:
+        out["paper_start"] = paper_start()
         out["max_degree"] = degree_map(dts, [0, 2], secs, seed)
         for r in out["max_degree"]:
             log(
