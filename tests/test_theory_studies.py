@@ -106,7 +106,7 @@ def test_basin_finds_both_outcomes_on_a_ring():
 # (f) the sampled, delayed linearisation
 def test_sampled_map_without_delay_matches_the_continuous_spectrum():
     cfg = paper_leaderless()
-    gains = Gains.for_config(cfg)
+    gains = Gains.paper(cfg.mode)
     ev = np.linalg.eigvals(th.chart_jacobian(cfg, gains, th.undesired_equilibrium(cfg, gains, "desired")))
     ev = ev[np.abs(ev) > 1e-7]  # without the 3 zero modes of the common attitude
     dt = 0.002
@@ -120,7 +120,7 @@ def test_linear_delayed_map_predicts_the_env(mode, delay):
     """A tiny perturbation through the env + a queue of observations follows A^n z0."""
     dt = 0.02
     cfg = make_scenario(f"paper_{mode}", dt=dt, substeps=2)
-    gains = Gains.for_config(cfg)
+    gains = Gains.paper(cfg.mode)
     a, _ = stability_map.sampled_delay_matrix(cfg, gains, dt, delay)
     eq = th.undesired_equilibrium(cfg, gains, "desired")
     n = cfg.n_agents
@@ -161,12 +161,12 @@ def test_delayed_neighbours_delays_only_neighbour_slots():
 
 def test_common_rotation_is_factored_out():
     cfg = paper_leaderless()
-    a, sym = stability_map.sampled_delay_matrix(cfg, Gains.for_config(cfg), 0.01, 2)
+    a, sym = stability_map.sampled_delay_matrix(cfg, Gains.paper(cfg.mode), 0.01, 2)
     assert sym.shape == (a.shape[0], 3)
     assert np.abs(np.linalg.eigvals(a)).max() == pytest.approx(1.0, abs=1e-9)  # the symmetry alone
     assert stability_map.spectral_radius(a, sym) < 1.0
     with pytest.raises(ValueError, match="delay"):
-        stability_map.sampled_delay_matrix(cfg, Gains.for_config(cfg), 0.01, -1)
+        stability_map.sampled_delay_matrix(cfg, Gains.paper(cfg.mode), 0.01, -1)
 
 
 def test_boundary_agreement():

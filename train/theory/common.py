@@ -37,23 +37,13 @@ def controller(config: SyncConfig, gains: Gains | None = None, n_envs: int = 1) 
         return VelocityFreeController(config, gains=gains, n_envs=n_envs)
 
 
-def with_controller(config: SyncConfig, gains: Gains | None = None, aux_quat0: Any = None) -> SyncConfig:
-    """``config`` carrying the controller's gains and ``P_i(0)``. With :func:`paper_on_graph`, the only
-    places the studies touch controller settings inside a ``SyncConfig`` (they move into ``baselines``)."""
-    changes: dict[str, Any] = {}
-    if gains is not None:
-        changes["controller_gains"] = gains.to_dict()
-    if aux_quat0 is not None:
-        changes["aux_quat0"] = np.asarray(aux_quat0, dtype=float)
-    return config.replace(**changes) if changes else config
-
-
 def paper_on_graph(mode: str, n_agents: int, edges, **overrides: Any) -> SyncConfig:
-    """The paper's scenario of ``mode`` (inertia, ``a_l``, gains, dt) on another graph: its explicit
-    initial attitudes, rates and ``P_i(0)`` (sized for its ten agents) are dropped, so initial states are
-    drawn (``overrides`` may set the draw). Non-tree graphs are accepted without the NotATreeWarning."""
+    """The paper's scenario of ``mode`` (inertia, ``a_l``, dt) on another graph: its explicit initial
+    attitudes and rates (sized for its ten agents) are dropped, so initial states are drawn (``overrides``
+    may set the draw). Non-tree graphs are accepted without the NotATreeWarning. The controller's gains
+    and ``P_i(0)`` live in ``baselines`` (:func:`controller`)."""
     kw: dict[str, Any] = dict(
-        n_agents=n_agents, edges=tuple(tuple(e) for e in edges), init_quat=None, init_omega=None, aux_quat0=None
+        n_agents=n_agents, edges=tuple(tuple(e) for e in edges), init_quat=None, init_omega=None
     )
     kw.update(overrides)
     with warnings.catch_warnings():

@@ -25,7 +25,7 @@ from .common import MODES, controller, substeps
 def lyapunov_identity(mode: str, n_states: int = 50, seed: int = 0) -> dict[str, Any]:
     """Continuous time: numerical dV/dt along the vector field against ``-k_P |psi|^2`` at random states."""
     cfg = make_scenario(f"paper_{mode}")
-    gains = Gains.for_config(cfg)
+    gains = Gains.paper(cfg.mode)
     rng = np.random.default_rng(seed)
     n = cfg.n_agents
     quat = so3.random_quat(rng, (n_states, n))
@@ -47,7 +47,7 @@ def lyapunov_identity(mode: str, n_states: int = 50, seed: int = 0) -> dict[str,
 def lyapunov_trajectory(mode: str, dt: float, seconds: float) -> dict[str, Any]:
     """Sampled-data loop through the env: V along the trajectory and its finite-difference rate."""
     cfg = make_scenario(f"paper_{mode}", dt=dt, substeps=substeps(dt))
-    gains = Gains.for_config(cfg)
+    gains = Gains.paper(cfg.mode)
     sim = Simulator(cfg)
     obs = sim.reset()
     ctrl = controller(cfg)

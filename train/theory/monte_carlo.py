@@ -23,7 +23,7 @@ from quatsync_env import Simulator, SyncConfig, graph, so3
 from quatsync_env.scenarios import PAPER_INERTIA
 from train import evaluate
 
-from .common import MODES, OMEGA_TOL, aux_error_deg, controller, desired_set_times, substeps, with_controller
+from .common import MODES, OMEGA_TOL, aux_error_deg, controller, desired_set_times, substeps
 
 
 def certificate(config: SyncConfig, gains: Gains, angle_deg: float = 1.0) -> float:
@@ -62,19 +62,16 @@ def monte_carlo_group(
     gains = Gains.paper(mode) if gains is None else gains
     edges = graph.random_tree_edges(n_agents, tree_seed)
     steps = int(round(horizon / dt))
-    cfg = with_controller(
-        SyncConfig(
-            n_agents=n_agents,
-            mode=mode,
-            edges=edges,
-            inertia=PAPER_INERTIA,
-            dt=dt,
-            substeps=substeps(dt),
-            init_attitude="uniform",
-            init_max_rate=max_rate,
-            max_steps=steps,
-        ),
-        gains,
+    cfg = SyncConfig(
+        n_agents=n_agents,
+        mode=mode,
+        edges=edges,
+        inertia=PAPER_INERTIA,
+        dt=dt,
+        substeps=substeps(dt),
+        init_attitude="uniform",
+        init_max_rate=max_rate,
+        max_steps=steps,
     )
     sim = Simulator(cfg, n_envs=n_ics)
     obs = sim.reset(seed=seed)

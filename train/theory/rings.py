@@ -170,7 +170,7 @@ def basin(name: str, n_starts: int, horizon: float, seed: int, gains: Gains | No
     at dt = 0.01 s for ``horizon`` seconds; each final state classified by :func:`classify`."""
     n, edges = GRAPHS[name]
     cfg = ring_config(n, edges, max_steps=int(round(horizon / 0.01)))
-    gains = Gains.for_config(cfg) if gains is None else gains
+    gains = Gains.paper(cfg.mode) if gains is None else gains
     sim = Simulator(cfg, n_envs=n_starts)
     obs = sim.reset(seed=seed)
     ctrl = controller(cfg, gains, n_envs=n_starts)

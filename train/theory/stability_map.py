@@ -146,7 +146,7 @@ def scenario(mode: str, dt: float = 0.01, edges=None) -> SyncConfig:
 def predicted_map(mode: str, dts: list[float], delays: list[int], edges=None) -> NDArray:
     """Spectral radius (len(dts), len(delays)) on the paper scenario of ``mode`` with its gains."""
     cfg = scenario(mode, edges=edges)
-    gains = Gains.for_config(cfg)
+    gains = Gains.paper(cfg.mode)
     kg = input_gains(cfg, gains)
     return np.array([[spectral_radius(*sampled_delay_matrix(cfg, gains, dt, k, kg)) for k in delays] for dt in dts])
 
