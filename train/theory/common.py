@@ -42,9 +42,7 @@ def paper_on_graph(mode: str, n_agents: int, edges, **overrides: Any) -> SyncCon
     attitudes and rates (sized for its ten agents) are dropped, so initial states are drawn (``overrides``
     may set the draw). Non-tree graphs are accepted without the NotATreeWarning. The controller's gains
     and ``P_i(0)`` live in ``baselines`` (:func:`controller`)."""
-    kw: dict[str, Any] = dict(
-        n_agents=n_agents, edges=tuple(tuple(e) for e in edges), init_quat=None, init_omega=None
-    )
+    kw: dict[str, Any] = dict(n_agents=n_agents, edges=tuple(tuple(e) for e in edges), init_quat=None, init_omega=None)
     kw.update(overrides)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", NotATreeWarning)
