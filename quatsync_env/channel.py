@@ -4,7 +4,8 @@ The paper assumes every neighbour's measurement arrives instantly over a fixed u
 channel stage relaxes that, each as a :class:`~quatsync_env.config.SyncConfig` option whose default
 is the paper's behaviour:
 
-- ``link_delay`` (control periods): a message sent at step ``t`` arrives at step ``t + link_delay``;
+- ``link_delay`` (control periods): a message sent at step ``t`` arrives at step ``t + link_delay``
+  (``edge_delays``: one delay per edge);
   ``link_jitter`` adds a delay drawn uniformly from ``{0, ..., link_jitter}`` per link and step;
 - ``link_loss``: each message is lost with this probability; the receiver keeps the newest value it
   has received (an older message arriving after a newer one is discarded), and with
@@ -96,19 +97,20 @@ class Channel:
         g = config.graph_obj
         B, N, D, m = n_envs, config.n_agents, g.max_degree, config.n_vectors
         self.config = config
-        self.active = config.link_delay > 0 or config.link_jitter > 0 or config.link_loss > 0.0
-        h = config.link_delay + config.link_jitter + 1 if self.active else 1
+        self.active = config.channel_active
+        h = config.max_delay + config.link_jitter + 1 if self.active else 1
         shape = (B, N, D) if self.active else (1, 1, 1)
         self.hist = np.zeros((B, h, N, m, 3) if self.active else (1, 1, 1, 1, 3))
         self.received = np.zeros((B, N, D, m, 3) if self.active else (1, 1, 1, 1, 3))
         self.sent_time = np.zeros(shape, dtype=np.int64)
         self.age = np.zeros((B, N, D), dtype=np.int64)
-        self.delay = np.full(shape, config.link_delay, dtype=np.int64)
+        self._base_delay = config.slot_delays() if self.active else np.zeros((1, 1), dtype=np.int64)
+        self.delay = np.array(np.broadcast_to(self._base_delay, shape), dtype=np.int64)  # a writable copy
         self.lost = np.zeros(shape, dtype=np.uint8)
         self._masks = config.switching_masks  # (G, N, D), or None without switching
         self._period = config.switch_period_steps
         self._current = np.zeros(B, dtype=np.int64)  # index of the active graph of each copy
-        base = np.ascontiguousarray(np.broadcast_to(g.neighbor_mask, (B, N, D)), dtype=np.float64)
+        base = np.array(np.broadcast_to(g.neighbor_mask, (B, N, D)), dtype=np.float64)  # a writable copy
         self.slot_mask = base if self._masks is None else np.ascontiguousarray(self._masks[self._current])
 
     def schedule(self, steps: NDArray, rngs: list[np.random.Generator], idx: NDArray | None = None) -> None:
@@ -131,7 +133,7 @@ class Channel:
         if cfg.link_jitter > 0:
             shape = self.delay.shape[1:]
             for b, rng in enumerate(rngs):
-                self.delay[b] = cfg.link_delay + rng.integers(0, cfg.link_jitter + 1, shape)
+                self.delay[b] = self._base_delay + rng.integers(0, cfg.link_jitter + 1, shape)
         if cfg.link_loss > 0.0:
             shape = self.lost.shape[1:]
             for b, rng in enumerate(rngs):

@@ -34,6 +34,9 @@ MAX_AGENTS = 10_000_000
 MAX_LINK_DELAY = 100_000
 """Largest ``link_delay + link_jitter`` [control periods] (the channel keeps that many past reports)."""
 SWITCH_MODES = ("cyclic", "random")
+DISTURBANCE_SIGMAS = 6.0
+"""The random disturbance torque is drawn within +-6 std per axis (a Gaussian clipped there; it changes
+the distribution by 2e-9), so that the torque a body feels is bounded and its RK4 substeps can follow."""
 MAX_STEPS = 10**12
 MIN_DT = 1e-6
 """Smallest control period [s] (40 s episodes are then 4e7 steps long)."""
@@ -70,6 +73,10 @@ class SyncConfig:
     # --- communication (quatsync_env.channel; the defaults are the paper's instant, lossless links)
     link_delay: int = 0
     """Delay [control periods] of every message: a neighbour's report sent at step t arrives at t + link_delay."""
+    edge_delays: Any = None
+    """Per-link delays [control periods], one per edge in the order of ``edges`` (the union's order with
+    ``switching_edges``); replaces ``link_delay`` when given. In an undirected graph both directions of an
+    edge share its delay."""
     link_jitter: int = 0
     """Extra delay drawn uniformly from {0, ..., link_jitter} control periods per link and step."""
     link_loss: float = 0.0
@@ -269,15 +276,20 @@ class SyncConfig:
             )
         j = 0.5 * (j + np.swapaxes(j, -1, -2))  # exactly symmetric (rounding-level asymmetry removed)
         set_(self, "inertia", _readonly(j))
-        rule = dynamics.adaptive_rule(j, self.dt, self.max_torque, self.substeps)
+        # the largest torque a body can feel: the actuators' plus the disturbance (random part drawn
+        # within +-DISTURBANCE_SIGMAS std per axis, quatsync_env.plant); per axis, as max_torque is
+        per_axis = self.max_torque + float(np.abs(self.disturbance_torque).max())
+        per_axis += DISTURBANCE_SIGMAS * self.disturbance_std
+        rule = dynamics.adaptive_rule(j, self.dt, per_axis, self.substeps)
         k, dw = rule[0], rule[1]
         r = self.max_rate + dw
         most = k * r * math.sqrt(math.sqrt(r))
         if not most <= dynamics.MAX_SUBSTEPS:
             raise ValueError(
-                f"max_rate = {self.max_rate!r} with dt = {self.dt!r}, max_torque = {self.max_torque!r} and this "
-                f"inertia needs {most:.3g} RK4 substeps per control period near max_rate; at most "
-                f"{dynamics.MAX_SUBSTEPS} are allowed: lower max_rate, dt or max_torque"
+                f"max_rate = {self.max_rate!r} with dt = {self.dt!r}, max_torque = {self.max_torque!r}, "
+                f"disturbance_torque = {self.disturbance_torque.tolist()}, disturbance_std = {self.disturbance_std!r} "
+                f"and this inertia needs {most:.3g} RK4 substeps per control period near max_rate; at most "
+                f"{dynamics.MAX_SUBSTEPS} are allowed: lower max_rate, dt, max_torque or the disturbance"
             )
         set_(self, "_substep_rule", rule)
 
@@ -353,10 +365,19 @@ class SyncConfig:
         set_ = object.__setattr__
         for name in ("link_delay", "link_jitter"):
             set_(self, name, _int_field(name, getattr(self, name), 0, MAX_LINK_DELAY))
-        if self.link_delay + self.link_jitter > MAX_LINK_DELAY:
+        if self.edge_delays is not None:
+            ed = self.edge_delays
+            if isinstance(ed, (str, bytes)) or not hasattr(ed, "__iter__"):
+                raise ValueError(f"edge_delays must be a sequence of integers (one per edge) or None, got {ed!r}")
+            ed = tuple(_int_field(f"edge_delays[{k}]", v, 0, MAX_LINK_DELAY) for k, v in enumerate(ed))
+            if len(ed) != self.graph_obj.n_edges:
+                n = self.graph_obj.n_edges
+                raise ValueError(f"edge_delays has {len(ed)} entries for {n} edges; give one per edge")
+            set_(self, "edge_delays", ed)
+        if self.max_delay + self.link_jitter > MAX_LINK_DELAY:
             raise ValueError(
-                f"link_delay + link_jitter = {self.link_delay + self.link_jitter} exceeds "
-                f"{MAX_LINK_DELAY} control periods"
+                f"the largest delay + link_jitter = {self.max_delay + self.link_jitter} exceeds "
+                f"{MAX_LINK_DELAY} control periods (link_delay / edge_delays)"
             )
         set_(self, "link_loss", _float_field("link_loss", self.link_loss, 0.0, 1.0))
         if self.link_loss >= 1.0:
@@ -386,6 +407,33 @@ class SyncConfig:
     def switching_masks(self) -> NDArray | None:
         """(G, N, D) float: the neighbour slots each switching graph uses (None without switching)."""
         return self._switching_masks  # type: ignore[attr-defined]
+
+    @property
+    def max_delay(self) -> int:
+        """The largest link delay [control periods] before jitter (``edge_delays`` or ``link_delay``)."""
+        return max(self.edge_delays, default=0) if self.edge_delays is not None else self.link_delay
+
+    @property
+    def channel_active(self) -> bool:
+        """Whether messages can arrive late or get lost (else the channel stage is skipped)."""
+        return self.max_delay > 0 or self.link_jitter > 0 or self.link_loss > 0.0
+
+    def slot_delays(self) -> NDArray:
+        """(N, D) int64: the delay [control periods] of the link behind each neighbour slot (0 for padding)."""
+        g = self.graph_obj
+        if self.edge_delays is None:
+            return np.where(g.neighbor_index >= 0, self.link_delay, 0).astype(np.int64)
+        of_edge = {}
+        for k, (u, v) in enumerate(g.edges.tolist()):
+            of_edge[(u, v)] = self.edge_delays[k]
+            if not g.directed:
+                of_edge[(v, u)] = self.edge_delays[k]
+        out = np.zeros(g.neighbor_index.shape, dtype=np.int64)
+        for i, row in enumerate(g.neighbor_index.tolist()):
+            for k, j in enumerate(row):
+                if j >= 0:
+                    out[i, k] = of_edge[(j, i)]
+        return out
 
     @property
     def switch_period_steps(self) -> int:

@@ -53,7 +53,7 @@ def parameters(config) -> tuple[np.ndarray, np.ndarray]:
     s = -config.dt
     fp[FP_K : FP_K + 4] = (s * config.w_attitude, s * config.w_leader, s * config.w_kinetic, s * config.w_effort)
     fl = np.zeros(N_FL, dtype=np.int64)
-    fl[FL_CHANNEL] = config.link_delay > 0 or config.link_jitter > 0 or config.link_loss > 0.0
+    fl[FL_CHANNEL] = config.channel_active
     fl[FL_LEADER] = config.leader_follower
     fl[FL_OMEGA] = config.include_angular_velocity
     fl[FL_AGE] = config.observe_link_age

@@ -4,8 +4,9 @@ Both are :class:`~quatsync_env.config.SyncConfig` options that are off by defaul
 setting):
 
 - ``disturbance_torque`` (3,) [N m], a constant torque in every body's frame, plus
-  ``disturbance_std`` [N m], white Gaussian torque per axis, drawn each control period from the
-  copy's generator and held over it (like the control torque);
+  ``disturbance_std`` [N m], white Gaussian torque per axis (clipped at +-6 std), drawn each control
+  period from the copy's generator and held over it (like the control torque); the adaptive RK4
+  substeps count this torque too;
 - ``quat_d_rate`` (3,) [rad/s]: the leader's reference turns at this constant body-frame rate,
   ``Q_d(t) = Q_d(0) (x) exp([w_d t / 2, 0])``, the exact flow of ``dQ_d/dt = 1/2 Q_d (x) [w_d, 0]``
   (eq. (1) for the reference).
@@ -16,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from .config import DISTURBANCE_SIGMAS
 from .so3 import exp_map, quat_mul
 
 
@@ -35,7 +37,8 @@ class Plant:
         if cfg.disturbance_std > 0.0:
             N = cfg.n_agents
             for b, rng in enumerate(rngs):
-                self.torque[b] = cfg.disturbance_torque + cfg.disturbance_std * rng.standard_normal((N, 3))
+                z = np.clip(rng.standard_normal((N, 3)), -DISTURBANCE_SIGMAS, DISTURBANCE_SIGMAS)
+                self.torque[b] = cfg.disturbance_torque + cfg.disturbance_std * z
         else:
             self.torque[:] = cfg.disturbance_torque
         return self.torque

@@ -52,6 +52,32 @@ def test_delayed_neighbours_match_a_queue(delay: int) -> None:
                 np.testing.assert_array_equal(parts["neighbors"][:, i, k], sent[:, j], err_msg=f"t={t} i={i} j={j}")
 
 
+@pytest.mark.parametrize("directed", [False, True])
+def test_per_edge_delays_match_a_queue_per_link(directed: bool) -> None:
+    delays = (0, 3, 1, 5, 2)
+    cfg = SyncConfig(n_agents=6, edges=TREE, edge_delays=delays, directed=directed, max_steps=200)
+    assert cfg.max_delay == 5 and cfg.channel_active
+    sim = Simulator(cfg, 2)
+    lay, g = sim.layout, sim.graph
+    of_link = {}
+    for k, (u, v) in enumerate(TREE):
+        of_link[(u, v)] = delays[k]  # v receives from u
+        if not directed:
+            of_link[(v, u)] = delays[k]
+    history = []
+    for t, (obs, b) in enumerate(_run(sim, 30)):
+        history.append(b)
+        parts = lay.decode(obs)
+        for i in range(6):
+            for k, j in enumerate(g.neighbors(i)):
+                d = of_link[(j, i)]
+                np.testing.assert_array_equal(parts["neighbors"][:, i, k], history[max(t - d, 0)][:, j])
+    with pytest.raises(ValueError, match="edge_delays has 2 entries for 5 edges"):
+        SyncConfig(n_agents=6, edges=TREE, edge_delays=(1, 2))
+    with pytest.raises(ValueError, match=r"edge_delays\[1\]"):
+        SyncConfig(n_agents=6, edges=TREE, edge_delays=(1, -2, 0, 0, 0))
+
+
 def test_zero_delay_channel_options_are_the_paper_step() -> None:
     """link_delay=0 and no loss is the instant channel; a lossy channel that happens to lose nothing
     (loss 1e-12) gives the same observations as the instant one."""
@@ -296,3 +322,21 @@ def test_front_ends_pass_their_library_checks_with_every_option() -> None:
     parallel_api_test(quatsync_env.parallel_env(max_steps=30, **kw), num_cycles=40)
     env = gymnasium.make("QuatSync-v0", max_steps=30, **kw)
     check_env(env.unwrapped, skip_render_check=True)
+
+
+def test_strong_disturbances_stay_finite_or_are_refused_by_name() -> None:
+    """The adaptive substeps count the disturbance too: a torque no RK4 step can follow is refused at
+    construction (found by the fuzz test: disturbance_std = 1e22 once gave non-finite rewards); a strong one
+    that is allowed spins the bodies up to max_rate, where the episode terminates with finite values."""
+    with pytest.raises(ValueError, match="disturbance_std = 1e"):
+        SyncConfig(disturbance_std=1e22)
+    with pytest.raises(ValueError, match="disturbance_torque"):
+        SyncConfig(disturbance_torque=(1e20, 0.0, 0.0))
+    sim = Simulator(SyncConfig(disturbance_torque=(2.0, -1.0, 0.5), disturbance_std=1.0), 2)
+    sim.reset(seed=0)
+    for _ in range(200):
+        obs, rew, _, info = sim.step(np.ones((2, 10, 3)))
+        assert np.isfinite(obs).all() and np.isfinite(rew).all() and np.isfinite(sim.omega).all()
+        if sim.terminated.all():
+            break
+    assert sim.terminated.all() and info["max_omega"].min() > 100.0
