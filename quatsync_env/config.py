@@ -414,6 +414,11 @@ class SyncConfig:
         return max(self.edge_delays, default=0) if self.edge_delays is not None else self.link_delay
 
     @property
+    def disturbed(self) -> bool:
+        """Whether an external disturbance torque acts (``disturbance_torque`` or ``disturbance_std``)."""
+        return bool(np.any(self.disturbance_torque != 0.0)) or self.disturbance_std > 0.0
+
+    @property
     def channel_active(self) -> bool:
         """Whether messages can arrive late or get lost (else the channel stage is skipped)."""
         return self.max_delay > 0 or self.link_jitter > 0 or self.link_loss > 0.0

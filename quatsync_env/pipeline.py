@@ -58,7 +58,7 @@ def parameters(config) -> tuple[np.ndarray, np.ndarray]:
     fl[FL_OMEGA] = config.include_angular_velocity
     fl[FL_AGE] = config.observe_link_age
     fl[FL_SHARED] = config.shared_reward
-    fl[FL_DISTURBED] = bool(np.any(config.disturbance_torque != 0.0)) or config.disturbance_std > 0.0
+    fl[FL_DISTURBED] = config.disturbed
     fl[FL_SUBSTEPS] = config.substeps
     return fp, fl
 

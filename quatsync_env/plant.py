@@ -26,7 +26,7 @@ class Plant:
 
     def __init__(self, config, n_envs: int) -> None:
         self.config = config
-        self.disturbed = bool(np.any(config.disturbance_torque != 0.0)) or config.disturbance_std > 0.0
+        self.disturbed = config.disturbed
         self.moving_reference = config.leader_follower and bool(np.any(config.quat_d_rate != 0.0))
         self.torque = np.zeros((n_envs, config.n_agents, 3))
         """(B, N, 3) [N m] this control period's disturbance torque (zeros when undisturbed)."""

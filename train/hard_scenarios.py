@@ -25,7 +25,8 @@ from quatsync_env.hard_scenarios import HARD_SCENARIOS
 
 from . import atomic, common, compare
 
-ANALYTIC = ("velocity-free", "rate feedback", "zero torque")
+ANALYTIC = (compare.BASELINE, compare.DIFF_RAW, compare.DIFF_LP, compare.RATE, compare.ZERO)
+"""The analytic rows of a comparison, in the summary's column order."""
 
 
 def column(policy: str) -> str:
@@ -45,8 +46,7 @@ def summary(tables: dict[str, list[dict[str, Any]]]) -> str:
             name = column(r["policy"])
             if name not in policies:
                 policies.append(name)
-    order = ("velocity-free, paper", "velocity-free by differentiation (raw)", "velocity-free by", "rate", "zero")
-    order += ("learned: clone",)
+    order = (*ANALYTIC, "learned: clone")
     policies.sort(key=lambda p: next((k for k, o in enumerate(order) if p.startswith(o)), len(order)))
     head = "| scenario | " + " | ".join(policies) + " |"
     lines = [head, "|" + "---|" * (len(policies) + 1)]
