@@ -5,25 +5,39 @@ angle over the graph's edges [deg]; in leader-follower mode the larger of that a
 angle between an agent and ``Q_d`` [deg]. It is sampled at ``t_k = k dt`` for ``k = 0 .. T`` (``t_0``
 is the initial state, ``T`` the horizon).
 
-**Success at a threshold** (1 deg and 0.1 deg): the error is strictly below the threshold at every
-sample from some ``t_k`` to the episode's end; the **time to the threshold** is the first such
-``t_k`` (``inf`` when the last sample is not below). A trajectory that dips below and leaves again
-is not a success; one that stays below from ``t`` counts with time ``t``.
+**Rate error** of a copy at a sample time: the largest body rate of an agent [deg/s], ``max_i |omega_i|``; in
+leader-follower mode ``max_i |omega_i - omega_d|`` with ``omega_d`` the reference's body rate
+(``quat_d_rate``), since at ``Q_i = Q_d`` the bodies turn with the reference.
 
-Per episode: ``final_error_deg`` (last sample), ``time_to_1deg_s``, ``time_to_0.1deg_s``, the paper's
+**The desired set at a threshold** ``theta`` (1 deg and 0.1 deg) is the paper's (Problem 1: ``Q_i = Q_j``, or
+``Q_i = Q_d``, and ``omega_i -> 0``) within a tolerance: synchronisation error below ``theta`` [deg] *and* rate
+error below ``theta`` per second [deg/s], both strictly. A formation that is synchronised but keeps spinning at
+1 deg/s is in neither set.
+
+**Success at theta**: the copy is in the desired set over the final window (the last
+:data:`FINAL_WINDOW_S` = 5 s of the episode, or all of it when shorter), except for at most
+:data:`OUTSIDE_FRACTION` = 5% of that window's samples (0.25 s at dt = 0.01 s). The **time to theta** is the
+first sample time ``t_k`` in the set from which the samples outside the set up to the end number at most that
+same allowance (``inf`` exactly when there is no success). Without noise this is the first time from which the
+copy stays in the set, up to a quarter of a second of excursions in all; with measurement noise, success is
+decided by 5 s of samples rather than by the last one. The **steady error** is the 95th percentile of the
+synchronisation error over the final window (``steady_error_deg``; ``final_error_deg`` is the last sample).
+
+Per episode: ``final_error_deg`` (last sample), ``steady_error_deg``, ``steady_rate_deg_s`` (95th percentile
+of the rate error over the final window), ``time_to_1deg_s``, ``time_to_0.1deg_s``, the paper's
 quadratic ``return`` (sum over the episode of the agents' mean reward ``-dt * cost``, always without
 the optional precision term), ``effort`` ``(1/N) sum_i int |tau_i|^2 dt`` [N^2 m^2 s] and
 ``saturation`` (fraction of torque components at the policy's torque bound: ``|action| = 1``, or
 ``|action| = action_scale`` for a learned policy trained with a reduced torque authority).
 
 **Ranking** (:func:`rank`): success rate at 1 deg first, then success rate at 0.1 deg, then the median
-time to 1 deg, then the mean return; a policy that never synchronises cannot outrank one that does,
-whatever their returns.
+time to 1 deg, then the median time to 0.1 deg, then the mean return; a policy that never synchronises
+cannot outrank one that does, whatever their returns.
 
 **Intervals** (:func:`aggregate`): point estimates with 95% stratified-bootstrap confidence intervals
 from ``rliable`` (Agarwal et al., 2021) over the pooled episodes of a policy (its training seeds x
-the held-out initial conditions): mean success rates, the median time to 1 deg, the interquartile
-mean (IQM) and median of the final error, the mean return.
+the held-out initial conditions): mean success rates, the median times to 1 and 0.1 deg, the
+interquartile mean (IQM) and median of the steady error, the mean return.
 
 **Held-out initial conditions**: comparisons draw copy ``b`` from a generator seeded
 ``EVAL_SEED + b`` (``EVAL_SEED = 10**9``); training scripts refuse seeds at or above
@@ -47,6 +61,12 @@ from quatsync_env.core import Simulator
 from quatsync_env.rewards import angles_to_reference, edge_angles
 
 THRESHOLDS_DEG = (1.0, 0.1)
+FINAL_WINDOW_S = 5.0
+"""Length [s] of the final window that decides success and the steady error."""
+OUTSIDE_FRACTION = 0.05
+"""Samples outside the desired set allowed after the time to a threshold, as a fraction of the final window."""
+STEADY_QUANTILE = 95.0
+"""Percentile of the error over the final window reported as the steady error."""
 EVAL_SEED = 10**9
 TRAIN_SEED_LIMIT = 10**8
 EVAL_CALLBACK_OFFSET = 1_000_003
@@ -90,6 +110,15 @@ def sync_error_deg(sim: Simulator) -> NDArray:
     if cfg.leader_follower:
         err = np.maximum(err, np.rad2deg(angles_to_reference(sim.quat, sim.quat_d).max(axis=-1)))
     return err
+
+
+def rate_error_deg_s(sim: Simulator) -> NDArray:
+    """The rate error [deg/s] of every copy of ``sim`` in its current state, shape (B,): the largest
+    ``|omega_i|`` (leader-follower: ``|omega_i - omega_d|``, ``omega_d`` the reference's body rate)."""
+    omega = sim.omega
+    if sim.config.leader_follower:
+        omega = omega - np.asarray(sim.config.quat_d_rate, dtype=float)
+    return np.rad2deg(np.sqrt((omega * omega).sum(axis=-1)).max(axis=-1))
 
 
 def step_error_deg(info: dict[str, NDArray], leader_follower: bool) -> NDArray:
@@ -142,19 +171,55 @@ def settle_time(series: NDArray, t: NDArray, threshold: float) -> NDArray:
     return settle_from_last(last_nb, T, t)
 
 
+def window_samples(t: NDArray) -> int:
+    """Number of samples of the final window (:data:`FINAL_WINDOW_S`) of the sample times ``t`` (T,) [s]."""
+    t = np.asarray(t, dtype=float)
+    return int(np.count_nonzero(t >= t[-1] - FINAL_WINDOW_S * (1.0 - 1e-12)))
+
+
+def desired_set_time(error: NDArray, rate: NDArray, t: NDArray, threshold: float) -> NDArray:
+    """Time to the desired set at ``threshold`` (see the module docstring), ``inf`` where no success.
+
+    Args:
+        error: synchronisation error [deg] (B, T); rate: rate error [deg/s] (B, T); t: sample times (T,) [s].
+        threshold: ``theta`` [deg]; the rate bound is ``theta`` [deg/s].
+    Returns:
+        (B,) times [s].
+    """
+    error = np.asarray(error, dtype=float)
+    rate = np.asarray(rate, dtype=float)
+    t = np.asarray(t, dtype=float)
+    if error.ndim != 2 or error.shape != rate.shape or error.shape[1] != t.shape[0] or t.shape[0] == 0:
+        raise ValueError(
+            f"error and rate must be (B, T) with T = len(t) > 0, got {error.shape}, {rate.shape}, {t.shape}"
+        )
+    inside = (error < threshold) & (rate < threshold)  # NaN is outside
+    outside_after = np.cumsum((~inside)[:, ::-1], axis=1)[:, ::-1]  # samples outside from k to the end
+    allowed = int(math.floor(OUTSIDE_FRACTION * window_samples(t)))
+    ok = inside & (outside_after <= allowed)
+    k = np.argmax(ok, axis=1)
+    return np.where(ok.any(axis=1), t[k], np.inf)
+
+
 def episode_metrics(
-    error: NDArray, t: NDArray, returns: NDArray, effort: NDArray, saturation: NDArray
+    error: NDArray, t: NDArray, returns: NDArray, effort: NDArray, saturation: NDArray, rate: NDArray
 ) -> dict[str, NDArray]:
-    """Per-episode metrics from the error series (B, T) at times t (T,) and the accumulated terms (B,)."""
+    """Per-episode metrics from the error and rate-error series (B, T) at times t (T,) and the accumulated
+    terms (B,)."""
+    error = np.asarray(error, dtype=float)
+    rate = np.asarray(rate, dtype=float)
+    w = window_samples(t)
     out: dict[str, NDArray] = {
-        "final_error_deg": np.asarray(error)[:, -1].astype(float),
+        "final_error_deg": error[:, -1].copy(),
+        "steady_error_deg": np.percentile(error[:, -w:], STEADY_QUANTILE, axis=1),
+        "steady_rate_deg_s": np.percentile(rate[:, -w:], STEADY_QUANTILE, axis=1),
         "return": np.asarray(returns, dtype=float),
         "effort": np.asarray(effort, dtype=float),
         "saturation": np.asarray(saturation, dtype=float),
     }
     for thr in THRESHOLDS_DEG:
         k = threshold_key(thr)
-        t_thr = settle_time(error, t, thr)
+        t_thr = desired_set_time(error, rate, t, thr)
         out[f"time_to_{k}_s"] = t_thr
         out[f"success_{k}"] = np.isfinite(t_thr).astype(float)
     return out
@@ -188,7 +253,9 @@ def rollout(policy: Any, config: SyncConfig, episodes: int, seed: int = EVAL_SEE
     effort = np.zeros(episodes)
     sat = np.zeros(episodes)
     error = np.empty((episodes, T + 1))
+    rate = np.empty((episodes, T + 1))
     error[:, 0] = sync_error_deg(sim)
+    rate[:, 0] = rate_error_deg_s(sim)
     bound = action_bound(policy)
     for k in range(T):
         act = np.clip(np.asarray(policy.act_batch(obs), dtype=np.float64), -1.0, 1.0)
@@ -198,9 +265,11 @@ def rollout(policy: Any, config: SyncConfig, episodes: int, seed: int = EVAL_SEE
         obs, r, _trunc, info = sim.step(act)
         ret += r.mean(axis=-1)
         error[:, k + 1] = step_error_deg(info, lf)
+        rate[:, k + 1] = rate_error_deg_s(sim)
     t = dt * np.arange(T + 1)
-    out = episode_metrics(error, t, ret, effort, sat / (T * N * 3))
+    out = episode_metrics(error, t, ret, effort, sat / (T * N * 3), rate)
     out["error_deg"] = error
+    out["rate_deg_s"] = rate
     out["t"] = t
     return out
 
@@ -208,7 +277,18 @@ def rollout(policy: Any, config: SyncConfig, episodes: int, seed: int = EVAL_SEE
 # ----------------------------------------------------------------------------------------------
 # aggregation over episodes (and training seeds)
 
-PER_EPISODE = ("success_1deg", "success_0.1deg", "time_to_1deg_s", "final_error_deg", "return", "effort", "saturation")
+PER_EPISODE = (
+    "success_1deg",
+    "success_0.1deg",
+    "time_to_1deg_s",
+    "time_to_0.1deg_s",
+    "final_error_deg",
+    "steady_error_deg",
+    "steady_rate_deg_s",
+    "return",
+    "effort",
+    "saturation",
+)
 
 
 def pool(results: Sequence[dict[str, NDArray]]) -> dict[str, NDArray]:
@@ -227,8 +307,9 @@ AGGREGATES: dict[str, tuple[str, Any]] = {
     "success_1deg": ("success_1deg", np.mean),
     "success_0.1deg": ("success_0.1deg", np.mean),
     "median_time_to_1deg_s": ("time_to_1deg_s", np.median),
-    "iqm_final_error_deg": ("final_error_deg", _iqm),
-    "median_final_error_deg": ("final_error_deg", np.median),
+    "median_time_to_0.1deg_s": ("time_to_0.1deg_s", np.median),
+    "iqm_steady_error_deg": ("steady_error_deg", _iqm),
+    "median_steady_error_deg": ("steady_error_deg", np.median),
     "mean_return": ("return", np.mean),
 }
 
@@ -265,17 +346,19 @@ def aggregate(pooled: dict[str, NDArray], reps: int = 2000, seed: int = 0) -> di
             np.random.set_state(saved)  # noqa: NPY002
         lo, hi = (float(v) for v in ci["p"][:, 0])
         out[name + "_ci"] = tuple(math.inf if v >= 1e299 else v for v in (lo, hi))
+    out["median_steady_rate_deg_s"] = float(np.median(pooled["steady_rate_deg_s"]))
     out["mean_effort"] = float(np.mean(pooled["effort"]))
     out["mean_saturation"] = float(np.mean(pooled["saturation"]))
     return out
 
 
-def rank_key(row: dict[str, Any]) -> tuple[float, float, float, float]:
+def rank_key(row: dict[str, Any]) -> tuple[float, float, float, float, float]:
     """Sort key of :func:`rank` (smaller is better)."""
     return (
         -row["success_1deg"],
         -row["success_0.1deg"],
         row["median_time_to_1deg_s"],
+        row.get("median_time_to_0.1deg_s", math.inf),
         -row["mean_return"],
     )
 
