@@ -9,9 +9,9 @@ search (``python -m train.tune_gains``) and every comparison make them the same 
 - ``rate_ref``: :class:`~baselines.RateFeedbackController` (measures omega: a reference): ``k_q``, ``k_w``;
 - ``slew``: :class:`~baselines.saturated.SaturatedSlewController`: ``k_e``, ``a_c``, ``k_w``, ``filter_time``.
 
-The leader's gain ``k_1`` (``k_d`` for the slew law) is added in leader-follower mode; the per-vector weights stay the paper's. The tuned
-values are data, in ``tuned_gains.json`` beside this module, with the command, search budget and
-initial-condition seeds that produced them (:func:`tuned_params`).
+The leader's gain ``k_1`` (``k_d`` for the slew law) is added in leader-follower mode; the per-vector
+weights stay the paper's. The tuned values are data, in ``tuned_gains.json`` beside this module, with the
+command, search budget and initial-condition seeds that produced them (:func:`tuned_params`).
 """
 
 from __future__ import annotations
