@@ -24,20 +24,59 @@ def test_scenario_rows_score_rank_and_labels():
     cfg = default_training(n_agents=4, max_steps=60)
     rows, series = compare.evaluate_scenario(cfg, {}, {}, _args())
     by = {r["policy"]: r for r in rows}
-    assert set(by) == {compare.BASELINE, compare.DIFF_RAW, compare.DIFF_LP, compare.RATE, compare.ZERO}
+    untuned_slew = compare.SLEW + " (untuned)"  # a config with overrides has no tuned gains
+    laws = {compare.BASELINE, compare.DIFF_RAW, compare.DIFF_LP, compare.RATE, untuned_slew, compare.ZERO}
+    assert set(by) == laws | {compare.LIMIT}
     assert by[compare.BASELINE]["score"] == 1.0 and by[compare.ZERO]["score"] == 0.0
     assert by[compare.ZERO]["mean_effort"] == 0.0 and by[compare.ZERO]["mean_saturation"] == 0.0
-    assert [r["rank"] for r in rows] == [1, 2, 3, 4, 5]
-    assert rows == ev.rank(list(rows))  # already in ranking order
+    assert rows[0]["policy"] == compare.LIMIT and rows[0]["rank"] == "-"  # the bound first, unranked
+    assert [r["rank"] for r in rows[1:]] == [1, 2, 3, 4, 5, 6]
+    assert rows[1:] == ev.rank(list(rows[1:]))  # already in ranking order
     assert series[compare.BASELINE]["error_deg"].shape == (3, 61)
     table = compare.markdown_table(rows)
-    assert len(table.splitlines()) == 2 + 5 and "| rank | policy |" in table
+    assert len(table.splitlines()) == 2 + 7 and "| rank | policy |" in table
+
+
+def test_tuned_rows_appear_on_a_named_scenario_beside_the_untuned_ones(monkeypatch):
+    from baselines import tuned
+
+    entry = {"params": {"k_q": 1.0, "k_w": 0.3}, "budget": {"trials": 2, "episodes": 3}}
+    monkeypatch.setattr(tuned, "tuned_entry", lambda law, scen: entry if (law, scen) == ("diff_raw", "x") else None)
+    from quatsync_env.scenarios import default_training
+
+    cfg = default_training(n_agents=3, max_steps=20)
+    pols = compare._analytic_policies(cfg, 2, _args(), "x")
+    assert compare.DIFF_RAW in pols and compare.DIFF_RAW + compare.TUNED in pols
+    pol = pols[compare.DIFF_RAW + compare.TUNED][0]
+    assert pol.gains.k_q == 1.0 and pol.k_w == 0.3
+    assert "tuned: k_q 1, k_w 0.3" in pols[compare.DIFF_RAW + compare.TUNED][2]
+    assert compare.DIFF_RAW + compare.TUNED not in compare._analytic_policies(cfg, 2, _args(include_tuned=False), "x")
+
+
+def test_the_plant_limit_is_below_every_policys_time_on_every_held_out_episode():
+    """The lower bound of baselines.plant_limit against the fastest laws, episode by episode (held-out seeds)."""
+    from baselines.tuned import make_law
+    from quatsync_env.scenarios import make_scenario
+
+    for scen, laws in (("default", ("diff_raw", "slew")), ("default_leader_follower", ("diff_raw",))):
+        cfg = make_scenario(scen, max_steps=1600)
+        row, per = compare.limit_row(cfg, 6, ev.EVAL_SEED, 10)
+        assert 0.1 < row["median_time_to_1deg_s"] < 1.0  # the plant allows well under a second
+        for law in laws:
+            fast = {"k_q": 4.0, "k_w": 0.5} if law == "diff_raw" else {"k_e": 15.0, "a_c": 5.0, "k_w": 40.0}
+            if cfg.leader_follower and law == "diff_raw":
+                fast["k_1"] = 4.0
+            res = ev.rollout(make_law(law, cfg, fast, n_envs=6), cfg, 6, ev.EVAL_SEED)
+            for thr in ("1deg", "0.1deg"):
+                t, lim = res[f"time_to_{thr}_s"], per[f"time_to_{thr}_s"]
+                assert np.all(t >= lim), (scen, law, thr, t, lim)
+            assert np.isfinite(res["time_to_1deg_s"]).sum() >= 4  # the comparison is not vacuous
 
 
 def test_every_policy_sees_the_same_initial_conditions():
     cfg = paper_leader_follower(n_agents=4, max_steps=3, init_quat=None, init_omega=None, quat_d=None)
     _, series = compare.evaluate_scenario(cfg, {}, {}, _args())
-    first = {name: s["error_deg"][:, 0] for name, s in series.items()}
+    first = {name: s["error_deg"][:, 0] for name, s in series.items() if name != compare.LIMIT}
     ref = first[compare.BASELINE]
     for name, e0 in first.items():
         np.testing.assert_array_equal(e0, ref, err_msg=name)  # the rate reference's copy included

@@ -15,7 +15,7 @@ T = np.arange(6) * 1.0
 def test_dip_below_and_leave_is_not_a_success():
     s = np.array([[5.0, 0.5, 0.5, 2.0, 3.0, 4.0]])
     assert ev.settle_time(s, T, 1.0)[0] == np.inf
-    m = ev.episode_metrics(s, T, np.zeros(1), np.zeros(1), np.zeros(1))
+    m = ev.episode_metrics(s, T, np.zeros(1), np.zeros(1), np.zeros(1), np.zeros_like(s))
     assert m["success_1deg"][0] == 0.0
 
 
@@ -23,9 +23,10 @@ def test_stays_below_from_t_counts_with_time_t():
     s = np.array([[5.0, 0.5, 2.0, 0.9, 0.2, 0.05]])
     assert ev.settle_time(s, T, 1.0)[0] == 3.0
     assert ev.settle_time(s, T, 0.1)[0] == 5.0
-    m = ev.episode_metrics(s, T, np.zeros(1), np.zeros(1), np.zeros(1))
+    m = ev.episode_metrics(s, T, np.zeros(1), np.zeros(1), np.zeros(1), np.zeros_like(s))
     assert m["success_1deg"][0] == 1.0 and m["time_to_1deg_s"][0] == 3.0
-    assert m["success_0.1deg"][0] == 1.0 and m["final_error_deg"][0] == 0.05
+    # a 5 s series: its final window is the last quarter (the samples at 4 and 5 s), and 0.2 deg is outside
+    assert m["success_0.1deg"][0] == 0.0 and m["final_error_deg"][0] == 0.05
 
 
 def test_threshold_is_strict_and_nan_is_not_below():
@@ -69,6 +70,9 @@ def test_aggregate_intervals_bracket_the_point_estimate():
         "success_0.1deg": (rng.random(n) < 0.3).astype(float),
         "time_to_1deg_s": np.where(rng.random(n) < 0.7, rng.uniform(5, 20, n), np.inf),
         "final_error_deg": rng.lognormal(0, 2, n),
+        "steady_error_deg": rng.lognormal(0, 2, n),
+        "steady_rate_deg_s": rng.lognormal(0, 2, n),
+        "time_to_0.1deg_s": np.where(rng.random(n) < 0.3, rng.uniform(5, 30, n), np.inf),
         "return": rng.normal(-4, 1, n),
         "effort": np.ones(n),
         "saturation": np.zeros(n),
@@ -84,7 +88,7 @@ def test_aggregate_intervals_bracket_the_point_estimate():
     # the same seed gives the same intervals
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        assert ev.aggregate(pooled, reps=300)["iqm_final_error_deg_ci"] == agg["iqm_final_error_deg_ci"]
+        assert ev.aggregate(pooled, reps=300)["iqm_steady_error_deg_ci"] == agg["iqm_steady_error_deg_ci"]
 
 
 def test_median_time_is_inf_when_most_episodes_never_settle():
@@ -164,3 +168,88 @@ def test_settle_from_last_is_the_settling_rule():
     assert float(ev.settle_from_last(2, 4, 0.5)) == 1.5 and float(ev.settle_from_last(3, 4, 0.5)) == np.inf
     series = np.array([[2.0, 0.5, 2.0, 0.5], [0.5, 0.5, 0.5, 0.5], [0.5, np.nan, 0.5, 0.5], [0.5, 0.5, 0.5, 1.0]])
     np.testing.assert_array_equal(ev.settle_time(series, t, 1.0), [1.5, 0.0, 1.0, np.inf])
+
+
+# ----------------------------------------------------------------------------------------------
+# the desired set: attitudes and rates, over a final window
+
+
+def _dense(n=501, dt=0.1):
+    return np.arange(n) * dt  # 50 s at 0.1 s: the final 5 s window holds 51 samples, 2 may lie outside
+
+
+def test_a_synchronised_formation_spinning_at_1_deg_per_s_is_never_a_success():
+    """Every edge at 0 deg, every body turning at 1 deg/s (or faster) about a common axis: in no desired set."""
+    from quatsync_env import SyncConfig
+    from quatsync_env.core import Simulator
+
+    cfg = SyncConfig(n_agents=3, graph="path", max_steps=300)
+    for rate_deg_s in (1.0, 1.5, 5.1):
+        w = np.deg2rad(rate_deg_s) * np.array([0.0, 0.0, 1.0])
+        sim = Simulator(cfg, 1)
+        sim.reset(seed=0, options={"quat": np.tile([0.0, 0.0, 0.0, 1.0], (3, 1)), "omega": np.tile(w, (3, 1))})
+        res = ev.rollout(_Constant(0.0), cfg.replace(init_quat=sim.quat[0], init_omega=sim.omega[0]), 1)
+        assert res["error_deg"].max() < 1e-9  # synchronised all along
+        assert res["rate_deg_s"].min() >= rate_deg_s * (1 - 1e-9)
+        assert res["success_1deg"][0] == 0.0 and res["success_0.1deg"][0] == 0.0
+        assert res["time_to_1deg_s"][0] == np.inf
+    # the same formation at rest is a success from the start
+    res = ev.rollout(
+        _Constant(0.0), cfg.replace(init_quat=np.tile([0.0, 0.0, 0.0, 1.0], (3, 1)), init_omega=np.zeros((3, 3))), 1
+    )
+    assert res["success_0.1deg"][0] == 1.0 and res["time_to_0.1deg_s"][0] == 0.0
+
+
+def test_rates_must_settle_too():
+    t = _dense()
+    err = np.full((1, t.size), 0.05)
+    rate = np.where(t < 20.0, 3.0, 0.05)[None]  # attitudes within 0.1 deg from t = 0, rates only from 20 s
+    m = ev.episode_metrics(err, t, np.zeros(1), np.zeros(1), np.zeros(1), rate)
+    assert m["time_to_1deg_s"][0] == pytest.approx(20.0) and m["time_to_0.1deg_s"][0] == pytest.approx(20.0)
+    rate = np.where(t < 20.0, 3.0, 0.5)[None]  # rates below 1 deg/s but not below 0.1 deg/s
+    m = ev.episode_metrics(err, t, np.zeros(1), np.zeros(1), np.zeros(1), rate)
+    assert m["success_1deg"][0] == 1.0 and m["success_0.1deg"][0] == 0.0 and m["time_to_0.1deg_s"][0] == np.inf
+    assert m["steady_rate_deg_s"][0] == pytest.approx(0.5)
+
+
+def test_a_few_noisy_samples_do_not_decide_success():
+    """Two stray samples in the final window (5% of 51) are allowed; a third is not; the steady error is the
+    95th percentile over the window, the final error the last sample."""
+    t = _dense()
+    err = np.where(t < 10.0, 30.0, 0.5)
+    rate = np.zeros_like(err)
+    two = err.copy()
+    two[[-1, -20]] = 1.5  # the very last sample too
+    m = ev.episode_metrics(two[None], t, np.zeros(1), np.zeros(1), np.zeros(1), rate[None])
+    assert m["success_1deg"][0] == 1.0 and m["time_to_1deg_s"][0] == pytest.approx(10.0)
+    assert m["final_error_deg"][0] == 1.5 and m["steady_error_deg"][0] == pytest.approx(0.5)
+    three = two.copy()
+    three[-30] = 1.5
+    m = ev.episode_metrics(three[None], t, np.zeros(1), np.zeros(1), np.zeros(1), rate[None])
+    assert m["success_1deg"][0] == 0.0 and m["time_to_1deg_s"][0] == np.inf
+    # excursions after the settling time count against the same allowance: one at 30 s moves the time past it
+    late = err.copy()
+    late[[300, 301, -5]] = 2.0
+    assert ev.desired_set_time(late[None], rate[None], t, 1.0)[0] == pytest.approx(30.2)
+
+
+def test_leader_follower_rate_error_is_relative_to_the_reference_rate():
+    """With a turning reference, bodies that turn with it are at rest in the desired set's sense."""
+    from quatsync_env import SyncConfig
+    from quatsync_env.core import Simulator
+
+    wd = np.array([0.0, 0.0, 0.05])
+    cfg = SyncConfig(n_agents=2, graph="path", mode="leader_follower", quat_d_rate=tuple(wd), max_steps=5)
+    sim = Simulator(cfg, 1)
+    sim.reset(seed=0, options={"omega": np.tile(wd, (2, 1))})
+    assert ev.rate_error_deg_s(sim)[0] == pytest.approx(0.0, abs=1e-12)
+    sim.reset(seed=0, options={"omega": np.zeros((2, 3))})
+    assert ev.rate_error_deg_s(sim)[0] == pytest.approx(np.rad2deg(0.05))
+
+
+def test_ranking_uses_time_to_0_1_deg_before_return():
+    a = dict(_row(1.0, 1.0, 3.0, -1.0), policy="a")
+    a["median_time_to_0.1deg_s"] = 9.0
+    b = dict(_row(1.0, 1.0, 3.0, -5.0), policy="b")
+    b["median_time_to_0.1deg_s"] = 4.0
+    assert [r["policy"] for r in ev.rank([a, b])] == ["b", "a"]

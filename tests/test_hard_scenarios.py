@@ -35,15 +35,31 @@ def test_summary_table_has_a_row_per_scenario_and_a_column_per_policy() -> None:
     from train.hard_scenarios import summary
 
     law = "velocity-free, paper (eqs. 16/30)"
-    rows = lambda s, f: [{"policy": law, "success_1deg": s, "median_final_error_deg": f}]  # noqa: E731
-    learned = {"policy": "ppo (w_precision=1, pretrain=diff) #2", "success_1deg": 0.5, "median_final_error_deg": 1.0}
+
+    def row(policy, s1, s01, t1, steady):
+        return {
+            "policy": policy,
+            "success_1deg": s1,
+            "success_0.1deg": s01,
+            "median_time_to_1deg_s": t1,
+            "median_steady_error_deg": steady,
+        }
+
+    rows = lambda s, t, f: [row(law, s, s, t, f)]  # noqa: E731
+    learned = row("ppo (w_precision=1, pretrain=diff) #2", 0.5, 0.25, 3.0, 1.0)
     clone = dict(learned, policy="ppo (w_precision=1) [pretrained] #3")
-    ring = rows(0.6, 36.0) + [learned, clone]
-    text = summary({"default": rows(1.0, 0.01), "ring": ring, "delayed_links": rows(0.0, math.inf)})
+    limit = {
+        "policy": "plant limit (lower bound on the time, not a policy)",
+        "kind": "bound",
+        "median_time_to_1deg_s": 0.26,
+    }
+    ring = [limit, *rows(0.6, math.inf, 36.0), learned, clone]
+    text = summary({"default": rows(1.0, 19.0, 0.01), "ring": ring, "delayed_links": rows(0.0, math.inf, math.inf)})
     lines = text.splitlines()
-    assert lines[0] == f"| scenario | {law} | learned: clone (pretrained) | learned: ppo |"
-    assert lines[2] == "| default | 100% / 0.01 | - | - |" and lines[3] == "| ring | 60% / 36 | 50% / 1 | 50% / 1 |"
-    assert lines[4] == "| delayed_links | diverged | - | - |"
+    assert lines[0] == f"| scenario | {limit['policy']} | {law} | learned: clone (pretrained) | learned: ppo |"
+    assert lines[2] == "| default | - | 100% / 100% / 19.0 s | - | - |"
+    assert lines[3] == "| ring | 0.26 s | 60% / 60% / - | 50% / 25% / 3.0 s | 50% / 25% / 3.0 s |"
+    assert lines[4] == "| delayed_links | - | diverged | - | - |"
 
 
 def test_cli_refuses_unknown_scenarios() -> None:

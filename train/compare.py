@@ -35,6 +35,7 @@ from typing import Any
 from numpy.typing import NDArray
 
 from quatsync_env.config import SyncConfig
+from quatsync_env.scenarios import SCENARIOS
 
 from . import cli, common
 from . import evaluate as ev
@@ -83,6 +84,10 @@ class Args:
     reps: int = field(default=2000, metadata={"help": "bootstrap resamples of the confidence intervals"})
     include_rate_reference: bool = field(default=True, metadata={"help": "evaluate the rate-feedback reference"})
     include_differentiation: bool = field(default=True, metadata={"help": "evaluate the differentiated laws"})
+    include_tuned: bool = field(
+        default=True, metadata={"help": "also evaluate each law with the gains tuned for the scenario"}
+    )
+    include_limit: bool = field(default=True, metadata={"help": "add the plant-limit row (a lower bound on the time)"})
     out_dir: str | None = field(default=None, metadata={"help": "results folder (must not exist)"})
     out_root: str = field(default="results", metadata={"help": "parent of auto-named results folders"})
     plots: bool = field(default=True, metadata={"help": "write the PNG plots"})
@@ -157,38 +162,71 @@ def check_held_out(meta: dict[str, Any], seed: int, episodes: int, path: str) ->
         )
 
 
-def _analytic_policies(config: SyncConfig, episodes: int, args: Args) -> dict[str, tuple[Any, SyncConfig, str]]:
-    from baselines import (
-        DifferentiatedRateController,
-        RateFeedbackController,
-        VelocityFreeController,
-        ZeroTorquePolicy,
-    )
-    from baselines.differentiated import DEFAULT_FILTER_TIME
+TUNED = ", tuned"
+"""Suffix of the label of a law's row with the gains tuned for the scenario (:mod:`train.tune_gains`)."""
+LIMIT = "plant limit (lower bound on the time, not a policy)"
+SLEW = "velocity-free slew law (saturation-aware)"
 
+
+def _params_note(params: dict[str, float]) -> str:
+    return ", ".join(f"{k} {v:.3g}" for k, v in params.items())
+
+
+def _analytic_policies(
+    config: SyncConfig, episodes: int, args: Args, scenario: str | None = None
+) -> dict[str, tuple[Any, SyncConfig, str]]:
+    """The analytic rows: each law at its untuned (paper's) gains and, where ``scenario`` names a scenario with
+    tuned gains (``baselines/tuned_gains.json``), at those; the slew law only tuned (untuned where it was not
+    tuned), zero torque."""
+    from baselines import ZeroTorquePolicy
+    from baselines.tuned import LAWS, default_params, make_law, tuned_entry
+
+    laws = ["paper"]
+    if args.include_differentiation:
+        laws += ["diff_raw", "diff_lp"]
+    if args.include_rate_reference:
+        laws += ["rate_ref"]
+    laws += ["slew"]
+    out: dict[str, tuple[Any, SyncConfig, str]] = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the paper's repeated-eigenvalue warning, documented in docs/baselines.md
-        out = {BASELINE: (VelocityFreeController(config, n_envs=episodes), config, "eqs. (13), (16), (17), (30)")}
-        if args.include_differentiation:
-            out[DIFF_RAW] = (
-                DifferentiatedRateController(config, n_envs=episodes),
-                config,
-                "omega from the frame difference of own vectors, k_w 0.03",
-            )
-            out[DIFF_LP] = (
-                DifferentiatedRateController(config, filter_time=DEFAULT_FILTER_TIME, n_envs=episodes),
-                config,
-                f"the same, low-pass filtered with T = {DEFAULT_FILTER_TIME} s",
-            )
-        if args.include_rate_reference:
-            rate_cfg = config.replace(include_angular_velocity=True)
-            out[RATE] = (
-                RateFeedbackController(rate_cfg, n_envs=episodes),
-                rate_cfg,
-                "observes omega_i (include_angular_velocity=True copy, same initial conditions)",
-            )
+        for law in laws:
+            label = LAWS[law].label
+            cfg = config.replace(include_angular_velocity=True) if LAWS[law].measures_omega else config
+            entry = tuned_entry(law, scenario) if (scenario and args.include_tuned) else None
+            if law != "slew" or entry is None:
+                base = default_params(law, config)
+                name = label + (" (untuned)" if law == "slew" else "")
+                out[name] = (make_law(law, config, base, n_envs=episodes), cfg, "untuned: " + _params_note(base))
+            if entry is not None:
+                p = entry["params"]
+                b = entry["budget"]
+                note = f"tuned: {_params_note(p)} ({b['trials']} trials x {b['episodes']} training episodes)"
+                out[label + TUNED] = (make_law(law, config, p, n_envs=episodes), cfg, note)
         out[ZERO] = (ZeroTorquePolicy(config, n_envs=episodes), config, "")
     return out
+
+
+def limit_row(config: SyncConfig, episodes: int, seed: int, reps: int) -> tuple[dict[str, Any], dict[str, NDArray]]:
+    """The plant-limit row (:mod:`baselines.plant_limit`) on the comparison's initial conditions."""
+    import numpy as np
+
+    from baselines.plant_limit import time_bound
+    from quatsync_env.core import Simulator
+
+    sim = Simulator(config, n_envs=episodes)
+    sim.reset(seed=seed)
+    qd = sim.quat_d if config.leader_follower else None
+    times = {thr: time_bound(config, sim.quat, sim.omega, qd, thr) for thr in ev.THRESHOLDS_DEG}
+    t1 = times[1.0]
+    row: dict[str, Any] = {"policy": LIMIT, "kind": "bound", "seeds": 1, "episodes": episodes, "note": ""}
+    row["median_time_to_1deg_s"] = float(np.median(t1))
+    lo, hi = np.percentile(t1, [2.5, 97.5])
+    row["median_time_to_1deg_s_ci"] = (float(lo), float(hi))
+    row["median_time_to_0.1deg_s"] = float(np.median(times[0.1]))
+    row["note"] = "per-episode lower bound from the torque box, inertias and initial state; CI column: 2.5-97.5% range"
+    per = {f"time_to_{ev.threshold_key(k)}_s": v for k, v in times.items()}
+    return row, per
 
 
 # ----------------------------------------------------------------------------------------------
@@ -196,16 +234,17 @@ def _analytic_policies(config: SyncConfig, episodes: int, args: Args) -> dict[st
 
 
 def evaluate_scenario(
-    config: SyncConfig, groups: dict[str, list[str]], labels: dict[str, str], args: Args
+    config: SyncConfig, groups: dict[str, list[str]], labels: dict[str, str], args: Args, scenario: str | None = None
 ) -> tuple[list[dict[str, Any]], dict[str, dict[str, NDArray]]]:
-    """Rows (ranked) and per-policy pooled results of every policy on one scenario."""
+    """Rows (ranked, the plant-limit row first) and per-policy results of every policy on one scenario
+    (``scenario``: its name, for the tuned gains; None when the config carries overrides)."""
     from .policy import LoadedPolicy
 
     rows: list[dict[str, Any]] = []
     series: dict[str, dict[str, NDArray]] = {}
     pooled: dict[str, dict[str, NDArray]] = {}
     notes: dict[str, str] = {}
-    for name, (pol, cfg, note) in _analytic_policies(config, args.episodes, args).items():
+    for name, (pol, cfg, note) in _analytic_policies(config, args.episodes, args, scenario).items():
         t0 = time.time()
         res = ev.rollout(pol, cfg, args.episodes, args.seed)
         print(f"  {name}: {args.episodes} episodes in {time.time() - t0:.1f} s", flush=True)
@@ -237,7 +276,13 @@ def evaluate_scenario(
             row["success_1deg_per_seed"] = per_seed[name]
         row["note"] = notes.get(name, "")
         rows.append(row)
-    return ev.rank(rows), series
+    ranked = ev.rank(rows)
+    if args.include_limit:
+        row, per = limit_row(config, args.episodes, args.seed, args.reps)
+        row["rank"] = "-"
+        series[LIMIT] = per
+        ranked = [row, *ranked]
+    return ranked, series
 
 
 def _check_layout(pol: Any, config: SyncConfig, path: str) -> None:
@@ -333,7 +378,8 @@ def run(args: Args) -> tuple[Path, dict[str, list[dict[str, Any]]]]:
         print(
             f"[compare] scenario {title}: {args.episodes} held-out episodes of {cfg.horizon * cfg.dt:g} s", flush=True
         )
-        tables[title], all_series[title] = evaluate_scenario(cfg, per_scenario[title], labels, args)
+        name = title if title in SCENARIOS else None  # tuned gains belong to a named scenario without overrides
+        tables[title], all_series[title] = evaluate_scenario(cfg, per_scenario[title], labels, args, name)
     out = common.new_results_dir(args.out_root, args.out_dir)
     curves = learning_curves(list(dict.fromkeys(model_spec(m, args.which)[0] for m in args.models)))
     write_outputs(out, args, tables, configs, curves)

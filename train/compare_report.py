@@ -32,19 +32,25 @@ def _pct(row: dict[str, Any], key: str) -> str:
     return f"{100 * row[key]:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
+def _policy_only(fn: Any) -> Any:
+    """A cell of a policy's metric; ``-`` in the plant-limit row (a bound on the time, not a policy)."""
+    return lambda r: "-" if r.get("kind") == "bound" else fn(r)
+
+
 COLUMNS: list[tuple[str, Any]] = [
     ("rank", lambda r: str(r["rank"])),
     ("policy", lambda r: r["policy"]),
-    ("seeds", lambda r: str(r["seeds"])),
-    ("success 1 deg [95% CI]", lambda r: _pct(r, "success_1deg")),
-    ("success 0.1 deg [95% CI]", lambda r: _pct(r, "success_0.1deg")),
-    ("median time to 1 deg [s]", lambda r: _ci(r, "median_time_to_1deg_s", "{:.1f}")),
-    ("final error IQM [deg]", lambda r: _ci(r, "iqm_final_error_deg", "{:.2g}")),
-    ("median final [deg]", lambda r: f"{r['median_final_error_deg']:.2g}"),
-    ("return", lambda r: f"{r['mean_return']:.3f}"),
-    ("score", lambda r: f"{r['score']:.3f}"),
-    ("effort", lambda r: f"{r['mean_effort']:.3g}"),
-    ("saturation", lambda r: f"{r['mean_saturation']:.3f}"),
+    ("seeds", _policy_only(lambda r: str(r["seeds"]))),
+    ("success 1 deg [95% CI]", _policy_only(lambda r: _pct(r, "success_1deg"))),
+    ("success 0.1 deg [95% CI]", _policy_only(lambda r: _pct(r, "success_0.1deg"))),
+    ("median time to 1 deg [s]", lambda r: _ci(r, "median_time_to_1deg_s", "{:.2f}")),
+    ("median time to 0.1 deg [s]", lambda r: f"{r['median_time_to_0.1deg_s']:.2f}"),
+    ("steady error IQM [deg]", _policy_only(lambda r: _ci(r, "iqm_steady_error_deg", "{:.2g}"))),
+    ("median steady error [deg]", _policy_only(lambda r: f"{r['median_steady_error_deg']:.2g}")),
+    ("return", _policy_only(lambda r: f"{r['mean_return']:.3f}")),
+    ("score", _policy_only(lambda r: f"{r['score']:.3f}")),
+    ("effort", _policy_only(lambda r: f"{r['mean_effort']:.3g}")),
+    ("saturation", _policy_only(lambda r: f"{r['mean_saturation']:.3f}")),
 ]
 
 
@@ -56,13 +62,18 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
 
 
 CONVENTION = (
-    "Ranked by success at 1 deg, then success at 0.1 deg, then median time to 1 deg, then return. Success at a "
-    "threshold: the synchronisation error (max edge angle; leader-follower: also the max angle to Q_d) stays "
-    "strictly below it from some time to the episode's end; time to it: the first such time (inf if never; the "
-    "median is inf when half the episodes or more never settle). Intervals: 95% stratified bootstrap (rliable) over "
-    "the pooled episodes (training seeds x initial conditions). Return: the paper's quadratic reward (per-agent "
-    "episode return); score = (R - R_zero) / (R_paper - R_zero), kept as a column only: a policy that never "
-    "synchronises can score above 1."
+    "Ranked by success at 1 deg, then success at 0.1 deg, then median time to 1 deg, then median time to 0.1 deg, "
+    "then return. Success at a threshold theta: the desired set of the paper (synchronisation error, i.e. max edge "
+    "angle and in leader-follower mode max angle to Q_d, below theta; every body rate below theta per second, "
+    "relative to the reference's rate) holds over the final 5 s of the episode up to 5% of its samples; time to "
+    "theta: the first time in the set from which no more than that allowance of samples lies outside it (inf if "
+    "never; the median is inf when half the episodes or more never settle). Steady error: the 95th percentile of the "
+    "synchronisation error over the final 5 s. Intervals: 95% stratified bootstrap (rliable) over the pooled "
+    "episodes (training seeds x initial conditions). Tuned rows: gains from python -m train.tune_gains on training "
+    "initial conditions. Plant limit: a per-episode lower bound on the time from the torque box, inertias and "
+    "initial state (baselines/plant_limit.py), its interval column the 2.5-97.5% range over episodes. Return: the "
+    "paper's quadratic reward (per-agent episode return); score = (R - R_zero) / (R_paper - R_zero), kept as a "
+    "column only: a policy that never synchronises can score above 1."
 )
 
 
@@ -75,7 +86,7 @@ def plot_trajectories(all_series: dict[str, dict[str, dict[str, NDArray]]], path
     n = len(all_series)
     fig, axes = plt.subplots(1, n, figsize=(7 * n, 4.5), squeeze=False)
     for ax, (scen, series) in zip(axes[0], all_series.items(), strict=True):
-        for k, (name, res) in enumerate(series.items()):
+        for k, (name, res) in enumerate((n, r) for n, r in series.items() if "error_deg" in r):
             e = np.maximum(res["error_deg"], 1e-6)
             lo, med, hi = np.percentile(e, [25, 50, 75], axis=0)
             ax.semilogy(res["t"], med, color=f"C{k}", label=textwrap.shorten(name, 60))
@@ -100,6 +111,7 @@ def plot_success(tables: dict[str, list[dict[str, Any]]], path: Path) -> None:
     n = len(tables)
     fig, axes = plt.subplots(1, n, figsize=(9 * n, 0.5 * max(len(r) for r in tables.values()) + 2), squeeze=False)
     for ax, (scen, rows) in zip(axes[0], tables.items(), strict=True):
+        rows = [r for r in rows if r.get("kind") != "bound"]
         y = np.arange(len(rows))
         for j, (key, lab) in enumerate((("success_1deg", "1 deg"), ("success_0.1deg", "0.1 deg"))):
             v = np.array([100 * r[key] for r in rows])

@@ -15,7 +15,7 @@ error below ``theta`` per second [deg/s], both strictly. A formation that is syn
 1 deg/s is in neither set.
 
 **Success at theta**: the copy is in the desired set over the final window (the last
-:data:`FINAL_WINDOW_S` = 5 s of the episode, or all of it when shorter), except for at most
+:data:`FINAL_WINDOW_S` = 5 s of the episode, or its last quarter when that is shorter), except for at most
 :data:`OUTSIDE_FRACTION` = 5% of that window's samples (0.25 s at dt = 0.01 s). The **time to theta** is the
 first sample time ``t_k`` in the set from which the samples outside the set up to the end number at most that
 same allowance (``inf`` exactly when there is no success). Without noise this is the first time from which the
@@ -172,9 +172,11 @@ def settle_time(series: NDArray, t: NDArray, threshold: float) -> NDArray:
 
 
 def window_samples(t: NDArray) -> int:
-    """Number of samples of the final window (:data:`FINAL_WINDOW_S`) of the sample times ``t`` (T,) [s]."""
+    """Number of samples of the final window of the sample times ``t`` (T,) [s]: the last
+    :data:`FINAL_WINDOW_S`, or the last quarter of a shorter series (at least one sample)."""
     t = np.asarray(t, dtype=float)
-    return int(np.count_nonzero(t >= t[-1] - FINAL_WINDOW_S * (1.0 - 1e-12)))
+    length = min(FINAL_WINDOW_S, 0.25 * (t[-1] - t[0]))
+    return max(1, int(np.count_nonzero(t >= t[-1] - length * (1.0 + 1e-12))))
 
 
 def desired_set_time(error: NDArray, rate: NDArray, t: NDArray, threshold: float) -> NDArray:
@@ -195,10 +197,12 @@ def desired_set_time(error: NDArray, rate: NDArray, t: NDArray, threshold: float
         )
     inside = (error < threshold) & (rate < threshold)  # NaN is outside
     outside_after = np.cumsum((~inside)[:, ::-1], axis=1)[:, ::-1]  # samples outside from k to the end
-    allowed = int(math.floor(OUTSIDE_FRACTION * window_samples(t)))
-    ok = inside & (outside_after <= allowed)
+    w = window_samples(t)
+    allowed = int(math.floor(OUTSIDE_FRACTION * w))
+    success = outside_after[:, -w] <= allowed  # the final window's samples outside the set
+    ok = inside & (outside_after <= allowed)  # implied for some k in the window when success holds
     k = np.argmax(ok, axis=1)
-    return np.where(ok.any(axis=1), t[k], np.inf)
+    return np.where(success & ok.any(axis=1), t[k], np.inf)
 
 
 def episode_metrics(

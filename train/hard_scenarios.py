@@ -6,8 +6,8 @@ evaluation convention and the same rivals (the paper's law eqs. (13), (16), (17)
 differentiated laws, zero torque and the rate-feedback reference that observes omega). With
 ``--models RUN ...`` each trained run is compared on its own training scenario beside them (those
 scenarios are not run a second time without it). Writes the compare results folder(s) and
-``summary.md`` (in the first): one row per scenario, success at 1 deg and the
-median final error per policy.
+``summary.md`` (in the first): one row per scenario, success at 1 deg and at 0.1 deg and the
+median time to 1 deg per policy (the plant limit: its median lower bound on the time).
 
 ``--scenarios a b`` restricts the set; ``--episodes`` (default 100) sets the held-out episodes.
 """
@@ -32,21 +32,31 @@ ANALYTIC = (compare.BASELINE, compare.DIFF_RAW, compare.DIFF_LP, compare.RATE, c
 def column(policy: str) -> str:
     """The summary's column of a comparison row: analytic rows by name; a learned run's row (labelled by
     its recipe, ``#n`` when recipes repeat across scenarios) as ``learned: ALGO`` or ``learned: clone``."""
-    if policy.startswith(ANALYTIC):
+    if policy.startswith(ANALYTIC) or policy.startswith(compare.SLEW) or policy == compare.LIMIT:
         return policy
     name = re.sub(r" #\d+$", "", policy)
     return "learned: clone (pretrained)" if "[pretrained]" in name else "learned: " + name.split(" (")[0]
 
 
+def cell(r: dict[str, Any]) -> str:
+    """``success at 1 deg / success at 0.1 deg / median time to 1 deg`` of a comparison row."""
+    if not math.isfinite(r["median_steady_error_deg"]):
+        return "diverged"
+    t = r["median_time_to_1deg_s"]
+    return f"{100 * r['success_1deg']:.0f}% / {100 * r['success_0.1deg']:.0f}% / " + (
+        f"{t:.1f} s" if math.isfinite(t) else "-"
+    )
+
+
 def summary(tables: dict[str, list[dict[str, Any]]]) -> str:
-    """A cross-scenario table: per scenario, each policy's success at 1 deg and median final error [deg]."""
+    """A cross-scenario table: per scenario, each policy's :func:`cell` (the plant limit: its median time)."""
     policies: list[str] = []
     for rows in tables.values():
         for r in rows:
             name = column(r["policy"])
             if name not in policies:
                 policies.append(name)
-    order = (*ANALYTIC, "learned: clone")
+    order = (compare.LIMIT, *ANALYTIC, compare.SLEW, "learned: clone")
     policies.sort(key=lambda p: next((k for k, o in enumerate(order) if p.startswith(o)), len(order)))
     head = "| scenario | " + " | ".join(policies) + " |"
     lines = [head, "|" + "---|" * (len(policies) + 1)]
@@ -54,8 +64,10 @@ def summary(tables: dict[str, list[dict[str, Any]]]) -> str:
         cells = dict.fromkeys(policies, "-")
         for r in rows:
             name = column(r["policy"])
-            final = r["median_final_error_deg"]
-            cells[name] = f"{100 * r['success_1deg']:.0f}% / {final:.2g}" if math.isfinite(final) else "diverged"
+            if r.get("kind") == "bound":
+                cells[name] = f"{r['median_time_to_1deg_s']:.2f} s"
+                continue
+            cells[name] = cell(r)
         lines.append(f"| {title} | " + " | ".join(cells[p] for p in policies) + " |")
     return "\n".join(lines)
 
@@ -98,7 +110,7 @@ def main(argv: list[str] | None = None) -> Path:
     tables = {s: tables[s] for s in order}
     assert out is not None
     text = summary(tables)
-    head = f"success at 1 deg / median final error [deg], {a.episodes} held-out episodes of 40 s\n\n"
+    head = f"success at 1 deg / at 0.1 deg / median time to 1 deg, {a.episodes} held-out episodes of 40 s\n\n"
     atomic.write_atomic(Path(out) / "summary.md", lambda fh: fh.write(head + text + "\n"))
     print("\n" + text)
     print(f"\nsummary written to {out}/summary.md")
