@@ -63,12 +63,14 @@ class SyncConfig:
     """Named graph when ``edges`` is None: ``default`` (the paper tree for N = 10, a path
     otherwise), ``paper_tree``, ``path``, ``star``, ``random_tree``."""
     edges: tuple[tuple[int, int], ...] | None = None
-    """Explicit undirected edges ``(src, dst)``; overrides ``graph``."""
+    """Explicit edges ``(src, dst)`` (undirected unless ``directed``); overrides ``graph``."""
     graph_seed: int = 0
     """Seed of ``graph="random_tree"``."""
     directed: bool = False
-    """Directed links: over an edge ``(src, dst)`` only ``dst`` receives (from ``src``). The paper's
-    graphs are undirected (False)."""
+    """Directed links: over an edge ``(src, dst)`` only ``dst`` receives (from ``src``). The graph must
+    have a rooted spanning tree (some agent reaches every agent along src -> dst; with
+    ``switching_edges``, their union must), and in leader-follower mode agent 0 must be such a root.
+    The paper's graphs are undirected (False)."""
 
     # --- communication (quatsync_env.channel; the defaults are the paper's instant, lossless links)
     link_delay: int = 0
@@ -244,6 +246,16 @@ class SyncConfig:
             )
         except ValueError as e:
             raise ValueError(f"edges: {e}" if self.edges is not None else str(e)) from None
+        if g.directed and self.leader_follower:
+            # only the leader (agent 0) knows Q_d (Problem 2): every agent must hear it, directly or relayed
+            deaf = np.setdiff1d(np.arange(g.n_agents), g.reached_from(0)).tolist()
+            if deaf:
+                raise ValueError(
+                    f"mode='leader_follower' on the directed graph {graph_mod.edges_repr(g.edges)} needs the leader "
+                    f"(agent 0) to be a root, reaching every agent along src -> dst (dst listens to src): agents "
+                    f"{deaf[:20]}{' ...' if len(deaf) > 20 else ''} never hear from agent 0, so they cannot learn Q_d "
+                    f"(roots of this graph: {g.roots().tolist()[:20]})"
+                )
         if switching is not None:
             masks = np.stack([g.slot_mask_of(sub.edges) for sub in switching])
             masks.setflags(write=False)

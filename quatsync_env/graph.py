@@ -1,9 +1,16 @@
 """Communication graphs: validation, generators, incidence matrix (eq. 7) and neighbour slots.
 
-Edges are undirected; each carries a fixed virtual orientation used only for analysis (Section IV):
-edge ``k = (src, dst)`` points from its tail ``src`` (the paper's ``j``) to its head ``dst`` (``i``),
-so ``H[dst, k] = +1``, ``H[src, k] = -1`` and the edge's relative quaternion is
+The paper's edges are undirected; each carries a fixed virtual orientation used only for analysis
+(Section IV): edge ``k = (src, dst)`` points from its tail ``src`` (the paper's ``j``) to its head
+``dst`` (``i``), so ``H[dst, k] = +1``, ``H[src, k] = -1`` and the edge's relative quaternion is
 ``Q~_k = Q_src (x) Q_dst^-1``.
+
+Directed graphs (``directed=True``, beyond the paper): over an edge ``(src, dst)`` information flows
+from ``src`` to ``dst`` only (``dst`` listens to ``src``). Such a graph must have a rooted spanning
+tree: some agent (a root) whose information reaches every agent along the edges' directions;
+otherwise two groups of agents never hear each other and cannot synchronise, and the graph is
+refused by name. (The reversed paper tree, every child sending to its parent only, is refused: each
+leaf hears no one.) :meth:`Graph.roots` lists the roots.
 
 Neighbour slots: agent ``i``'s neighbours are listed in ascending agent index, slot 0 first; the
 observation's slot ``s`` of agent ``i`` holds the measurements of ``neighbors(i)[s]`` and unused
@@ -19,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components
+from scipy.sparse.csgraph import breadth_first_order, connected_components
 
 # The ten-agent tree fixed by the project (the paper's figure is missing): 1-2, 1-3, 2-4, 2-5, 3-6,
 # 3-7, 4-8, 5-9, 6-10 in the paper's 1-based numbering; agent 1 (our agent 0) is the leader.
@@ -75,8 +82,10 @@ class Graph:
     ) -> Graph:
         """Validate and build. Raises ``ValueError`` naming the offending edge or vertex.
 
-        A graph must be connected (directed: weakly, ignoring directions). An undirected graph with a
-        cycle (or a directed one whose links, ignoring directions, have one) warns with
+        With ``connected=True`` (the default) a graph must be connected; a directed one must moreover
+        have a rooted spanning tree (some agent reaches every agent along ``src -> dst``; the error
+        names the graph and the groups of agents that hear no one outside their group). An undirected
+        graph with a cycle (or a directed one whose links, ignoring directions, have one) warns with
         :class:`NotATreeWarning` unless ``warn_not_tree=False``."""
         if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) or n_agents < 1:
             raise ValueError(f"n_agents must be a positive integer, got {n_agents!r}")
@@ -120,6 +129,15 @@ class Graph:
         if connected and (label != label[0]).any():
             isolated = np.flatnonzero(label != label[0]).tolist()
             raise ValueError(f"graph is not connected: agents {isolated} cannot be reached from agent 0")
+        if directed and connected and n_agents > 1:
+            comp, sources = _source_components(n_agents, arr)
+            if len(sources) > 1:
+                raise ValueError(
+                    f"directed graph {edges_repr(arr)} has no rooted spanning tree: no agent's information reaches "
+                    "every other agent (over an edge (src, dst) information flows from src to dst: dst listens to "
+                    f"src); these {len(sources)} groups of agents listen to no agent outside their own group, so no "
+                    f"agent reaches them all: {_groups_repr(comp, sources)}"
+                )
         n_links = len(np.unique(links, axis=0)) if len(links) else 0
         if warn_not_tree and n_links != n_agents - 1:
             warnings.warn(
@@ -167,6 +185,27 @@ class Graph:
     def is_tree(self) -> bool:
         return self.n_edges == self.n_agents - 1
 
+    def roots(self) -> NDArray:
+        """The agents whose information reaches every agent along the links, ascending (int64).
+
+        Undirected: every agent of a connected graph. Directed (over an edge ``(src, dst)`` information
+        flows from ``src`` to ``dst``): the roots of the graph's rooted spanning trees, empty if it has none
+        (a graph built with ``connected=True`` always has one)."""
+        if not self.directed:
+            _, label = connected_components(self._csr(), directed=False)
+            return np.arange(self.n_agents) if (label == label[0]).all() else np.zeros(0, dtype=np.int64)
+        comp, sources = _source_components(self.n_agents, self.edges)
+        return np.flatnonzero(comp == sources[0]).astype(np.int64) if len(sources) == 1 else np.zeros(0, np.int64)
+
+    def reached_from(self, i: int) -> NDArray:
+        """The agents that agent ``i``'s information reaches along the links (``i`` included), ascending."""
+        order = breadth_first_order(self._csr(), int(i), directed=self.directed, return_predecessors=False)
+        return np.sort(order).astype(np.int64)
+
+    def _csr(self) -> csr_matrix:
+        e = self.edges
+        return csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(self.n_agents, self.n_agents))
+
     def neighbors(self, i: int) -> list[int]:
         """Neighbours of agent ``i`` in slot order (ascending index)."""
         return [int(j) for j in self.neighbor_index[i] if j >= 0]
@@ -201,6 +240,35 @@ class Graph:
         a[self.src, self.dst] = 1.0
         a[self.dst, self.src] = 1.0
         return a
+
+
+def _source_components(n_agents: int, arr: NDArray) -> tuple[NDArray, NDArray]:
+    """Strongly connected components of the directed graph with edges ``arr`` (M, 2) ``(src, dst)``:
+    their labels (N,) and the labels of the components that no edge enters from outside (ascending).
+    A weakly connected graph has a rooted spanning tree exactly when there is one such component, and
+    then its agents are the roots (every other component is reached from it in the condensation)."""
+    adj = csr_matrix((np.ones(len(arr)), (arr[:, 0], arr[:, 1])), shape=(n_agents, n_agents))
+    n_comp, comp = connected_components(adj, directed=True, connection="strong")
+    fed = np.zeros(n_comp, dtype=bool)
+    cross = comp[arr[:, 0]] != comp[arr[:, 1]]
+    fed[comp[arr[cross, 1]]] = True
+    return comp, np.flatnonzero(~fed)
+
+
+def _groups_repr(comp: NDArray, labels: NDArray, limit: int = 6) -> str:
+    """The agents of the components ``labels`` (the ``limit`` with the lowest agents), ``[0, 3]; [5]; ...``."""
+    agents = np.flatnonzero(np.isin(comp, labels))
+    uniq, first = np.unique(comp[agents], return_index=True)
+    shown = uniq[np.argsort(first)][:limit]
+    text = "; ".join(str(agents[comp[agents] == c].tolist()) for c in shown)
+    return text + ("; ..." if len(uniq) > limit else "")
+
+
+def edges_repr(arr: NDArray, limit: int = 12) -> str:
+    """``[(0, 1), (1, 2), ...]``, the first ``limit`` edges and the count of the rest."""
+    shown = ", ".join(f"({int(u)}, {int(v)})" for u, v in arr[:limit])
+    more = f", ... ({len(arr)} edges)" if len(arr) > limit else ""
+    return f"[{shown}{more}]"
 
 
 def path_edges(n_agents: int) -> tuple[tuple[int, int], ...]:

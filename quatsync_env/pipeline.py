@@ -30,12 +30,13 @@ from .channel import channel, channel_reset
 from .dynamics import transition
 from .layout import observe
 from .measurements import measure, reference_stage
-from .rewards import metrics_stage, reward_stage
+from .rewards import link_share, metrics_stage, reward_stage
 
 # indices into the float parameters (fp) and the flags (fl) of the kernels
 FP_MAX_TORQUE, FP_DT, FP_NOISE_STD, FP_OMEGA_BOUND = range(4)
 FP_K = 4  # fp[4:8]: -dt times w_attitude, w_leader, w_kinetic, w_effort
-N_FP = 8
+FP_LINK_SHARE = 8  # the share of a link's attitude term each receiving end pays (rewards.reward_stage)
+N_FP = 9
 FL_CHANNEL, FL_LEADER, FL_OMEGA, FL_AGE, FL_SHARED, FL_DISTURBED, FL_SUBSTEPS = range(7)
 N_FL = 7
 # rows of the per-agent float output (5, B, N) and of the per-copy one (4, B)
@@ -52,6 +53,7 @@ def parameters(config) -> tuple[np.ndarray, np.ndarray]:
     fp[FP_OMEGA_BOUND] = config.omega_obs_bound
     s = -config.dt
     fp[FP_K : FP_K + 4] = (s * config.w_attitude, s * config.w_leader, s * config.w_kinetic, s * config.w_effort)
+    fp[FP_LINK_SHARE] = link_share(config.directed)
     fl = np.zeros(N_FL, dtype=np.int64)
     fl[FL_CHANNEL] = config.channel_active
     fl[FL_LEADER] = config.leader_follower
@@ -114,8 +116,9 @@ def step_kernel(
             fp[FP_DT], flags, obs,
         )  # fmt: skip
         reward_stage(
-            b, exact, ref_b, omega_out, torque_ctrl, inertia, nbr_index, weights, k, fl[FL_SHARED] != 0, lf, agent_out
-        )
+            b, exact, ref_b, omega_out, torque_ctrl, inertia, nbr_index, weights, k, fp[FP_LINK_SHARE],
+            fl[FL_SHARED] != 0, lf, agent_out,
+        )  # fmt: skip
         w = metrics_stage(b, quat_out, omega_out, edges, quat_d, lf, copy_out)
         if w > peak:
             peak = w

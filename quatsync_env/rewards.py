@@ -8,11 +8,15 @@ term ``e_d = sum_l c_l |b_0^l - b_d^l|^2`` is likewise the ``W_d`` term of eq. (
 
 Per agent i, with weights from the config:
 
-    cost_i = w_attitude * 1/2 sum_{edges k touching i} e_k + w_leader * [i = 0] e_d
+    cost_i = w_attitude * s sum_{edges k that i receives over} e_k + w_leader * [i = 0] e_d
              + w_kinetic * 1/2 w_i^T J_i w_i + w_effort * |tau_i|^2
     reward_i = -cost_i * dt
 
-so perfect synchronisation at rest scores 0 and the agents' rewards sum to the team's.
+with ``s`` = :func:`link_share`: 1/2 in an undirected graph (both ends receive over each edge, and
+each pays half of its term), 1 in a directed one (only the edge's ``dst`` receives, and it pays the
+whole term). Either way every edge's ``e_k`` enters the team's cost (the sum over agents) exactly
+once, so perfect synchronisation at rest scores 0, the agents' rewards sum to the team's, and the
+team's attitude cost is ``w_attitude sum_k e_k`` on the same edges directed or not.
 
 Optional precision term (``w_precision > 0``; off by default), a training aid, not the paper's cost:
 
@@ -34,6 +38,13 @@ from numpy.typing import NDArray
 from ._jit import njit
 from .dynamics import kinetic_body
 from .so3 import angle, quat_inv, quat_mul, relative_parts
+
+
+def link_share(directed: bool) -> float:
+    """The share of an edge's attitude term ``e_k`` that each agent receiving over it pays: 1/2 when
+    the graph is undirected (both ends receive), 1 when it is directed (only ``dst`` receives), so that
+    each edge counts once in the team's cost either way."""
+    return 1.0 if directed else 0.5
 
 
 def edge_terms(b: NDArray, src: NDArray, dst: NDArray, c: NDArray) -> NDArray:
@@ -85,7 +96,9 @@ def _weighted_sq_diff(x, b, i, y, b2, j, weights):
 
 
 @njit
-def reward_stage(b, exact, ref_b, omega, torque_ctrl, inertia, nbr_index, weights, k, shared, leader_follower, out):
+def reward_stage(
+    b, exact, ref_b, omega, torque_ctrl, inertia, nbr_index, weights, k, share, shared, leader_follower, out
+):
     """The reward stage for copy ``b`` (module docstring): ``out[0..4, b, :]`` = reward and its
     attitude, leader, kinetic and effort terms (B, N each).
 
@@ -93,17 +106,17 @@ def reward_stage(b, exact, ref_b, omega, torque_ctrl, inertia, nbr_index, weight
         exact (B, N, m, 3): exact measurements (eq. 3); ref_b (B, 1, m, 3): the leader's ``b_d`` (eq. 4);
         omega (B, N, 3) after the step; torque_ctrl (B, N, 3): the commanded torque (disturbances excluded);
         nbr_index (N, D) int64 (-1 padded); weights (m,) the ``c_l``; k (4,): ``-dt`` times the weights
-        ``w_attitude, w_leader, w_kinetic, w_effort``.
+        ``w_attitude, w_leader, w_kinetic, w_effort``; share: :func:`link_share` of the graph.
     """
     N = exact.shape[1]
     total = 0.0
     for i in range(N):
-        # half of each link's term sum_l c_l |b_i - b_j|^2, added slot by slot in neighbour order
+        # the share of each received link's term sum_l c_l |b_i - b_j|^2, slot by slot in neighbour order
         att = 0.0
         for s in range(nbr_index.shape[1]):
             j = nbr_index[i, s]
             if j >= 0:
-                att += 0.5 * _weighted_sq_diff(exact, b, i, exact, b, j, weights)
+                att += share * _weighted_sq_diff(exact, b, i, exact, b, j, weights)
         lead = 0.0
         if leader_follower and i == 0:
             lead = _weighted_sq_diff(exact, b, 0, ref_b, b, 0, weights)

@@ -119,9 +119,12 @@ def step(sim, action, noise=None):
     d = b[:, g.src] - b[:, g.dst]
     e_edges = np.sum(np.sum(d * d, axis=-1) * c, axis=-1)  # (B, M)
     att = np.zeros((b.shape[0], sim.n_agents))
-    for k in range(g.n_edges):  # each edge's term split evenly between its two ends
-        att[:, g.src[k]] += 0.5 * e_edges[:, k]
-        att[:, g.dst[k]] += 0.5 * e_edges[:, k]
+    for k in range(g.n_edges):
+        if g.directed:  # only the head receives over the edge: it pays the whole term
+            att[:, g.dst[k]] += e_edges[:, k]
+        else:  # each edge's term split evenly between its two ends
+            att[:, g.src[k]] += 0.5 * e_edges[:, k]
+            att[:, g.dst[k]] += 0.5 * e_edges[:, k]
     lead = np.zeros_like(att)
     info = {}
     if cfg.leader_follower:

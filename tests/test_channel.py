@@ -130,9 +130,12 @@ def test_directed_tree_agents_hear_their_parents_only() -> None:
     parts = sim.layout.decode(obs)
     assert parts["mask"][0, 0, 0] == 0.0 and parts["mask"][0, 3, 0] == 1.0
     np.testing.assert_array_equal(parts["neighbors"][0, 3, 0], b[0, 1])
-    # reversed edges: parents hear their children
-    up = SyncConfig(n_agents=6, edges=tuple((v, u) for u, v in TREE), directed=True).graph_obj
-    assert up.neighbors(0) == [1, 2] and up.neighbors(5) == []
+    # reversed edges: parents hear their children; on a path the last agent is then the one root
+    up = SyncConfig(n_agents=6, edges=tuple((i + 1, i) for i in range(5)), directed=True).graph_obj
+    assert up.neighbors(0) == [1] and up.neighbors(5) == [] and up.roots().tolist() == [5]
+    # the reversed tree has three leaves that hear no one: refused (tests/test_graph.py)
+    with pytest.raises(ValueError, match="no rooted spanning tree"):
+        SyncConfig(n_agents=6, edges=tuple((v, u) for u, v in TREE), directed=True)
     with pytest.raises(ValueError, match="duplicate"):
         SyncConfig(n_agents=3, edges=((0, 1), (0, 1), (1, 2)), directed=True)
     SyncConfig(n_agents=3, edges=((0, 1), (1, 0), (1, 2)), directed=True)  # both directions: fine

@@ -180,6 +180,87 @@ def test_bad_graph_via_config_names_it():
     assert cfg.edges == ((0, 1), (1, 2)) and all(type(x) is int for e in cfg.edges for x in e)
 
 
+REVERSED_PAPER_TREE = tuple((v, u) for u, v in g.PAPER_TREE_EDGES)  # every child sends to its parent only
+
+
+def _reach(n, edges, i):
+    """Independent check: the agents reached from ``i`` along src -> dst (DFS)."""
+    out = {k: [] for k in range(n)}
+    for u, v in edges:
+        out[u].append(v)
+    seen, todo = {i}, [i]
+    while todo:
+        for y in out[todo.pop()]:
+            if y not in seen:
+                seen.add(y)
+                todo.append(y)
+    return seen
+
+
+@pytest.mark.parametrize(
+    "n, edges, roots",
+    [
+        (10, g.PAPER_TREE_EDGES, [0]),  # the paper's tree, parent -> child
+        (6, g.path_edges(6), [0]),
+        (6, tuple((i + 1, i) for i in range(5)), [5]),  # the path reversed: the last agent is the root
+        (5, g.star_edges(5), [0]),
+        (3, ((0, 1), (1, 0), (1, 2)), [0, 1]),  # 0 and 1 hear each other: both are roots
+        (4, ((0, 1), (1, 2), (2, 0), (2, 3)), [0, 1, 2]),  # a directed cycle feeding a leaf
+        (4, ((0, 1), (1, 0), (2, 3), (3, 2), (1, 2)), [0, 1]),  # two pairs, the first feeding the second
+        (1, (), [0]),
+    ],
+)
+def test_directed_graph_with_a_rooted_spanning_tree_is_accepted(n, edges, roots):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", g.NotATreeWarning)
+        gr = g.Graph.from_edges(n, edges, directed=True)
+    assert gr.roots().tolist() == roots
+    assert roots == [i for i in range(n) if len(_reach(n, edges, i)) == n]  # the independent check
+    for i in range(n):
+        assert gr.reached_from(i).tolist() == sorted(_reach(n, edges, i))
+
+
+@pytest.mark.parametrize(
+    "n, edges, groups",
+    [
+        (10, REVERSED_PAPER_TREE, r"4 groups .*: \[6\]; \[7\]; \[8\]; \[9\]"),  # the leaves hear no one
+        (3, ((0, 1), (2, 1)), r"2 groups .*: \[0\]; \[2\]"),  # 1 hears both, no one hears 0 and 2
+        (5, ((0, 1), (1, 0), (2, 3), (3, 2), (1, 4), (3, 4)), r"2 groups .*: \[0, 1\]; \[2, 3\]"),
+    ],
+)
+def test_directed_graph_without_a_rooted_spanning_tree_is_refused_by_name(n, edges, groups):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", g.NotATreeWarning)
+        assert not any(len(_reach(n, edges, i)) == n for i in range(n))  # the independent check
+        shown = r"\[" + ", ".join(rf"\({u}, {v}\)" for u, v in edges) + r"\]"
+        named = rf"directed graph {shown} has no rooted spanning tree.*dst listens to src"
+        with pytest.raises(ValueError, match=named):
+            g.Graph.from_edges(n, edges, directed=True)
+        with pytest.raises(ValueError, match=groups):
+            g.Graph.from_edges(n, edges, directed=True)
+        # the same links undirected are fine, and so is the directed graph as a switching member
+        g.Graph.from_edges(n, sorted({tuple(sorted(e)) for e in edges}))
+        g.Graph.from_edges(n, edges, directed=True, connected=False)
+
+
+def test_directed_graph_checks_via_config():
+    with pytest.raises(ValueError, match=r"^edges: directed graph .* has no rooted spanning tree"):
+        SyncConfig(n_agents=10, edges=REVERSED_PAPER_TREE, directed=True)
+    SyncConfig(n_agents=10, edges=g.PAPER_TREE_EDGES, directed=True, mode="leader_follower")
+    # leader-follower: only agent 0 knows Q_d, so it must be a root; the reversed path's root is agent 5
+    rev_path = tuple((i + 1, i) for i in range(5))
+    SyncConfig(n_agents=6, edges=rev_path, directed=True)  # leaderless: any root will do
+    with pytest.raises(ValueError, match=r"leader \(agent 0\) to be a root.*agents \[1, 2, 3, 4, 5\] never hear"):
+        SyncConfig(n_agents=6, edges=rev_path, directed=True, mode="leader_follower")
+    # switching: the members may drop links, their union must have a root (and the leader be one)
+    a, b = ((0, 1), (1, 2)), ((2, 3),)
+    SyncConfig(n_agents=4, switching_edges=(a, b), directed=True, mode="leader_follower")
+    with pytest.raises(ValueError, match="no rooted spanning tree"):
+        SyncConfig(n_agents=4, switching_edges=(a, ((3, 2),)), directed=True)
+    with pytest.raises(ValueError, match=r"leader \(agent 0\)"):
+        SyncConfig(n_agents=4, switching_edges=(((1, 0), (1, 2)), b), directed=True, mode="leader_follower")
+
+
 def test_non_tree_warns_but_is_allowed():
     edges = ((0, 1), (1, 2), (2, 0))
     with pytest.warns(g.NotATreeWarning, match="Assumption 2"):

@@ -94,8 +94,11 @@ def _expected_terms(cfg, quat, omega, quat_d, torque):
     for u, v in cfg.edges:
         qt = (rot(quat[v]) * rot(quat[u]).inv()).as_quat()[0, :3]  # Q~ = Q_v (x) Q_u^-1
         e = 4.0 * qt @ w @ qt
-        att[u] += 0.5 * e
-        att[v] += 0.5 * e
+        if cfg.directed:  # only v receives over (u, v): it pays the whole term
+            att[v] += e
+        else:
+            att[u] += 0.5 * e
+            att[v] += 0.5 * e
     lead = np.zeros(n)
     if cfg.leader_follower:
         qt = (rot(quat_d) * rot(quat[0]).inv()).as_quat()[0, :3]
@@ -136,6 +139,23 @@ def test_reward_terms_match_the_lyapunov_terms_and_sum_to_the_reward(mode, share
     else:
         assert np.all(info["reward_leader"] == 0.0)
     assert np.all(reward < 0)
+
+
+def test_directed_links_count_once_in_the_team_cost_as_undirected_ones(backend):
+    """Directed: the edge's receiver pays its whole term e_k, so the team's attitude cost is
+    w_attitude sum_k e_k as on the same undirected edges (not half of it)."""
+    edges = ((0, 1), (0, 2), (1, 3), (1, 4), (2, 5))
+    out = {}
+    for directed in (False, True):
+        cfg = SyncConfig(n_agents=6, edges=edges, directed=directed, w_attitude=1.3)
+        sim = Simulator(cfg, backend=backend)
+        sim.reset(seed=3)
+        _, _, _, info = sim.step(np.zeros((1, 6, 3)))
+        att, _, _, _ = _expected_terms(cfg, sim.quat[0], sim.omega[0], sim.quat_d[0], np.zeros((6, 3)))
+        np.testing.assert_allclose(info["reward_attitude"][0], -cfg.dt * 1.3 * att, rtol=1e-12, atol=1e-17)
+        out[directed] = info["reward_attitude"][0]
+    assert out[True][0] == 0.0 and np.all(out[True][1:] < 0)  # the root receives nothing
+    np.testing.assert_allclose(out[True].sum(), out[False].sum(), rtol=1e-12)
 
 
 def test_perfect_synchronisation_at_rest_scores_zero(rng, backend):

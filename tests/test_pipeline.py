@@ -50,6 +50,12 @@ CONFIGS = {
     "noise": {"measurement_noise_std": 0.02, "mode": "leader_follower"},
     "precision_shared": {"w_precision": 1.0, "shared_reward": True, "mode": "leader_follower"},
     "ring": {"graph": "ring", "n_agents": 6},  # (a NotATreeWarning, filtered in the test)
+    "directed_tree_leader_follower": {
+        "n_agents": 6,
+        "edges": ((0, 1), (0, 2), (1, 3), (1, 4), (2, 5), (5, 2)),
+        "directed": True,
+        "mode": "leader_follower",
+    },
     "per_agent_inertia_near": {
         "n_agents": 4,
         "graph": "path",
