@@ -152,15 +152,16 @@ class ZeroTorquePolicy(ObservationPolicy):
 
 
 class VelocityFreeController(ObservationPolicy):
-    """The paper's velocity-free law: eqs. (16)-(17) with the auxiliary system eq. (13) (leaderless) or
-    eq. (30) (leader-follower), by ``config.mode``; decentralised and measurement-only.
+    """The paper's velocity-free law: ``eq:distributed_torque2`` (16) and ``eq:auxiliary`` (17) with the
+    auxiliary system ``eq:auxiliary_system_agent`` (12) (leaderless) or ``lt`` (40) (leader-follower), by
+    ``config.mode``; decentralised and measurement-only.
 
     Agent ``i`` keeps its auxiliary quaternion ``P_i`` (``aux_quat``, shape (B, N, 4)), started at
     ``aux_quat0`` (identity by default, as in Section VII). Each control period, at time ``t``:
-    ``b~_i^l = R(P_i(t))^T a_l`` (eq. 15), ``tau_i`` and ``beta_i`` from the observation at ``t`` and
-    ``b~_i``, then ``P_i(t + dt) = P_i(t) (x) exp([beta_i dt / 2, 0])``: the exact flow of eq. (13) with
-    ``beta_i`` held over the period (zero-order hold, as the torque). One compiled loop over the agents
-    does all three (:func:`baselines.laws.velocity_free_step_kernel`).
+    ``b~_i^l = R(P_i(t))^T a_l`` (``vecme`` (15)), ``tau_i`` and ``beta_i`` from the observation at ``t``
+    and ``b~_i``, then ``P_i(t + dt) = P_i(t) (x) exp([beta_i dt / 2, 0])``: the exact flow of
+    ``eq:auxiliary_system_agent`` with ``beta_i`` held over the period (zero-order hold, as the torque). One
+    compiled loop over the agents does all three (:func:`baselines.laws.velocity_free_step_kernel`).
 
     Args:
         config: the scenario (the plant: graph, ``a_l``, ``dt``, ``max_torque``, mode).
@@ -173,7 +174,7 @@ class VelocityFreeController(ObservationPolicy):
             on :meth:`reset`) from it.
     """
 
-    label = "velocity-free (paper, eqs. 13, 16, 17, 30)"
+    label = "velocity-free (paper, eqs. (16)/(40))"
 
     def __init__(
         self, config: SyncConfig, gains: Gains | None = None, n_envs: int = 1, *, aux_quat0: Any = None
@@ -271,7 +272,7 @@ class RateFeedbackController(ObservationPolicy):
     """Reference **with rate gyros** (not velocity-free): what one would do if ``omega_i`` were measured.
 
     ``tau_i = k_q sum_j sum_l c_l (b_j^l x b_i^l) - k_w omega_i`` (+ ``k_1 sum_l c_d_l (b_d^l x b_i^l)`` for
-    the leader in leader-follower mode, the same reference term as eq. 30), :func:`rate_feedback_law`. Needs
+    the leader in leader-follower mode, the same reference term as ``lt`` (40)), :func:`rate_feedback_law`. Needs
     ``config.include_angular_velocity=True`` (the observed rate), else ``ValueError``.
 
     Args:

@@ -10,8 +10,8 @@ The controller then applies the rate-feedback law with ``omega_hat`` in place of
 
     tau_i = k_Q sum_j sum_l c_l (b_j^l x b_i^l) - k_w omega_hat_i  (+ k_1 sum_l c_d_l (b_d^l x b_1^l), leader)
 
-(the edge and leader terms are eqs. (16) / (30) of the paper, ``\\label{eq:tau_leaderless}`` and
-``\\label{eq:tau_lf}``, without its auxiliary term). It uses exactly the observations the paper's law
+(the edge and leader terms are those of the paper's laws ``eq:distributed_torque2`` (16) and ``lt`` (40),
+without their auxiliary term). It uses exactly the observations the paper's law
 uses, is decentralised (agent i's action depends only on its own observation row and its own previous
 row), and needs no inertia. Without noise it is first order in dt; with measurement noise of std
 ``sigma`` the difference amplifies it by about ``sqrt(2) sigma / dt``: that is the paper's case for its

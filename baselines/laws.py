@@ -3,13 +3,15 @@
 Terms of one agent ``i`` (``b_i^l`` its own measurements, ``b_j^l`` its neighbours', ``b_d^l`` the
 reference the leader sees; ``c`` one positive weight per reference vector):
 
-- edge term ``k_Q sum_j sum_l c_rho_l (b_j^l x b_i^l)`` (eqs. 16 and 30): :func:`_edge_term`;
-- leader term ``k_1 [i is the leader] sum_l c_d_l (b_d^l x b_i^l)`` (eq. 30): :func:`_add_leader`;
-- auxiliary term ``k_P sum_l c_gamma_l (b~_i^l x b_i^l)`` and ``beta_i`` (eqs. 16-17) with
-  ``b~_i^l = R(P_i)^T a_l`` (eq. 15): :func:`_add_cross_sum`, :func:`_aux_vectors`; the exact flow of
-  eq. (13) over one control period: :func:`_advance`.
+- edge term ``k_Q sum_j sum_l c_rho_l (b_j^l x b_i^l)`` (``eq:distributed_torque2`` (16) and ``lt`` (40)):
+  :func:`_edge_term`;
+- leader term ``k_1 [i is the leader] sum_l c_d_l (b_d^l x b_i^l)`` (``lt`` (40)): :func:`_add_leader`;
+- auxiliary term ``k_P sum_l c_gamma_l (b~_i^l x b_i^l)`` and ``beta_i`` (``eq:distributed_torque2`` (16),
+  ``eq:auxiliary`` (17)) with ``b~_i^l = R(P_i)^T a_l`` (``vecme`` (15)): :func:`_add_cross_sum`,
+  :func:`_aux_vectors`; the exact flow of ``eq:auxiliary_system_agent`` (12) over one control period:
+  :func:`_advance`.
 
-The laws assemble them per agent: :func:`velocity_free_law` (eqs. 16/30 and 17), :func:`rate_feedback_law`
+The laws assemble them per agent: :func:`velocity_free_law` (eqs. (16)/(40) and (17)), :func:`rate_feedback_law`
 (edge and leader terms with rate damping) and :func:`omega_from_vector_rates` (the rate from
 differentiated measurements). The numpy-facing functions take arrays with any leading shape (``...``),
 flatten it to one axis of agents and run the compiled loop; the controllers call the kernels directly on
@@ -60,7 +62,8 @@ def _cross(x0, x1, x2, y0, y1, y2):
 
 @njit(cache=True)
 def _edge_term(own, nbrs, mask, k_q, c, out):
-    """``out_i = k_Q sum_j sum_l c_rho_l (b_j^l x b_i^l)`` (eqs. 16, 30) over agent i's used neighbour slots.
+    """``out_i = k_Q sum_j sum_l c_rho_l (b_j^l x b_i^l)`` (``eq:distributed_torque2``, ``lt``) over agent i's
+    used neighbour slots.
 
     own (K, m, 3) ``b_i^l``; nbrs (K, D, m, 3) the slots ``b_j^l``; mask (K, D) 1 for a used slot; c (m,)."""
     for i in range(own.shape[0]):
@@ -87,7 +90,8 @@ def _edge_term(own, nbrs, mask, k_q, c, out):
 @njit(cache=True)
 def _add_cross_sum(x, own, gain, c, out, neg):
     """``s_i = sum_l c_l (x_i^l x b_i^l)``; ``out_i += gain_i s_i`` (gain (K,)) and, when ``neg`` has rows,
-    ``neg_i = -s_i``. The auxiliary term (x = ``b~``, eqs. 16-17) and the leader term (x = ``b_d``, eq. 30)."""
+    ``neg_i = -s_i``. The auxiliary term (x = ``b~``, ``eq:distributed_torque2``, ``eq:auxiliary``) and the
+    leader term (x = ``b_d``, ``lt``)."""
     store = neg.shape[0] > 0
     for i in range(own.shape[0]):
         g = gain[i]
@@ -108,14 +112,14 @@ def _add_cross_sum(x, own, gain, c, out, neg):
 
 @njit(cache=True)
 def _add_leader(own, flag, ref, k, c, out):
-    """``out_i += k_1 flag_i sum_l c_d_l (b_d^l x b_i^l)`` (eq. 30); nothing when ``k_1 = 0``."""
+    """``out_i += k_1 flag_i sum_l c_d_l (b_d^l x b_i^l)`` (``lt`` (40)); nothing when ``k_1 = 0``."""
     if k[K_1] != 0.0:
         _add_cross_sum(ref, own, k[K_1] * flag, c[C_D], out, np.empty((0, 3)))
 
 
 @njit(cache=True)
 def _aux_vectors(aux, a, out):
-    """``b~_i^l = R(P_i)^T a_l`` (eq. 15) of aux (K, 4) and a (m, 3) into out (K, m, 3), as ``so3.rotate_inv``."""
+    """``b~_i^l = R(P_i)^T a_l`` (``vecme``) of aux (K, 4) and a (m, 3) into out (K, m, 3), as ``so3.rotate_inv``."""
     for i in range(aux.shape[0]):
         v0, v1, v2, e = aux[i, 0], aux[i, 1], aux[i, 2], aux[i, 3]
         s = e * e - (v0 * v0 + v1 * v1 + v2 * v2)
@@ -131,8 +135,8 @@ def _aux_vectors(aux, a, out):
 @njit(cache=True)
 def _advance(aux, beta, h, out):
     """``P_i <- P_i (x) exp([beta_i h / 2, 0])`` renormalised (aux, out (K, 4), beta (K, 3) [rad/s]): the
-    exact flow of eq. (13) with ``beta_i`` held over ``h`` seconds (as ``so3.quat_mul``, ``so3.exp_map``
-    and ``so3.quat_normalize``); out may be aux."""
+    exact flow of ``eq:auxiliary_system_agent`` with ``beta_i`` held over ``h`` seconds (as ``so3.quat_mul``,
+    ``so3.exp_map`` and ``so3.quat_normalize``); out may be aux."""
     hh = 0.5 * h
     for i in range(aux.shape[0]):
         x0, x1, x2 = hh * beta[i, 0], hh * beta[i, 1], hh * beta[i, 2]
@@ -158,7 +162,7 @@ def _advance(aux, beta, h, out):
 @njit(cache=True)
 def velocity_free_kernel(own, nbrs, mask, flag, ref, aux_vec, k, c, torque, beta):
     """:func:`velocity_free_law` of K agents from their auxiliary vectors ``b~`` (K, m, 3): torque (K, 3)
-    ``k_Q edge + k_P aux (+ leader)`` and beta (K, 3) ``-aux`` (eqs. 16/30, 17)."""
+    ``k_Q edge + k_P aux (+ leader)`` and beta (K, 3) ``-aux`` (eqs. (16)/(40), (17))."""
     _edge_term(own, nbrs, mask, k[K_Q], c[C_RHO], torque)
     _add_cross_sum(aux_vec, own, np.full(own.shape[0], k[K_MID]), c[C_GAMMA], torque, beta)
     _add_leader(own, flag, ref, k, c, torque)
@@ -172,8 +176,8 @@ def velocity_free_step_kernel(own, nbrs, mask, flag, ref, aux, a, k, c, dt, torq
         own (K, m, 3), nbrs (K, D, m, 3), mask (K, D), flag (K,), ref (K, m, 3): decoded observations.
         aux (K, 4): ``P_i(t)``; a (m, 3): the ``a_l``; k (3,), c (3, m): :func:`gain_arrays`; dt [s].
     Outputs:
-        torque (K, 3) [N m], beta (K, 3) [rad/s] (eqs. 16/30, 17) and aux_next (K, 4) ``P_i(t + dt)``
-        (eq. 13, zero-order hold); aux_next may be aux itself.
+        torque (K, 3) [N m], beta (K, 3) [rad/s] (eqs. (16)/(40), (17)) and aux_next (K, 4) ``P_i(t + dt)``
+        (``eq:auxiliary_system_agent``, zero-order hold); aux_next may be aux itself.
     """
     aux_vec = np.empty((own.shape[0], a.shape[0], 3))
     _aux_vectors(aux, a, aux_vec)
@@ -259,7 +263,8 @@ def velocity_free_law(
     aux_vectors: NDArray,
     gains: Gains,
 ) -> tuple[NDArray, NDArray]:
-    """Torque eq. (16) / eq. (30) and auxiliary input eq. (17) from one agent's measurements.
+    """Torque ``eq:distributed_torque2`` (16) / ``lt`` (40) and auxiliary input ``eq:auxiliary`` (17) from one
+    agent's measurements.
 
     ``tau_i = k_Q sum_j sum_l c_rho_l (b_j^l x b_i^l) + k_P sum_l c_gamma_l (b~_i^l x b_i^l)
     + k_1 [i is the leader] sum_l c_d_l (b_d^l x b_i^l)`` and ``beta_i = -sum_l c_gamma_l (b~_i^l x b_i^l)``.
@@ -271,7 +276,7 @@ def velocity_free_law(
         leader_flag: 1 for the leader in leader-follower mode (the paper's ``k_i = k_1`` for ``i = 1``),
             shape (...).
         reference: ``b_d^l`` (zeros for non-leaders), shape (..., m, 3).
-        aux_vectors: ``b~_i^l = R(P_i)^T a_l`` (eq. 15), shape (..., m, 3).
+        aux_vectors: ``b~_i^l = R(P_i)^T a_l`` (``vecme``), shape (..., m, 3).
         gains: the controller gains.
     Returns:
         ``(torque [N m], beta [rad/s])``, each (..., 3); the leading shapes broadcast.
@@ -303,7 +308,7 @@ def velocity_free_law(
 
 
 def rate_feedback_law(parts: dict[str, NDArray], gains: Gains, k_w: float, omega: NDArray) -> NDArray:
-    """``tau_i = k_q sum_j sum_l c_l (b_j^l x b_i^l) - k_w omega_i`` (+ the eq. (30) leader term
+    """``tau_i = k_q sum_j sum_l c_l (b_j^l x b_i^l) - k_w omega_i`` (+ the ``lt`` (40) leader term
     ``k_1 sum_l c_d_l (b_d^l x b_i^l)`` when ``gains.k_1`` is set); torque [N m], shape (..., 3).
 
     Args:

@@ -35,7 +35,7 @@ def aux_error(quat: NDArray, aux: NDArray) -> NDArray:
 
 
 def psi(quat: NDArray, aux: NDArray, w_gamma: NDArray) -> NDArray:
-    """``psi_i = 2 (eps~_i I - p~_i^x) W_gamma p~_i``, eq. (26) ``eq:psi``, shape (..., N, 3)."""
+    """``psi_i = 2 (eps~_i I - p~_i^x) W_gamma p~_i``, ``eq:psi`` (25), shape (..., N, 3)."""
     return so3.chi(aux_error(quat, aux), w_gamma)
 
 
@@ -47,7 +47,7 @@ def lyapunov_terms(
     omega: NDArray,
     quat_d: NDArray | None = None,
 ) -> dict[str, NDArray]:
-    """The terms of the Lyapunov function eq. (22) ``Lyap2`` (leaderless) or eq. (35)
+    """The terms of the Lyapunov function ``Lyap2`` (23) (leaderless) or
     ``elf_lyapunov`` (leader-follower) [J].
 
     ``V = 2 k_Q sum_k q~_k^T W_rho q~_k + 2 k_P sum_i p~_i^T W_gamma p~_i [+ 2 k_1 qbar_1^T W_d qbar_1]
@@ -67,7 +67,7 @@ def lyapunov_terms(
     }
     if config.leader_follower:
         if quat_d is None:
-            raise ValueError("leader_follower mode needs quat_d for the Lyapunov function eq. (35)")
+            raise ValueError("leader_follower mode needs quat_d for the Lyapunov function elf_lyapunov")
         qbar = so3.quat_mul(quat_d, so3.quat_inv(quat[..., 0, :]))
         out["leader"] = 2.0 * gains.k_1 * _quad(qbar[..., :3], w["d"])
     else:
@@ -77,12 +77,12 @@ def lyapunov_terms(
 
 
 def lyapunov(config, gains, quat, aux, omega, quat_d=None) -> NDArray:
-    """``V`` of eq. (22) ``Lyap2`` / eq. (35) ``elf_lyapunov``, shape (...); see :func:`lyapunov_terms`."""
+    """``V`` of ``Lyap2`` (23) / ``elf_lyapunov``, shape (...); see :func:`lyapunov_terms`."""
     return lyapunov_terms(config, gains, quat, aux, omega, quat_d)["V"]
 
 
 def lyapunov_rate(config: SyncConfig, gains: Gains, quat: NDArray, aux: NDArray) -> NDArray:
-    """The paper's ``dV/dt = -k_P |psi|^2``, eqs. (25) ``v3`` and (37) ``v4l``, shape (...)."""
+    """The paper's ``dV/dt = -k_P |psi|^2``, ``v3`` (29) and ``v4l`` (47), shape (...)."""
     w = gains.weight_matrices(config.ref_vectors)["gamma"]
     p = psi(quat, aux, w)
     return -gains.k_p * np.sum(p * p, axis=(-1, -2))

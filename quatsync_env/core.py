@@ -318,7 +318,7 @@ class Simulator:
         out = self._step(action)
         if self.config.w_precision > 0.0:
             self._add_precision(out[1], out[3])
-        # eq. (2) has no bound on the rate: above max_rate the episode ends (docs/reliability.md)
+        # eq:followersb has no bound on the rate: above max_rate the episode ends (docs/reliability.md)
         if self._peak_rate > self.config.max_rate:
             self.terminated |= out[3]["max_omega"] > self.config.max_rate
             self._any_terminated = True
@@ -423,7 +423,7 @@ class Simulator:
         return body_vectors(q, self.config.ref_vectors)
 
     def reference_vectors(self, env_indices: NDArray | None = None) -> NDArray:
-        """The leader's reference vectors ``b_d^l = R_d^T a_l`` (eq. 4), shape (B', m, 3)."""
+        """The leader's reference vectors ``b_d^l = R_d^T a_l`` (``l2``), shape (B', m, 3)."""
         qd = self.quat_d if env_indices is None else self.quat_d[env_indices]
         return body_vectors(qd, self.config.ref_vectors)
 

@@ -1,4 +1,4 @@
-r"""Rigid-body dynamics, eqs. (1)-(2) (``\label{eq:followersa}``, ``\label{eq:followersb}``), and the integrator.
+r"""Rigid-body dynamics, ``eq:followersa``-``eq:followersb`` (eqs. (2)-(3)), and the integrator.
 
     dQ/dt = 1/2 Q (x) [omega, 0]                 (1)
     J dw/dt = -w x J w + tau                      (2)
@@ -82,16 +82,16 @@ def adaptive_rule(inertia: NDArray, dt: float, max_torque: float, substeps: int)
 
 @njit(inline="always")
 def deriv(q0, q1, q2, q3, w0, w1, w2, t0, t1, t2, J, Ji):
-    """Right-hand side of eqs. (1)-(2) for one body, ``(dQ/dt (4 values), dw/dt (3 values))``.
+    """Right-hand side of ``eq:followersa``-``eq:followersb`` for one body, ``(dQ/dt (4 values), dw/dt (3 values))``.
 
     ``J``, ``Ji`` (3, 3): the body's inertia [kg m^2] and its inverse; torque ``t`` [N m] in body axes.
     """
-    # eq. (1): dq/dt = 1/2 (eta w + q x w), d eta/dt = -1/2 q.w
+    # eq:followersa: dq/dt = 1/2 (eta w + q x w), d eta/dt = -1/2 q.w
     dq0 = 0.5 * (q3 * w0 + (q1 * w2 - q2 * w1))
     dq1 = 0.5 * (q3 * w1 + (q2 * w0 - q0 * w2))
     dq2 = 0.5 * (q3 * w2 + (q0 * w1 - q1 * w0))
     dq3 = -0.5 * (q0 * w0 + q1 * w1 + q2 * w2)
-    # eq. (2): dw/dt = J^-1 (tau - w x J w)
+    # eq:followersb: dw/dt = J^-1 (tau - w x J w)
     j0 = J[0, 0] * w0 + J[0, 1] * w1 + J[0, 2] * w2
     j1 = J[1, 0] * w0 + J[1, 1] * w1 + J[1, 2] * w2
     j2 = J[2, 0] * w0 + J[2, 1] * w1 + J[2, 2] * w2
@@ -129,8 +129,8 @@ def substep_count(w0, w1, w2, t0, t1, t2, substeps, rate_k, rate_fixed2, rate_c)
 
 @njit(inline="always")
 def rk4_body(q0, q1, q2, q3, w0, w1, w2, t0, t1, t2, J, Ji, h, n):
-    """``n`` classical RK4 steps of length ``h`` [s] of eqs. (1)-(2) for one body with constant torque,
-    each followed by ``Q <- Q / |Q|``; returns the new ``(q0, q1, q2, q3, w0, w1, w2)``."""
+    """``n`` classical RK4 steps of length ``h`` [s] of ``eq:followersa``-``eq:followersb`` for one body with
+    constant torque, each followed by ``Q <- Q / |Q|``; returns the new ``(q0, q1, q2, q3, w0, w1, w2)``."""
     hh = 0.5 * h
     h6 = h / 6.0
     for _ in range(n):
@@ -241,14 +241,15 @@ def substep_counts(
 
 
 def quat_kinematics(quat: NDArray, omega: NDArray) -> NDArray:
-    """Quaternion kinematics, eq. (1): ``dQ/dt = 1/2 Q (x) [omega, 0]``, shapes (..., 4), (..., 3) -> (..., 4)."""
+    """Quaternion kinematics, ``eq:followersa``: ``dQ/dt = 1/2 Q (x) [omega, 0]``, shapes (..., 4), (..., 3) ->
+    (..., 4)."""
     lead = _lead(quat, omega)
     eye = np.eye(3)
     return _derivs(quat, omega, np.zeros(3), eye, eye, lead)[0]
 
 
 def euler_rates(omega: NDArray, torque: NDArray, inertia: NDArray, inertia_inv: NDArray) -> NDArray:
-    """Euler's equations, eq. (2): ``dw/dt = J^-1 (-w x J w + tau)``.
+    """Euler's equations, ``eq:followersb``: ``dw/dt = J^-1 (-w x J w + tau)``.
 
     Args:
         omega: body rates [rad/s], shape (..., N, 3); torque [N m], shape (..., N, 3);
@@ -284,8 +285,8 @@ def integrate_adaptive(
     counts: NDArray,
     substeps: int | None = None,
 ) -> tuple[NDArray, NDArray]:
-    """Advance eqs. (1)-(2) over ``dt`` [s] with the torque held, ``counts[..., i]`` RK4 substeps for
-    body ``i`` (:func:`rk4_body`). Shapes as :func:`integrate`; returns new arrays."""
+    """Advance ``eq:followersa``-``eq:followersb`` over ``dt`` [s] with the torque held, ``counts[..., i]`` RK4
+    substeps for body ``i`` (:func:`rk4_body`). Shapes as :func:`integrate`; returns new arrays."""
     return _run_flat(quat, omega, torque, inertia, inertia_inv, dt, counts, _lead(quat, omega, torque), False)
 
 
@@ -298,7 +299,7 @@ def integrate(
     dt: float,
     substeps: int = 1,
 ) -> tuple[NDArray, NDArray]:
-    """Advance eqs. (1)-(2) over one control period ``dt`` [s] with the torque held constant,
+    """Advance ``eq:followersa``-``eq:followersb`` over one control period ``dt`` [s] with the torque held constant,
     ``substeps`` fixed RK4 substeps.
 
     Args:
@@ -313,7 +314,8 @@ def integrate(
 def rk4_step(
     quat: NDArray, omega: NDArray, torque: NDArray, inertia: NDArray, inertia_inv: NDArray, h: float
 ) -> tuple[NDArray, NDArray]:
-    """One classical RK4 step of length ``h`` [s] of eqs. (1)-(2) with constant torque, then ``Q <- Q / |Q|``."""
+    """One classical RK4 step of length ``h`` [s] of ``eq:followersa``-``eq:followersb`` with constant torque,
+    then ``Q <- Q / |Q|``."""
     return integrate(quat, omega, torque, inertia, inertia_inv, h, 1)
 
 

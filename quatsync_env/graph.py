@@ -1,4 +1,4 @@
-"""Communication graphs: validation, generators, incidence matrix (eq. 7) and neighbour slots.
+"""Communication graphs: validation, generators, incidence matrix (``incidence1`` (1)) and neighbour slots.
 
 The paper's edges are undirected; each carries a fixed virtual orientation used only for analysis
 (Section IV): edge ``k = (src, dst)`` points from its tail ``src`` (the paper's ``j``) to its head
@@ -227,7 +227,7 @@ class Graph:
         return out
 
     def incidence_matrix(self) -> NDArray:
-        """Incidence matrix ``H`` (N, M) of eq. (7): +1 at the head (dst), -1 at the tail (src).
+        """Incidence matrix ``H`` (N, M) of ``incidence1`` (1): +1 at the head (dst), -1 at the tail (src).
         Dense: for analysis of small graphs (the simulator never builds it)."""
         h = np.zeros((self.n_agents, self.n_edges))
         k = np.arange(self.n_edges)

@@ -10,7 +10,7 @@ index, the same for every step)::
 
 ``b_{n_k}`` is what agent i last received from its k-th neighbour (the current measurement unless
 the configuration delays or loses messages); ``mask`` is 1 for a slot whose link exists now (0 for
-padding and for links switched off); ``b_d`` is the leader's reference (eq. 4), zeros for others;
+padding and for links switched off); ``b_d`` is the leader's reference (``l2``), zeros for others;
 ``omega_i`` only with ``include_angular_velocity``; ``age`` [s], how old each slot's value is, only
 with ``observe_link_age``.
 """

@@ -1,5 +1,5 @@
-r"""Vector measurements, eq. (3) ``b_i^l = R_i^T a_l`` (``\label{vector}``), and the leader's reference,
-eq. (4) ``b_d^l = R_d^T a_l`` (``\label{l2}``).
+r"""Vector measurements, ``vector`` (4): ``b_i^l = R_i^T a_l``, and the leader's reference, ``l2`` (6):
+``b_d^l = R_d^T a_l``.
 
 :func:`measure` is the measurement stage of the step (:mod:`quatsync_env.pipeline`): the exact
 vectors (used by the reward) and what the sensor reports, ``(b + bias + noise) / |b + bias + noise|``
@@ -40,7 +40,7 @@ def add_noise(b: NDArray, std: float, rng: np.random.Generator) -> NDArray:
 
 @njit
 def measure(b, quat, ref_vectors, noise_std, noise, bias, exact, measured):
-    """The measurement stage for copy ``b``: eq. (3) for every agent and reference vector.
+    """The measurement stage for copy ``b``: ``vector`` for every agent and reference vector.
 
     Args:
         quat (B, N, 4); ref_vectors (m, 3) the ``a_l``; noise_std: 0 for exact sensors, else the std of
@@ -71,7 +71,7 @@ def measure(b, quat, ref_vectors, noise_std, noise, bias, exact, measured):
 
 @njit
 def reference_stage(b, quat_d, ref_vectors, ref_b):
-    """The leader's reference vectors for copy ``b``, eq. (4): ``ref_b[b, 0, l] = R(Q_d)^T a_l``."""
+    """The leader's reference vectors for copy ``b``, ``l2``: ``ref_b[b, 0, l] = R(Q_d)^T a_l``."""
     q0, q1, q2, q3 = quat_d[b, 0], quat_d[b, 1], quat_d[b, 2], quat_d[b, 3]
     for l_ in range(ref_vectors.shape[0]):
         y = rotate_inv_scalar(q0, q1, q2, q3, ref_vectors[l_, 0], ref_vectors[l_, 1], ref_vectors[l_, 2])

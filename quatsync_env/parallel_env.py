@@ -8,8 +8,8 @@
 | State shape | ``(7N,)``: all quaternions then all rates (clipped to ``+-omega_obs_bound``), float32 |
 | Import | ``quatsync_env.parallel_env(config=None, render_mode=None, **overrides)`` |
 
-A network of rigid bodies (eqs. 1-2) must reach a common attitude (leaderless) or the attitude
-``Q_d`` known only to ``agent_0`` (leader-follower), sharing body-frame measurements
+A network of rigid bodies (``eq:followersa``-``eq:followersb``) must reach a common attitude (leaderless) or the
+attitude ``Q_d`` known only to ``agent_0`` (leader-follower), sharing body-frame measurements
 ``b_i^l = R_i^T a_l`` of known inertial directions with neighbours on a tree graph.
 
 ## Action Space

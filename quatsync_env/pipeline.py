@@ -4,9 +4,9 @@ Each stage is a small function over ``(B, N, ...)`` arrays for one environment c
 module that owns it; this module only orders them. For each copy, one control period is::
 
     actuate     clip the action, scale it to torque, add the disturbance     (here; plant.Plant draws)
-    transition  RK4 of eqs. (1)-(2) with the torque held, adaptive substeps  (dynamics.transition)
-    measure     eq. (3), plus sensor bias and noise                          (measurements.measure)
-    reference   the leader's b_d, eq. (4)                                    (measurements.reference_stage)
+    transition  RK4 of eqs. (2)-(3) with the torque held, adaptive substeps  (dynamics.transition)
+    measure     eq. (4), plus sensor bias and noise                          (measurements.measure)
+    reference   the leader's b_d, eq. (6)                                    (measurements.reference_stage)
     channel     delays, losses, switching links                              (channel.channel)
     observe     the per-agent observation vector                             (layout.observe)
     reward      attitude, leader, kinetic and effort terms                   (rewards.reward_stage)

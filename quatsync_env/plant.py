@@ -1,4 +1,4 @@
-"""Plant-side effects beside eqs. (1)-(2): external disturbance torques and a moving reference.
+"""Plant-side effects beside ``eq:followersa``-``eq:followersb``: external disturbance torques and a moving reference.
 
 Both are :class:`~quatsync_env.config.SyncConfig` options that are off by default (the paper's
 setting):
@@ -9,7 +9,7 @@ setting):
   substeps count this torque too;
 - ``quat_d_rate`` (3,) [rad/s]: the leader's reference turns at this constant body-frame rate,
   ``Q_d(t) = Q_d(0) (x) exp([w_d t / 2, 0])``, the exact flow of ``dQ_d/dt = 1/2 Q_d (x) [w_d, 0]``
-  (eq. (1) for the reference).
+  (``eq:followersa`` for the reference).
 """
 
 from __future__ import annotations

@@ -3,8 +3,8 @@
 For an edge between agents i and j the attitude term is ``e_ij = sum_l c_l |b_i^l - b_j^l|^2``.
 With ``Q~ = Q_j (x) Q_i^-1`` it equals ``4 q~^T W q~`` (``W = tr(M) I - M``, ``M = sum_l c_l a_l a_l^T``),
 so summed over the edges it is ``2 / k_Q`` times the attitude part of the paper's Lyapunov
-function eq. (22); it is sign-invariant (``Q`` and ``-Q`` give the same measurements). The leader's
-term ``e_d = sum_l c_l |b_0^l - b_d^l|^2`` is likewise the ``W_d`` term of eq. (35).
+function ``Lyap2`` (23); it is sign-invariant (``Q`` and ``-Q`` give the same measurements). The leader's
+term ``e_d = sum_l c_l |b_0^l - b_d^l|^2`` is likewise the ``W_d`` term of ``elf_lyapunov``.
 
 Per agent i, with weights from the config:
 
@@ -103,7 +103,7 @@ def reward_stage(
     attitude, leader, kinetic and effort terms (B, N each).
 
     Args:
-        exact (B, N, m, 3): exact measurements (eq. 3); ref_b (B, 1, m, 3): the leader's ``b_d`` (eq. 4);
+        exact (B, N, m, 3): exact measurements (``vector``); ref_b (B, 1, m, 3): the leader's ``b_d`` (``l2``);
         omega (B, N, 3) after the step; torque_ctrl (B, N, 3): the commanded torque (disturbances excluded);
         nbr_index (N, D) int64 (-1 padded); weights (m,) the ``c_l``; k (4,): ``-dt`` times the weights
         ``w_attitude, w_leader, w_kinetic, w_effort``; share: :func:`link_share` of the graph.

@@ -94,13 +94,13 @@ def _paper(mode: str, /, **overrides: Any) -> SyncConfig:
 
 
 def paper_leaderless(**overrides: Any) -> SyncConfig:
-    """Section VII, leaderless: the plant of the paper's simulation of eq. (16) (its gains k_Q = 0.04,
+    """Section VII, leaderless: the plant of the paper's simulation of ``eq:distributed_torque2`` (its gains k_Q = 0.04,
     k_P = 0.1, c_rho = c_gamma = 2 in :func:`reference_controller`)."""
     return _paper("leaderless", **overrides)
 
 
 def paper_leader_follower(**overrides: Any) -> SyncConfig:
-    """Section VII, leader-follower: the plant of the paper's simulation of eq. (30), with our choice
+    """Section VII, leader-follower: the plant of the paper's simulation of ``lt``, with our choice
     ``Q_d = identity`` (its gains k_Q = 0.08, k_P = 0.1, k_1 = 0.16, c_rho = c_d = 1, c_gamma = 2 in
     :func:`reference_controller`)."""
     return _paper("leader_follower", **overrides)

@@ -93,7 +93,7 @@ def rotate(q: NDArray, x: NDArray) -> NDArray:
 
 
 def rotate_inv(q: NDArray, a: NDArray) -> NDArray:
-    """``R(Q)^T a``, an inertial vector seen in the body frame (eq. 3, ``b = R^T a``).
+    """``R(Q)^T a``, an inertial vector seen in the body frame (``vector``, ``b = R^T a``).
 
     Args:
         q: unit quaternions, shape (..., 4).
@@ -107,7 +107,7 @@ def rotate_inv(q: NDArray, a: NDArray) -> NDArray:
 
 @njit(inline="always")
 def rotate_inv_scalar(q0, q1, q2, q3, x0, x1, x2):
-    """:func:`rotate_inv` for one quaternion and one vector (the compiled stages' form, eq. 3)."""
+    """:func:`rotate_inv` for one quaternion and one vector (the compiled stages' form, ``vector``)."""
     d = q3 * q3 - (q0 * q0 + q1 * q1 + q2 * q2)
     vx = q0 * x0 + q1 * x1 + q2 * x2
     y0 = d * x0 + 2.0 * (vx * q0 - q3 * (q1 * x2 - q2 * x1))
@@ -208,7 +208,7 @@ def relative_angle(qa: NDArray, qb: NDArray) -> NDArray:
 
 
 def chi(q: NDArray, w: NDArray) -> NDArray:
-    """``chi(Q, W) = 2 (eta I - q^x) W q`` of Lemma 2 (eq. 12); zero iff ``Q = [0, +-1]`` or
+    """``chi(Q, W) = 2 (eta I - q^x) W q`` of Lemma 2 (``general_lem`` (11)); zero iff ``Q = [0, +-1]`` or
     ``Q = [u, 0]`` with ``u`` a unit eigenvector of ``W``.
 
     Args:

@@ -101,7 +101,8 @@ def test_actions_depend_only_on_observations():
 
 
 def _reference_per_agent(cfg: SyncConfig, gains: Gains, obs_row: np.ndarray, p: np.ndarray, dt: float):
-    """Eqs. (16)/(30), (17), (13) for ONE agent from its observation row, with explicit loops and SciPy.
+    """Eqs. (16)/(40), (17), (12) (``eq:distributed_torque2`` / ``lt``, ``eq:auxiliary``,
+    ``eq:auxiliary_system_agent``) for ONE agent from its observation row, with explicit loops and SciPy.
 
     Returns (torque (3,), P at t + dt (4,)).
     """

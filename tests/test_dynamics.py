@@ -1,4 +1,5 @@
-"""Rigid-body dynamics eqs. (1)-(2), the RK4 integrator's accuracy, and the batched Simulator's stepping.
+"""Rigid-body dynamics ``eq:followersa``-``eq:followersb``, the RK4 integrator's accuracy, and the batched
+Simulator's stepping.
 
 The measured numbers quoted in ``quatsync_env/dynamics.py`` come from the tests below (run with
 ``pytest -s tests/test_dynamics.py`` to print them); each asserted tolerance leaves a margin of
@@ -25,7 +26,8 @@ def _inertias(n: int, seed: int = 3) -> np.ndarray:
 
 
 def _rhs(inertia: np.ndarray, torque: np.ndarray):
-    """Eqs. (1)-(2) for solve_ivp, written independently of quatsync_env (np.cross, np.linalg.solve)."""
+    """Eqs. (2)-(3) (``eq:followersa``-``eq:followersb``) for solve_ivp, written independently of quatsync_env
+    (np.cross, np.linalg.solve)."""
     n = inertia.shape[0]
 
     def f(_t, y):
@@ -93,7 +95,7 @@ def test_substeps_are_rk4_steps_of_dt_over_substeps(rng):
 
 
 def test_isotropic_body_follows_the_exponential_map(rng):
-    """J = I: omega stays constant and Q(t) = Q(0) (x) exp_map(omega t / 2) exactly (eq. 1)."""
+    """J = I: omega stays constant and Q(t) = Q(0) (x) exp_map(omega t / 2) exactly (``eq:followersa``)."""
     j = np.tile(0.02 * np.eye(3), (5, 1, 1))
     q0, w0 = so3.random_quat(rng, 5), rng.uniform(-2, 2, (5, 3))
     qs_, ws = _simulate(q0, w0, np.zeros((5, 3)), j, 0.01, 300)

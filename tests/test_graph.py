@@ -1,4 +1,4 @@
-"""Communication graphs: validation, generators, incidence matrix (eq. 7) and neighbour slots."""
+"""Communication graphs: validation, generators, incidence matrix (``incidence1``) and neighbour slots."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""The compiled control laws (baselines.laws) against plain-numpy oracles of eqs. (13), (16), (17), (30).
+"""The compiled control laws (baselines.laws) against plain-numpy oracles of ``eq:auxiliary_system_agent``,
+``eq:distributed_torque2``, ``eq:auxiliary`` and ``lt``.
 
 The oracles below are the vectorised numpy implementation the controllers used before the laws were
 compiled, kept here verbatim in substance: the compiled loops must reproduce them to rounding (1e-12)
@@ -39,7 +40,8 @@ def _weighted_cross_sum(x, y, c):
 
 
 def _edge_and_leader(parts, gains):
-    """``k_Q sum_j sum_l c_rho_l (b_j^l x b_i^l)`` and ``k_1 flag sum_l c_d_l (b_d^l x b_i^l)`` (eqs. 16, 30)."""
+    """``k_Q sum_j sum_l c_rho_l (b_j^l x b_i^l)`` and ``k_1 flag sum_l c_d_l (b_d^l x b_i^l)``
+    (``eq:distributed_torque2``, ``lt``)."""
     edge = np.einsum(
         "...d,l,...dli->...i",
         parts["mask"],
@@ -55,14 +57,14 @@ def _edge_and_leader(parts, gains):
 
 
 def oracle_velocity_free(parts, aux_vectors, gains):
-    """Eqs. (16)/(30) and (17): torque and beta."""
+    """Eqs. (16)/(40) and (17): torque and beta."""
     edge, lead = _edge_and_leader(parts, gains)
     aux = _weighted_cross_sum(aux_vectors, parts["own"], gains.c_gamma)
     return edge + gains.k_p * aux + lead, -aux
 
 
 def oracle_velocity_free_step(parts, p, a, gains, dt):
-    """One control period: torque, beta and P(t + dt) by eq. (13) with beta held (exact flow)."""
+    """One control period: torque, beta and P(t + dt) by ``eq:auxiliary_system_agent`` with beta held (exact flow)."""
     torque, beta = oracle_velocity_free(parts, body_vectors(p, a), gains)
     return torque, beta, so3.quat_normalize(so3.quat_mul(p, so3.exp_map(0.5 * dt * beta)))
 

@@ -1,4 +1,4 @@
-"""Measurements eq. (3)-(4), measurement noise, the reward and its terms, and the episode metrics."""
+"""Measurements (``vector``, ``l2``), measurement noise, the reward and its terms, and the episode metrics."""
 
 from __future__ import annotations
 

@@ -282,7 +282,7 @@ def test_leader_block_only_on_agent_0(mode):
     parts = env.layout.decode(np.stack([obs[a] for a in env.possible_agents]))
     if mode == "leader_follower":
         assert parts["leader_flag"].tolist() == [1.0] + [0.0] * 9
-        b_d = np.einsum("ji,lj->li", rotmat(qd), env.config.ref_vectors)  # eq. (4)
+        b_d = np.einsum("ji,lj->li", rotmat(qd), env.config.ref_vectors)  # l2
         np.testing.assert_allclose(parts["reference"][0], b_d, atol=1e-6)
     else:
         np.testing.assert_array_equal(parts["leader_flag"], 0.0)

@@ -179,7 +179,7 @@ def test_random_quat_within_edge_cases():
 
 
 # --------------------------------------------------------------------------------------------
-# W, Lemma 1 (eq. 11), Lemma 2 (eq. 12), the reward identity
+# W, Lemma 1 (s0 (10)), Lemma 2 (general_lem (11)), the reward identity
 
 
 def _random_weights_and_vectors(rng, m):
@@ -217,7 +217,7 @@ def test_lemma1_eq11(rng, m):
 
 
 def test_lemma2_zeros_of_chi(rng):
-    """chi(Q, W) = 0 iff Q = [0, +-1] or Q = [u, 0] with u a unit eigenvector of W (eq. 12)."""
+    """chi(Q, W) = 0 iff Q = [0, +-1] or Q = [u, 0] with u a unit eigenvector of W (general_lem)."""
     a, c = _random_weights_and_vectors(rng, 3)
     w = so3.weight_matrix(a, c)
     evals, evecs = np.linalg.eigh(w)
@@ -242,7 +242,7 @@ def test_lemma2_zeros_of_chi(rng):
 
 @pytest.mark.parametrize("m", [2, 3])
 def test_reward_identity_and_sign_invariance(rng, m):
-    """sum_l c_l |b_i^l - b_j^l|^2 = 4 q~^T W q~ for Q~ = Q_j (x) Q_i^-1 (the eq. 22 terms)."""
+    """sum_l c_l |b_i^l - b_j^l|^2 = 4 q~^T W q~ for Q~ = Q_j (x) Q_i^-1 (the Lyap2 terms)."""
     a, c = _random_weights_and_vectors(rng, m)
     w = so3.weight_matrix(a, c)
     qi, qj = so3.random_quat(rng, 300), so3.random_quat(rng, 300)

@@ -1,6 +1,6 @@
 """Reproduce Section VII of the paper: both ten-agent scenarios under the velocity-free controller.
 
-Runs ``paper_leaderless`` (eqs. 13, 16, 17) and ``paper_leader_follower`` (eq. 30) through the
+Runs ``paper_leaderless`` (``eq:distributed_torque2``) and ``paper_leader_follower`` (``lt``) through the
 environment (the batched ``Simulator``, or the PettingZoo ``parallel_env`` with ``--frontend
 parallel_env``) with the controller in the loop at ``dt = 0.01 s``, and writes to a new run folder
 ``runs/<name>__<time>/``:
@@ -185,7 +185,7 @@ def plot_leader_follower(config: SyncConfig, run: dict[str, Any], path: Path) ->
         ax[1].plot(t, ref[:, i], color=colours[i], lw=1.2)
         ax[2].semilogy(t, np.maximum(ref[:, i], 1e-6), color=colours[i], lw=1.2)
     ax[0].set_ylabel(r"$\|\omega_i\|$ [rad/s]")
-    ax[0].set_title("Leader-follower velocity-free controller, eq. (30): Section VII, $Q_d$ = identity")
+    ax[0].set_title("Leader-follower velocity-free controller, eq. (40): Section VII, $Q_d$ = identity")
     ax[0].legend(ncol=5, fontsize=7, loc="upper right", title="agent (paper numbering)", title_fontsize=7)
     ax[1].set_ylabel("angle of $Q_d \\odot Q_i^{-1}$ [deg]")
     ax[2].set_ylabel("same, log scale [deg]")

@@ -2,7 +2,7 @@
 
 One module per study in :mod:`train.theory` (the paper's equations cited by their LaTeX labels):
 
-(a) :mod:`~train.theory.lyapunov`: eq. (22) ``Lyap2`` / eq. (35) ``elf_lyapunov`` and their rate
+(a) :mod:`~train.theory.lyapunov`: ``Lyap2`` (23) / ``elf_lyapunov`` and their rate
     ``-k_P |psi|^2`` (``v3`` / ``v4l``), in continuous time and along sampled trajectories.
 (b) :mod:`~train.theory.monte_carlo`: almost-global convergence (Theorem 1 ``leaderless_ss``, Theorem 2
     ``ittem3``) on random trees, paper gains; success also by the desired sets (omega -> 0, P~ -> identity).

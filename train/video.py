@@ -1,6 +1,6 @@
 """Side-by-side GIF of two policies on the same initial condition: ``python -m train.video --help``.
 
-Left: the paper's velocity-free controller (``baselines.VelocityFreeController``, eqs. 16/30).
+Left: the paper's velocity-free controller (``baselines.VelocityFreeController``, ``eq:distributed_torque2`` / ``lt``).
 Right: a policy trained by :mod:`train.ppo` or :mod:`train.sac` (``--policy RUN_FOLDER``, loaded with
 ``train.policy.LoadedPolicy``: frame stack, VecNormalize statistics) or, by default, zero torque.
 

@@ -1,7 +1,7 @@
-"""(a) The Lyapunov functions eq. (22) ``Lyap2`` (leaderless) and eq. (35) ``elf_lyapunov``
+"""(a) The Lyapunov functions ``Lyap2`` (23) (leaderless) and ``elf_lyapunov``
 (leader-follower), from the true state and the controller's ``P_i``.
 
-In continuous time their rate must equal ``-k_P |psi|^2`` (eqs. (25) ``v3`` and (37) ``v4l``): checked by a
+In continuous time their rate must equal ``-k_P |psi|^2`` (``v3`` (29) and ``v4l`` (47)): checked by a
 central difference along the closed-loop vector field at random states. Along sampled-data trajectories
 (torque and ``beta`` held over ``dt``) ``V`` must be non-increasing up to a discretisation error that
 shrinks with ``dt``: the largest one-step increase and the mismatch of the finite difference

@@ -7,7 +7,7 @@ synchronisation error settles below 1 deg by the rule of :mod:`train.evaluate`; 
 set** (``Gamma_Q`` / ``Gamma_d``: also ``omega -> 0`` and ``P~_i -> identity``) when in addition every
 ``P~_i`` settles below 1 deg and ``max |omega_i|`` below :data:`~train.theory.common.OMEGA_TOL`, by the same
 rule. Copies are batched per tree; a group stops early only once every copy's ``V`` is below a level that
-certifies (V being non-increasing, eq. (25) ``v3`` / (37) ``v4l``) that none of these can leave again.
+certifies (V being non-increasing, ``v3`` (29) / ``v4l`` (47)) that none of these can leave again.
 """
 
 from __future__ import annotations

@@ -13,8 +13,8 @@ from .common import MODES, fmt
 
 
 def print_a(r: dict[str, Any], log=print) -> None:
-    log("(a) Lyapunov functions eq. (22) Lyap2 / eq. (35) elf_lyapunov")
-    log("  continuous time, dV/dt (central difference) vs -k_P |psi|^2 (eq. (25) v3 / (37) v4l) at random states:")
+    log("(a) Lyapunov functions Lyap2 (23) / elf_lyapunov")
+    log("  continuous time, dV/dt (central difference) vs -k_P |psi|^2 (v3 (29) / v4l (47)) at random states:")
     for x in r["identity"]:
         log(
             f"    {x['mode']:<16} {x['n_states']} states: max |error| {x['max_abs_error']:.2e} W "
