@@ -7,8 +7,8 @@ import pytest
 
 from baselines import Gains
 from baselines import theory as th
-from quatsync_env import Simulator, graph, so3
-from quatsync_env.scenarios import make_scenario, paper_leaderless
+from quatsync_env import Simulator, SyncConfig, graph, so3
+from quatsync_env.scenarios import PAPER_INERTIA, make_scenario, paper_leaderless
 from train import verify_theory
 from train.theory import common, leader_far, monte_carlo, rings, stability_map
 
@@ -214,6 +214,60 @@ def test_monte_carlo_with_distinct_gains_reaches_the_desired_set():
         assert r["synchronised"] and r["desired_set"], r
         assert r["time_to_desired_set_s"] >= r["time_to_1deg_s"]
         assert r["final_max_aux_error_deg"] < 1.0 and r["final_max_omega"] < common.OMEGA_TOL
+
+
+# the 9-agent tree of (g) on which the distinct-gains leader-follower runs miss the desired set at dt = 0.01 s
+G_TREE = dict(n_agents=9, tree_seed=95870915)
+
+
+def _g_tree_config(dt: float = 0.01):
+    """The configuration :func:`monte_carlo.monte_carlo_group` builds for that tree."""
+    edges = graph.random_tree_edges(G_TREE["n_agents"], G_TREE["tree_seed"])
+    return SyncConfig(n_agents=9, mode="leader_follower", edges=edges, inertia=PAPER_INERTIA, dt=dt)
+
+
+def test_the_g_tree_sampled_loop_is_unstable_at_dt_001_and_stable_at_0002():
+    gains = common.DISTINCT_GAINS["leader_follower"]
+    cfg = _g_tree_config()
+    assert cfg.quat_d is None  # the linearisation at Q_d = identity
+    fine, coarse = (stability_map.sampled_loop_radius(cfg, gains, dt) for dt in (0.002, 0.01))
+    assert coarse == pytest.approx(1.0000055, abs=5e-7) and coarse > 1.0
+    assert fine == pytest.approx(0.9998862, abs=5e-7)
+    # the radius depends on where the loop synchronises (anisotropic inertia): at a run's own Q_d
+    qd = np.array([0.0, 0.0, np.sin(0.6), np.cos(0.6)])
+    moved = stability_map.sampled_loop_radius(cfg, gains, 0.01, qd)
+    assert moved == stability_map.sampled_loop_radius(cfg.replace(quat_d=qd), gains, 0.01)
+    assert abs(moved - coarse) > 1e-6
+    # leaderless: the same on the common attitude (identity by default)
+    ll = cfg.replace(mode="leaderless")
+    at_id = stability_map.sampled_loop_radius(ll, common.DISTINCT_GAINS["leaderless"], 0.01)
+    assert at_id == stability_map.sampled_loop_radius(ll, common.DISTINCT_GAINS["leaderless"], 0.01, so3.IDENTITY)
+    assert at_id < 1.0
+
+
+def test_monte_carlo_reports_the_sampled_loop_and_reruns_failed_groups():
+    gains = {m: common.DISTINCT_GAINS[m] for m in common.MODES}
+    quiet = lambda s: None  # noqa: E731
+    # 4 s is too short to settle: every group misses the desired set and runs again at dt = 0.005 s
+    mc = monte_carlo.monte_carlo(2, 2, 4.0, 0.5, seed=3, sizes=(3,), log=quiet, gains=gains, rerun_dt=0.005)
+    assert mc["summary"]["dt_s"] == 0.01
+    assert len(mc["reruns"]) == 2 and {r["mode"] for r in mc["reruns"]} == set(common.MODES)
+    for rec in mc["records"]:
+        assert rec["dt_s"] == 0.01 and 0.9 < rec["sampled_loop_spectral_radius"] < 1.0
+    for r in mc["reruns"]:
+        assert r["before"]["dt_s"] == 0.01 and r["after"]["dt_s"] == 0.005 and r["after"]["n"] == 2
+        assert all(x["dt_s"] == 0.005 for x in r["records_after"])
+        # the same tree and initial conditions at the finer period: the same initial errors
+        before = [x for x in mc["records"] if x["mode"] == r["mode"]]
+        assert [x["initial_max_edge_angle_deg"] for x in r["records_after"]] == [
+            x["initial_max_edge_angle_deg"] for x in before
+        ]
+        lo, hi = r["after"]["sampled_loop_spectral_radius_range"]
+        assert lo <= hi < 1.0
+    lf = mc["summary"]["modes"]["leader_follower"]
+    assert lf["desired_set_if_sampled_loop_stable"] == [0, 2] and lf["desired_set_if_sampled_loop_unstable"] == [0, 0]
+    # without rerun_dt nothing runs again
+    assert monte_carlo.monte_carlo(1, 1, 2.0, 0.5, seed=3, sizes=(3,), log=quiet, modes=("leaderless",))["reruns"] == []
 
 
 def test_cli_runs_the_new_studies(tmp_path):

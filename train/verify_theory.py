@@ -14,7 +14,9 @@ One module per study in :mod:`train.theory` (the paper's equations cited by thei
 (f) :mod:`~train.theory.stability_map`: the linearised sampled, delayed loop's spectral radius over dt x
     neighbour delay, against the simulated outcome.
 (g) :mod:`~train.theory.leader_far`: the leader-follower reproduction with ``Q_d`` far from ``P_i(0)``, and the
-    Monte Carlo of (b) with gains whose ``W`` have distinct eigenvalues (half as many initial conditions).
+    Monte Carlo of (b) with gains whose ``W`` have distinct eigenvalues (half as many initial conditions); the
+    groups with a run that missed the desired set run again at dt = ``RERUN_DT``. Every Monte Carlo run is
+    reported beside its sampled loop's spectral radius at its own dt.
 
 Every settling time and success is the rule of :mod:`train.evaluate` (strictly below a threshold from some
 sample to the end).
@@ -40,6 +42,8 @@ from train.theory.margin import dt_sweep  # noqa: F401
 from train.theory.monte_carlo import monte_carlo
 
 STUDIES = ("a", "b", "c", "d", "e", "f", "g")
+RERUN_DT = 0.002
+"""(g): the period [s] at which the distinct-gains groups with a run that missed the desired set run again."""
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -66,8 +70,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     results: dict[str, Any] = {"quick": args.quick, "seconds_per_study": {}}
     private: dict[str, Any] = {}
 
-    def mc(gains=None, n: int = mc_n) -> dict[str, Any]:
-        return monte_carlo(max(n, 1), 8 if args.quick else 10, args.mc_horizon, args.mc_rate, args.seed, gains=gains)
+    def mc(gains=None, n: int = mc_n, rerun_dt: float | None = None) -> dict[str, Any]:
+        return monte_carlo(
+            max(n, 1), 8 if args.quick else 10, args.mc_horizon, args.mc_rate, args.seed, gains=gains, rerun_dt=rerun_dt
+        )
 
     for s in STUDIES:
         if s not in only:
@@ -97,7 +103,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         elif s == "g":
             results["g"] = {
                 "far_reference": leader_far.far_reference(seconds=120.0 if args.quick else 300.0),
-                "monte_carlo_distinct": mc(DISTINCT_GAINS, mc_n // 2),
+                "monte_carlo_distinct": mc(DISTINCT_GAINS, mc_n // 2, rerun_dt=RERUN_DT),
             }
             report.print_g(results["g"])
         results["seconds_per_study"][s] = round(time.time() - t0, 1)

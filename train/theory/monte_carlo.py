@@ -8,6 +8,13 @@ set** (``Gamma_Q`` / ``Gamma_d``: also ``omega -> 0`` and ``P~_i -> identity``) 
 ``P~_i`` settles below 1 deg and ``max |omega_i|`` below :data:`~train.theory.common.OMEGA_TOL`, by the same
 rule. Copies are batched per tree; a group stops early only once every copy's ``V`` is below a level that
 certifies (V being non-increasing, ``v3`` (29) / ``v4l`` (47)) that none of these can leave again.
+
+The theorems are in continuous time; the env holds the torque and ``beta`` over each period ``dt``. Beside
+each run's outcome the study records the spectral radius of the loop it ran, linearised at its desired
+equilibrium and sampled at its ``dt`` (:func:`train.theory.stability_map.sampled_loop_radius`: at its ``Q_d``
+in leader-follower mode, at the attitude agent 0 ends at leaderless). Above 1 the desired set is unstable
+for the sampled loop whatever the theorem says. With ``rerun_dt``, every group with a run that missed the
+desired set is run again at that smaller period (same tree, same initial conditions).
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ from quatsync_env.scenarios import PAPER_INERTIA
 from train import evaluate
 
 from .common import MODES, OMEGA_TOL, aux_error_deg, controller, desired_set_times, substeps
+from .stability_map import sampled_loop_radius
 
 
 def certificate(config: SyncConfig, gains: Gains, angle_deg: float = 1.0) -> float:
@@ -101,6 +109,8 @@ def monte_carlo_group(
     n_t = k + 2
     times = desired_set_times(error[:, :n_t], aux[:, :n_t], wmax[:, :n_t], dt * np.arange(n_t))
     e_idx = edges_arr(edges)
+    # where each run's desired equilibrium is: its Q_d, or (leaderless) the attitude agent 0 ends at
+    at = qd0 if cfg.leader_follower else sim.quat[:, 0]
     out = []
     for e in range(n_ics):
         synced = bool(np.isfinite(times["sync"][e]))
@@ -123,6 +133,8 @@ def monte_carlo_group(
             ),
             "V0": float(v0[e]),
             "saturation_count": int(ctrl.saturation_counts[e]),
+            "dt_s": dt,
+            "sampled_loop_spectral_radius": sampled_loop_radius(cfg, gains, dt, at[e]),
         }
         if cfg.leader_follower:
             rec["final_leader_angle_deg"] = float(info["leader_angle_deg"][e])
@@ -139,6 +151,17 @@ def _percentiles(x: list[float]) -> dict[str, float | None]:
     }
 
 
+def _group_summary(recs: list[dict[str, Any]]) -> dict[str, Any]:
+    rho = [r["sampled_loop_spectral_radius"] for r in recs]
+    return {
+        "n": len(recs),
+        "n_synchronised": int(sum(r["synchronised"] for r in recs)),
+        "n_desired_set": int(sum(r["desired_set"] for r in recs)),
+        "sampled_loop_spectral_radius_range": [min(rho), max(rho)],
+        "n_sampled_loop_unstable": int(sum(x >= 1.0 for x in rho)),
+    }
+
+
 def monte_carlo(
     n_per_mode: int,
     group_size: int,
@@ -149,33 +172,59 @@ def monte_carlo(
     log=print,
     sizes: tuple[int, ...] = tuple(range(3, 11)),
     gains: dict[str, Gains] | None = None,
+    dt: float = 0.01,
+    rerun_dt: float | None = None,
 ) -> dict[str, Any]:
     """``n_per_mode`` initial conditions per mode in groups of ``group_size``, one random tree per group;
     the groups' numbers of agents cycle through ``sizes`` (default 3..10). ``gains``: per mode (default the
-    paper's)."""
+    paper's). ``rerun_dt``: run every group with a run that missed the desired set again at this period
+    (``reruns`` in the result: the group before and after, each with its sampled loop's spectral radii)."""
     rng = np.random.default_rng(seed)
     records: list[dict[str, Any]] = []
+    reruns: list[dict[str, Any]] = []
     for mode in modes:
         g_mode = None if gains is None else gains[mode]
         left, g = n_per_mode, 0
         while left > 0:
             b = min(group_size, left)
             n = int(sizes[g % len(sizes)])  # every tree size in turn; the tree itself is random
+            tree_seed, ic_seed = int(rng.integers(1 << 30)), int(rng.integers(1 << 30))
             t0 = time.time()
-            recs = monte_carlo_group(
-                mode, n, int(rng.integers(1 << 30)), b, int(rng.integers(1 << 30)), horizon, max_rate, gains=g_mode
-            )
+            recs = monte_carlo_group(mode, n, tree_seed, b, ic_seed, horizon, max_rate, dt=dt, gains=g_mode)
             records += recs
             ok = sum(r["synchronised"] for r in recs)
+            rho = [r["sampled_loop_spectral_radius"] for r in recs]
             log(
-                f"  MC {mode:<15} group {g:>2}: N = {n:>2}, {ok}/{b} synchronised, ran {recs[0]['simulated_s']:.0f} s "
-                f"({time.time() - t0:.1f} s wall)"
+                f"  MC {mode:<15} group {g:>2}: N = {n:>2}, {ok}/{b} synchronised, ran {recs[0]['simulated_s']:.0f} s, "
+                f"sampled loop radius {min(rho):.7f}-{max(rho):.7f} ({time.time() - t0:.1f} s wall)"
             )
+            if rerun_dt is not None and not all(r["desired_set"] for r in recs):
+                t0 = time.time()
+                again = monte_carlo_group(mode, n, tree_seed, b, ic_seed, horizon, max_rate, dt=rerun_dt, gains=g_mode)
+                reruns.append(
+                    {
+                        "mode": mode,
+                        "n_agents": n,
+                        "tree_seed": tree_seed,
+                        "ic_seed": ic_seed,
+                        "before": {"dt_s": dt, **_group_summary(recs)},
+                        "after": {"dt_s": rerun_dt, **_group_summary(again)},
+                        "records_after": again,
+                    }
+                )
+                s = reruns[-1]["after"]
+                log(
+                    f"    again at dt = {rerun_dt:g} s: {s['n_desired_set']}/{b} reach the desired set, sampled loop "
+                    f"radius {s['sampled_loop_spectral_radius_range'][0]:.7f}-"
+                    f"{s['sampled_loop_spectral_radius_range'][1]:.7f} ({time.time() - t0:.1f} s wall)"
+                )
             left -= b
             g += 1
-    summary: dict[str, Any] = {"horizon_s": horizon, "max_rate_rad_s": max_rate, "dt_s": 0.01, "modes": {}}
+    summary: dict[str, Any] = {"horizon_s": horizon, "max_rate_rad_s": max_rate, "dt_s": dt, "modes": {}}
     for mode in modes:
         rs = [r for r in records if r["mode"] == mode]
+        stable = [r for r in rs if r["sampled_loop_spectral_radius"] < 1.0]
+        unstable = [r for r in rs if r["sampled_loop_spectral_radius"] >= 1.0]
         summary["modes"][mode] = {
             "gains": (Gains.paper(mode) if gains is None else gains[mode]).to_dict(),
             "n": len(rs),
@@ -190,5 +239,9 @@ def monte_carlo(
                 str(n): float(np.median([r["time_to_1deg_s"] for r in rs if r["n_agents"] == n and r["synchronised"]]))
                 for n in sorted({r["n_agents"] for r in rs if r["synchronised"]})
             },
+            # the outcome beside the sampled loop's stability: [runs reaching the desired set, runs]
+            "desired_set_if_sampled_loop_stable": [int(sum(r["desired_set"] for r in stable)), len(stable)],
+            "desired_set_if_sampled_loop_unstable": [int(sum(r["desired_set"] for r in unstable)), len(unstable)],
+            "sampled_loop_spectral_radius_max": float(max(r["sampled_loop_spectral_radius"] for r in rs)),
         }
-    return {"summary": summary, "records": records}
+    return {"summary": summary, "records": records, "reruns": reruns}

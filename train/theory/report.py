@@ -46,6 +46,21 @@ def print_mc(mc: dict[str, Any], log=print) -> None:
         )
         by_n = ", ".join(f"{n}: {v:.0f}" for n, v in s["median_time_to_1deg_by_n_agents_s"].items())
         log(f"    median t(1 deg) [s] by number of agents: {by_n}")
+        (ks, ns), (ku, nu) = s["desired_set_if_sampled_loop_stable"], s["desired_set_if_sampled_loop_unstable"]
+        log(
+            f"    sampled loop at dt = {mc['summary']['dt_s']:g} s, linearised at each run's desired equilibrium: "
+            f"spectral radius < 1 on {ns} runs ({ks} reach the desired set), >= 1 on {nu} ({ku} reach it); "
+            f"largest radius {s['sampled_loop_spectral_radius_max']:.7f}"
+        )
+    for r in mc.get("reruns", []):
+        b, a = r["before"], r["after"]
+        log(
+            f"  {r['mode']} tree of {r['n_agents']} agents (tree_seed {r['tree_seed']}): at dt = {b['dt_s']:g} s "
+            f"{b['n_desired_set']}/{b['n']} reach the desired set (sampled loop radius "
+            f"{b['sampled_loop_spectral_radius_range'][0]:.7f}-{b['sampled_loop_spectral_radius_range'][1]:.7f}); "
+            f"at dt = {a['dt_s']:g} s {a['n_desired_set']}/{a['n']} (radius "
+            f"{a['sampled_loop_spectral_radius_range'][0]:.7f}-{a['sampled_loop_spectral_radius_range'][1]:.7f})"
+        )
 
 
 def print_c(r: dict[str, Any], log=print) -> None:

@@ -43,11 +43,15 @@ from train import evaluate
 from .common import MODES, aux_error_deg, controller, paper_on_graph, substeps
 
 
-def input_gains(config: SyncConfig, gains: Gains, eps: float = 1e-6) -> tuple[NDArray, NDArray, NDArray]:
+def input_gains(
+    config: SyncConfig, gains: Gains, eps: float = 1e-6, base_quat: NDArray | None = None
+) -> tuple[NDArray, NDArray, NDArray]:
     """``(K_q, K_p, K_nbr)``, each (6N, 3N): the derivatives of ``(tau, beta)`` (stacked per agent) at
     synchronisation with respect to the own ``theta_Q``, to ``theta_P``, and to the ``theta_Q`` seen in the
-    neighbour slots (central differences of step ``eps``)."""
-    eq = th.undesired_equilibrium(config, gains, "desired")
+    neighbour slots (central differences of step ``eps``). Synchronisation is at ``config.quat_d``
+    (leader-follower; identity when None) or at the common attitude ``base_quat`` (leaderless; default
+    identity): with an anisotropic inertia the loop depends on where it synchronises."""
+    eq = th.undesired_equilibrium(config, gains, "desired", base_quat=base_quat)
     n = config.n_agents
     probes = eps * np.concatenate((np.eye(3 * n), -np.eye(3 * n))).reshape(-1, n, 3)  # (6N, N, 3)
     moved = so3.quat_mul(eq.quat, so3.exp_map(0.5 * probes))
@@ -141,6 +145,18 @@ def scenario(mode: str, dt: float = 0.01, edges=None) -> SyncConfig:
         return make_scenario(f"paper_{mode}", dt=dt, substeps=substeps(dt))
     n_agents = 1 + max(max(e) for e in edges)
     return paper_on_graph(mode, n_agents, edges, dt=dt, substeps=substeps(dt))
+
+
+def sampled_loop_radius(config: SyncConfig, gains: Gains, dt: float, at_quat: NDArray | None = None) -> float:
+    """Spectral radius of the linearised sampled loop without delay (:func:`sampled_delay_matrix`) at period
+    ``dt``, synchronised at ``at_quat`` (4,): ``Q_d`` in leader-follower mode (default ``config.quat_d``), the
+    common attitude leaderless (default identity). Below 1: locally asymptotically stable."""
+    if config.leader_follower:
+        cfg = config if at_quat is None else config.replace(quat_d=np.asarray(at_quat, dtype=float))
+        kg = input_gains(cfg, gains)
+    else:
+        cfg, kg = config, input_gains(config, gains, base_quat=at_quat)
+    return spectral_radius(*sampled_delay_matrix(cfg, gains, dt, 0, kg))
 
 
 def predicted_map(mode: str, dts: list[float], delays: list[int], edges=None) -> NDArray:
