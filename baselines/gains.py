@@ -1,6 +1,6 @@
-"""Gains of the velocity-free controllers, eqs. (16), (17) and (30), with the Section VII values.
+"""Gains of the velocity-free controllers (``eq:distributed_torque2``, ``eq:auxiliary``, ``lt``: eqs. 16, 17, 40).
 
-The numbers themselves are plain data in :mod:`quatsync_env.scenarios` (``PAPER_GAINS``, and
+The Section VII values. The numbers themselves are plain data in :mod:`quatsync_env.scenarios` (``PAPER_GAINS``, and
 ``reference_controller(name)`` for the gains and ``P_i(0)`` a named scenario comes with), beside the
 rest of Section VII; this module turns them into validated :class:`Gains` (:meth:`Gains.paper`,
 :meth:`Gains.for_scenario`). ``quatsync_env`` never imports ``baselines``.
@@ -52,7 +52,7 @@ class Gains:
         k_p: ``k_P > 0``, weight of the auxiliary term ``sum_l c_gamma_l (b~_i^l x b_i^l)``.
         c_rho: per-vector weights ``c_rho_l > 0`` of the edge terms, length m.
         c_gamma: per-vector weights ``c_gamma_l > 0`` of the auxiliary term and of ``beta_i`` (eq. 17).
-        k_1: ``k_1 > 0``, the leader's reference-term gain (eq. 30); ``None`` in leaderless mode.
+        k_1: ``k_1 > 0``, the leader's reference-term gain (``lt``, eq. 40); ``None`` in leaderless mode.
         c_d: per-vector weights ``c_d_l > 0`` of the leader's reference term; ``None`` in leaderless mode.
     """
 
@@ -166,7 +166,7 @@ class Gains:
             raise ValueError(f"ref_vectors must have shape (m, 3) with m >= 2 (Assumption 1), got {a.shape}")
         m = a.shape[0]
         if mode == "leader_follower" and self.k_1 is None:
-            raise ValueError("leader_follower mode needs the gains k_1 and c_d (eq. 30), got None")
+            raise ValueError("leader_follower mode needs the gains k_1 and c_d (eq. 40), got None")
         for name in ("c_rho", "c_gamma", "c_d"):
             v = getattr(self, name)
             if v is not None and len(v) != m:

@@ -41,7 +41,7 @@ class Law:
 
 
 LAWS: dict[str, Law] = {
-    "paper": Law("paper", "velocity-free, paper (eqs. 16/30)", ("k_q", "k_p")),
+    "paper": Law("paper", "velocity-free, paper (eqs. 16/40)", ("k_q", "k_p")),
     "diff_raw": Law("diff_raw", "velocity-free by differentiation (raw)", ("k_q", "k_w")),
     "diff_lp": Law("diff_lp", "velocity-free by differentiation (low-pass)", ("k_q", "k_w", "filter_time")),
     "rate_ref": Law("rate_ref", "rate feedback (REFERENCE: measures omega)", ("k_q", "k_w"), measures_omega=True),

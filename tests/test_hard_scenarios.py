@@ -34,7 +34,7 @@ def test_each_hard_scenario_changes_the_default_as_documented() -> None:
 def test_summary_table_has_a_row_per_scenario_and_a_column_per_policy() -> None:
     from train.hard_scenarios import summary
 
-    law = "velocity-free, paper (eqs. 16/30)"
+    law = "velocity-free, paper (eqs. 16/40)"
 
     def row(policy, s1, s01, t1, steady):
         return {

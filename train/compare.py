@@ -2,7 +2,7 @@
 
 Policies, on every scenario compared (each row is labelled):
 
-- the paper's velocity-free law (eqs. 16/30, ``baselines.VelocityFreeController``);
+- the paper's velocity-free law (eqs. 16/40, ``baselines.VelocityFreeController``);
 - velocity-free by differentiation, raw and low-pass (``baselines.DifferentiatedRateController``): rate
   feedback with the rate estimated from the frame difference of the agent's own measurements;
 - learned policies: run folders of :mod:`train.ppo` / :mod:`train.sac` (``--models``). Runs that differ
@@ -48,7 +48,7 @@ from .compare_report import (
     write_outputs,
 )
 
-BASELINE = "velocity-free, paper (eqs. 16/30)"
+BASELINE = "velocity-free, paper (eqs. 16/40)"
 DIFF_RAW = "velocity-free by differentiation (raw)"
 DIFF_LP = "velocity-free by differentiation (low-pass)"
 ZERO = "zero torque (floor)"

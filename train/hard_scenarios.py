@@ -2,7 +2,7 @@
 
 Runs :mod:`train.compare` on every scenario of :data:`quatsync_env.hard_scenarios.HARD_SCENARIOS`
 (plus ``default`` as the reference point) with the same held-out initial conditions, the same
-evaluation convention and the same rivals (the paper's law eqs. (13), (16), (17), (30), the
+evaluation convention and the same rivals (the paper's law, eqs. (12), (16), (17), (40), the
 differentiated laws, zero torque and the rate-feedback reference that observes omega). With
 ``--models RUN ...`` each trained run is compared on its own training scenario beside them (those
 scenarios are not run a second time without it). Writes the compare results folder(s) and
