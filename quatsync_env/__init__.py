@@ -43,10 +43,11 @@ def parallel_env(
 
 
 def env(config: SyncConfig | None = None, render_mode: str | None = None, **overrides: Any):
-    """The AEC form of :func:`parallel_env` (``pettingzoo.utils.parallel_to_aec``)."""
-    from pettingzoo.utils.conversions import parallel_to_aec
+    """The AEC form of :func:`parallel_env` (``pettingzoo.utils.parallel_to_aec``, each action checked when
+    it is given: :mod:`quatsync_env.aec_env`)."""
+    from .aec_env import aec_env
 
-    return parallel_to_aec(parallel_env(config=config, render_mode=render_mode, **overrides))
+    return aec_env(parallel_env(config=config, render_mode=render_mode, **overrides))
 
 
 raw_env = env

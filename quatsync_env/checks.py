@@ -110,3 +110,32 @@ def check_omega(name: str, value: Any, n_agents: int, max_rate: float) -> NDArra
         i = int(np.argmax(rates))
         raise ValueError(f"{name}: |omega| of agent {i} is {rates[i]:.6g} rad/s, above max_rate = {max_rate:g}")
     return arr
+
+
+def check_action(
+    name: str,
+    value: Any,
+    shape: tuple[int, ...],
+    where: Any = None,
+    finite: bool = True,
+) -> NDArray:
+    """An action ``value`` as a float64 array of exactly ``shape`` (the one check of every front end).
+
+    Real numbers only (:func:`as_real_array`: bool, string, complex, datetime and object values are
+    refused, never coerced); the shape must match exactly (a transposed array of the same size is
+    refused, not reshaped); with ``finite`` every entry must be finite. ``where(index)`` gives the words
+    after ``name`` that locate the first non-finite entry from its index without the last axis (such as
+    ``" for agent_2"``); by default its index. Raises ``ValueError`` naming ``name``.
+    """
+    a = as_real_array(name, value)
+    shape = tuple(shape)
+    if a.shape != shape:
+        hint = " (transposed?)" if a.ndim == 2 and a.shape == shape[::-1] else ""
+        raise ValueError(f"{name} must have shape {shape}, got {a.shape}{hint}")
+    if finite:
+        ok = np.isfinite(a)
+        if not ok.all():
+            row = tuple(int(i) for i in np.argwhere(~ok)[0][:-1])
+            loc = where(row) if where is not None else (f" at index {row}" if row else "")
+            raise ValueError(f"{name}{loc} is not finite: {a[row].tolist()}")
+    return a

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from . import _jit, pipeline, so3
 from .channel import Channel
-from .checks import as_real_array, check_omega, check_quaternions
+from .checks import as_real_array, check_action, check_omega, check_quaternions
 from .config import SyncConfig
 from .layout import ObsLayout
 from .measurements import body_vectors
@@ -405,16 +405,12 @@ class Simulator:
 
     def check_action(self, action: Any) -> NDArray:
         """Validate a (B, N, 3) action array: shape, real numbers, finite (naming the bad agent)."""
-        a = as_real_array("action", action)
-        expected = (self.n_envs, self.n_agents, 3)
-        if a.shape != expected:
-            raise ValueError(f"action must have shape {expected}, got {a.shape}")
-        finite = np.isfinite(a)
-        if not finite.all():
-            b, i, _ = np.argwhere(~finite)[0]
-            where = f"{agent_name(int(i))}" + (f" of environment copy {b}" if self.n_envs > 1 else "")
-            raise ValueError(f"action for {where} is not finite: {a[b, i].tolist()}")
-        return a
+        multi = self.n_envs > 1
+
+        def where(bi: tuple[int, ...]) -> str:
+            return f" for {agent_name(bi[1])}" + (f" of environment copy {bi[0]}" if multi else "")
+
+        return check_action("action", action, (self.n_envs, self.n_agents, 3), where)
 
     # ----------------------------------------------------------------------------------------
     def measurements(self, env_indices: NDArray | None = None) -> NDArray:

@@ -33,7 +33,7 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from .checks import as_real_array
+from .checks import check_action
 from .config import SyncConfig
 from .core import TERMINATION_REASON, ResetNeededError, check_seed
 from .front_end import RENDER_MODES, SimFrontEnd
@@ -72,10 +72,8 @@ class QuatSyncEnv(SimFrontEnd, gymnasium.Env):
             raise ResetNeededError("step() called before reset()")
         if self._done:
             raise ResetNeededError("step() called after the episode ended (terminated or truncated); call reset()")
-        a = as_real_array("action", action)
         n = self.config.n_agents
-        if a.shape != (3 * n,):
-            raise ValueError(f"action must have shape ({3 * n},), got {a.shape}")
+        a = check_action("action", action, (3 * n,), finite=False)  # the simulator names a non-finite agent
         obs, reward, truncated, info = self.sim.step(a.reshape(1, n, 3))
         out_info: dict[str, Any] = {}
         for k, v in info.items():

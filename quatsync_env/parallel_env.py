@@ -61,7 +61,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pettingzoo import ParallelEnv
 
-from .checks import as_real_array
+from .checks import check_action
 from .config import SyncConfig
 from .core import TERMINATION_REASON, ResetNeededError, Simulator, agent_name
 from .front_end import RENDER_MODES, SimFrontEnd, state_space_for
@@ -198,12 +198,7 @@ class QuatSyncParallelEnv(SimFrontEnd, ParallelEnv):
                 return arr.astype(np.float64)[None]
         out = np.zeros((1, self.config.n_agents, 3))
         for a, act in actions.items():
-            arr = as_real_array(f"action for {a}", act)
-            if arr.shape != (3,):
-                raise ValueError(f"action for {a} must have shape (3,), got {arr.shape}")
-            if not np.all(np.isfinite(arr)):
-                raise ValueError(f"action for {a} is not finite: {arr.tolist()}")
-            out[0, self._index[a]] = arr
+            out[0, self._index[a]] = check_action(f"action for {a}", act, (3,))
         return out
 
     def _obs_dict(self, obs: NDArray) -> dict[str, NDArray]:

@@ -35,6 +35,7 @@ from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
 from . import pipeline
+from .checks import check_action
 from .config import SyncConfig
 from .core import TERMINATION_REASON, ResetNeededError
 from .front_end import check_state_dtype, global_state
@@ -215,13 +216,10 @@ class QuatSyncVectorEnv(VectorEnv):
         if not self._has_reset:
             raise ResetNeededError("step() called before reset()")
         n = self.n_agents
-        try:
-            a = np.asarray(actions, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"actions must be numeric, got {type(actions).__name__}") from None
-        if a.shape != (self.num_envs, 3 * n):
-            raise ValueError(f"actions must have shape ({self.num_envs}, {3 * n}), got {a.shape}")
-        a = a.reshape(self.num_envs, n, 3)
+        # validated before anything changes, on every step (also one that only resets copies), so a
+        # refused action leaves the pending resets as they were
+        a = check_action("actions", actions, (self.num_envs, 3 * n), finite=False)
+        a = self.sim.check_action(a.reshape(self.num_envs, n, 3))  # finite, naming the agent and copy
         if self._any_pending:
             return self._step_with_resets(a)
         obs, reward, truncated, info = self.sim.step(a)
@@ -255,14 +253,18 @@ class QuatSyncVectorEnv(VectorEnv):
                 f"copies {np.flatnonzero(pending).tolist()} ended; with autoreset_mode DISABLED call "
                 "reset(options={'reset_mask': ...}) first"
             )
-        self._needs_reset = np.zeros(self.num_envs, dtype=bool)
-        self._any_pending = False
         if pending.all():  # the usual case: all copies share the horizon, so they end together
+            obs = self.sim.reset()
+            self._needs_reset = np.zeros(self.num_envs, dtype=bool)
+            self._any_pending = False
             zeros = np.zeros(self.num_envs, dtype=bool)
-            return self._flat(self.sim.reset()), np.zeros(self.num_envs), zeros, zeros.copy(), {}
+            return self._flat(obs), np.zeros(self.num_envs), zeros, zeros.copy(), {}
         idx = np.flatnonzero(pending)
         rng_states = [self.sim.rngs[b].bit_generator.state for b in idx]  # step draws measurement noise
         obs, reward, truncated, info = self.sim.step(a)
+        # the pending resets are dropped only once the step went through (a refused action keeps them)
+        self._needs_reset = np.zeros(self.num_envs, dtype=bool)
+        self._any_pending = False
         rewards, infos = self._infos(info, reward)
         terminated, truncated = self._ends(truncated, infos)
         for b, st in zip(idx, rng_states, strict=True):  # so the reset draws as if never stepped

@@ -441,3 +441,25 @@ def test_aec_env_names_the_agent_with_a_bad_action():
     with pytest.raises(ValueError, match="action for agent_2 is not finite"):
         env.step(np.array([np.nan, 0, 0], dtype=np.float32))
     np.testing.assert_array_equal(env.state().shape, (21,))
+
+
+@pytest.mark.parametrize("agent", [0, 1, 2])
+def test_aec_env_goes_on_after_a_refused_action(agent):
+    """A refused action (of any agent of the cycle, the first included) is not stored: the same agent
+    acts again, and the corrected cycle steps the simulator once."""
+    env = qs.env(n_agents=3, graph="path")
+    env.reset(seed=0)
+    for _ in range(agent):
+        env.step(np.full(3, 0.5, dtype=np.float32))
+    for bad, match in ((np.array([1 + 1j, 0, 0]), "must be numeric"), (np.zeros((3, 1)), "must have shape")):
+        with pytest.raises(ValueError, match=f"action for agent_{agent} {match}"):
+            env.step(bad)
+        assert env.agent_selection == f"agent_{agent}"
+    for _ in range(3 - agent):
+        env.step(np.full(3, 0.5, dtype=np.float32))
+    sim = env.unwrapped.sim
+    assert sim.steps[0] == 1 and env.agent_selection == "agent_0"
+    ref = qs.parallel_env(n_agents=3, graph="path")
+    ref.reset(seed=0)
+    ref.step({a: np.full(3, 0.5) for a in ref.agents})
+    np.testing.assert_array_equal(sim.quat, ref.sim.quat)

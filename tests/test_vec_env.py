@@ -251,3 +251,52 @@ def test_infos_written_by_a_consumer_do_not_leak_into_later_steps():
     assert dones.all() and all(info["TimeLimit.truncated"] for info in infos3)
     _, _, _, infos4 = venv.step(zero)
     assert all(info == {} for info in infos4)
+
+
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        (lambda n: np.zeros((3, n)), r"actions must have shape \(12, 3\), got \(3, 12\) \(transposed\?\)"),
+        (lambda n: np.zeros(3 * n), r"actions must have shape \(12, 3\), got \(36,\)"),
+        (lambda n: np.ones((n, 3), dtype=bool), "actions must be numeric"),
+        (lambda n: np.full((n, 3), 0.5 + 0.5j), "actions must be numeric"),
+        (lambda n: np.full((n, 3), "0.5"), "actions must be numeric"),
+        (lambda n: np.full((n, 3), np.nan), "action for agent_0 of environment copy 0 is not finite"),
+    ],
+)
+def test_sb3_adapter_refuses_transposed_and_non_real_actions(bad, match):
+    venv = make_vec_env(small_config(), n_copies=3, seed=0)
+    venv.reset()
+    venv.step_async(bad(venv.num_envs))
+    with pytest.raises(ValueError, match=match):
+        venv.step_wait()
+    assert venv.sim.steps.tolist() == [0, 0, 0]
+    with pytest.raises(RuntimeError, match="without step_async"):
+        venv.step_wait()  # the refused action is not kept
+
+    class ZeroBase:
+        def act_batch(self, obs):
+            return np.zeros(obs.shape[:-1] + (3,))
+
+        def reset(self, idx=None):
+            pass
+
+    from train.vec_env import VecResidual
+
+    res = VecResidual(venv, ZeroBase())
+    res.reset()
+    with pytest.raises(ValueError, match=match.replace("action for agent_0", "action for agent_.")):
+        res.step(bad(venv.num_envs))
+
+
+def test_sb3_adapter_refuses_rewards_beyond_float32():
+    """SB3 keeps rewards as float32: a reward weight that makes a reward overflow it is an error naming the
+    weights, not a reward of -inf."""
+    venv = make_vec_env(small_config(w_attitude=1e42), n_copies=1, seed=0)
+    venv.reset()
+    with pytest.raises(ValueError, match=r"beyond float32 range.*w_attitude=1e\+42"):
+        venv.step(np.zeros((venv.num_envs, 3), dtype=np.float32))
+    ok = make_vec_env(small_config(w_attitude=1e30), n_copies=1, seed=0)
+    ok.reset()
+    _, rew, _, _ = ok.step(np.zeros((ok.num_envs, 3), dtype=np.float32))
+    assert np.isfinite(rew).all() and rew.min() < -1e20

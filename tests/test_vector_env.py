@@ -166,3 +166,48 @@ def test_vector_env_terminations_equal_gymnasium_sync_vector_env(autoreset):
     assert n_trunc.tolist() == [0, 0, 1] and out_n[3][2]
     sync.close()
     native.close()
+
+
+NON_REAL_ACTIONS = {
+    "bool": np.ones((2, 6), dtype=bool),
+    "string": np.full((2, 6), "0.5"),
+    "complex": np.full((2, 6), 0.5 + 0.5j),
+    "datetime": np.full((2, 6), np.datetime64("2020-01-01")),
+    "object": np.full((2, 6), 0.5, dtype=object),
+    "list with a bool": [[0.5, True, 0.0, 0.0, 0.0, 0.0], [0.0] * 6],
+    "transposed": np.zeros((6, 2)),
+    "nan": np.array([[0.0] * 6, [0.0, 0.0, 0.0, np.nan, 0.0, 0.0]]),
+}
+
+
+@pytest.mark.parametrize("kind", list(NON_REAL_ACTIONS))
+def test_vector_env_refuses_non_real_actions_on_every_step(kind):
+    """bool, string, complex, datetime and object actions are refused by name (never coerced, the imaginary
+    part never dropped), on an ordinary step and on one that only resets the copies (all ended)."""
+    venv = QuatSyncVectorEnv(2, n_agents=2, graph="path", max_steps=1)
+    venv.reset(seed=0)
+    bad = NON_REAL_ACTIONS[kind]
+    match = "agent_1 of environment copy 1 is not finite" if kind == "nan" else "actions"
+    with pytest.raises(ValueError, match=match):
+        venv.step(bad)
+    assert venv.sim.steps.tolist() == [0, 0]
+    assert venv.step(np.zeros((2, 6)))[3].all()  # both copies truncate: the next step only resets them
+    with pytest.raises(ValueError, match=match):
+        venv.step(bad)
+    assert venv.sim.steps.tolist() == [1, 1]  # the refused action reset nothing
+    obs, rew, term, trunc, _ = venv.step(np.zeros((2, 6)))
+    assert venv.sim.steps.tolist() == [0, 0] and not rew.any() and not (term | trunc).any()
+
+
+def test_vector_env_refused_action_keeps_a_partial_autoreset_pending():
+    venv = QuatSyncVectorEnv(2, n_agents=2, graph="path", max_steps=2)
+    venv.reset(seed=0)
+    venv.step(np.zeros((2, 6)))
+    venv.reset(options={"reset_mask": np.array([False, True])})  # copy 1 one step behind
+    assert venv.step(np.zeros((2, 6)))[3].tolist() == [True, False]
+    with pytest.raises(ValueError, match="actions must be numeric"):
+        venv.step(np.full((2, 6), 0.5 + 0.5j))
+    obs, rew, term, trunc, _ = venv.step(np.full((2, 6), 0.5))
+    # copy 0 was reset (first observation, reward 0), copy 1 stepped to its time limit
+    assert venv.sim.steps.tolist() == [0, 2]
+    assert rew[0] == 0.0 and rew[1] != 0.0 and trunc.tolist() == [False, True]

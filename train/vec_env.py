@@ -33,11 +33,14 @@ import numpy as np
 from numpy.typing import NDArray
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn, VecEnvWrapper
 
+from quatsync_env.checks import check_action
 from quatsync_env.config import SyncConfig
 from quatsync_env.core import TERMINATION_REASON, Simulator, check_seed
 from quatsync_env.parallel_env import observation_space_for
 
 from .features import error_scaled, feature_dim, frame_delta_space, scaled_action, with_frame_delta
+
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 class QuatSyncVecEnv(VecEnv):
@@ -123,20 +126,19 @@ class QuatSyncVecEnv(VecEnv):
         if self._actions is None:
             raise RuntimeError("step_wait() called without step_async()")
         B, N = self.n_copies, self.n_agents
-        if self._actions.size != B * N * 3:
-            shape = self._actions.shape
-            self._actions = None
-            raise ValueError(f"actions must have shape ({self.num_envs}, 3), got {shape}")
-        action = self._actions.reshape(B, N, 3)
+        actions, self._actions = self._actions, None
+        # exactly (slots, 3), real numbers: a transposed (3, slots) array of the same size is refused
+        action = check_action("actions", actions, (self.num_envs, 3), finite=False).reshape(B, N, 3)
         if self.action_scale != 1.0:
             action = with_authority(action, self.action_scale)
-        self._actions = None
         obs, reward, truncated, info = self.sim.step(action)
         terminated = self.sim.terminated.copy()  # sim.reset() below clears the reset copies' flags
         ended = truncated | terminated
         for listener in self.listeners:
             listener.on_step(action, info, ended)
-        rewards = reward.reshape(-1).astype(np.float32)
+        if reward.min() < -_FLOAT32_MAX or reward.max() > _FLOAT32_MAX:
+            self._refuse_rewards(reward)
+        rewards = reward.reshape(-1).astype(np.float32)  # as SB3's own VecEnvs and its buffers hold them
         dones = np.repeat(ended, N)
         # Building num_envs fresh dicts every step was most of the adapter's overhead over the bare core;
         # hand out shared empty dicts instead and rebuild them if anyone wrote into one (any() is cheap).
@@ -158,6 +160,17 @@ class QuatSyncVecEnv(VecEnv):
 
     def _flat(self, obs: NDArray) -> NDArray:
         return obs.reshape(self.num_envs, -1).astype(np.float32)
+
+    def _refuse_rewards(self, reward: NDArray) -> None:
+        """A reward beyond float32 (SB3 stores rewards as float32: it would become +-inf there) is an error
+        naming the reward weights, not a silent infinity."""
+        cfg = self.config
+        big = np.abs(reward).max()
+        weights = {k: getattr(cfg, k) for k in ("w_attitude", "w_leader", "w_kinetic", "w_effort", "w_precision")}
+        raise ValueError(
+            f"a reward of magnitude {big:.3g} is beyond float32 range ({_FLOAT32_MAX:.3g}), in which "
+            f"SB3 stores rewards; scale the reward weights down ({', '.join(f'{k}={v:g}' for k, v in weights.items())})"
+        )
 
     def close(self) -> None:
         for r in self._renderers.values():
@@ -302,7 +315,8 @@ class VecErrorScaling(VecEnvWrapper):
 
     def step_async(self, actions: NDArray) -> None:
         assert self._scale is not None, "reset() first"
-        self.venv.step_async(scaled_action(actions, self._scale, self.params))
+        a = check_action("actions", actions, (self.num_envs, 3), finite=False)  # not coerced by the scaling
+        self.venv.step_async(scaled_action(a, self._scale, self.params))
 
     def step_wait(self) -> VecEnvStepReturn:
         obs, rew, done, infos = self.venv.step_wait()
@@ -335,8 +349,9 @@ class VecResidual(VecEnvWrapper):
 
     def step_async(self, actions: NDArray) -> None:
         B, N = self._sim.n_envs, self._sim.n_agents
+        correction = check_action("actions", actions, (B * N, 3), finite=False)  # exactly (slots, 3)
         base = self.base.act_batch(self._sim.obs).reshape(B * N, 3)
-        self.venv.step_async(residual_action(base, np.asarray(actions).reshape(B * N, 3)))
+        self.venv.step_async(residual_action(base, correction))
 
     def step_wait(self) -> VecEnvStepReturn:
         obs, rew, done, infos = self.venv.step_wait()
