@@ -128,7 +128,7 @@ class Simulator:
         self.steps = np.zeros(B, dtype=np.int64)
         self.terminated = np.zeros(B, dtype=bool)
         """(B,) True for a copy in which some body exceeded ``config.max_rate``; it coasts torque-free
-        (its actions are ignored) until it is reset."""
+        (its actions are ignored, no disturbance acts) until it is reset."""
         self._any_terminated = False
         self._peak_rate = 0.0  # largest |omega_i| over all copies after the last step
         self.obs = np.zeros((B, N, self.obs_dim))
@@ -349,7 +349,8 @@ class Simulator:
         cfg = self.config
         B, N = self.n_envs, self.n_agents
         rngs = self.rngs if self._draws else []
-        disturbance = self.plant.draw(rngs) if self.plant.disturbed else self.plant.torque
+        coasting = self.terminated if self._any_terminated else None  # torque-free: no disturbance either
+        disturbance = self.plant.draw(rngs, coasting) if self.plant.disturbed else self.plant.torque
         self.steps += 1
         if self.plant.moving_reference:
             self.quat_d = self.plant.reference(self._quat_d0, self.steps)

@@ -145,6 +145,33 @@ def test_terminated_copy_coasts_torque_free_until_reset(backend: str) -> None:
     assert not sim.terminated.any()
 
 
+@pytest.mark.parametrize("disturbance", [dict(disturbance_torque=(0.05, -0.02, 0.03)), dict(disturbance_std=0.05)])
+def test_terminated_copy_coasts_without_its_disturbance(disturbance) -> None:
+    """A disturbance acts on a running copy but not on a terminated one, which coasts torque-free as
+    documented (energy and angular momentum kept); the running copy's draws are unchanged by it."""
+    cfg = SyncConfig(n_agents=2, graph="path", max_rate=20.0, **disturbance)
+    sim = Simulator(cfg, n_envs=2)
+    sim.reset(seed=0)
+    act = np.zeros((2, 2, 3))
+    act[0] = 1.0
+    while not sim.terminated[0]:
+        sim.step(act)
+    assert not sim.terminated[1]
+    ref = Simulator(cfg, n_envs=1)  # copy 1 alone: what a disturbance does to it
+    ref.reset(seed=1)
+    ref.set_state(quat=sim.quat[1], omega=sim.omega[1])
+    ref.rngs[0].bit_generator.state = sim.rngs[1].bit_generator.state
+    energy = dynamics.kinetic_energy(sim.omega[0], sim.inertia)
+    rate = np.linalg.norm(sim.omega[0], axis=-1)
+    for _ in range(500):  # 5 s
+        sim.step(act)
+        ref.step(act[1:])
+    np.testing.assert_allclose(dynamics.kinetic_energy(sim.omega[0], sim.inertia), energy, rtol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(sim.omega[0], axis=-1), rate, rtol=0.5)  # no spin-up
+    np.testing.assert_array_equal(sim.omega[1], ref.omega[0])  # the disturbance still acts on copy 1
+    assert np.abs(sim.omega[1]).max() > 0.1
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("policy", ["full", "random"])
 def test_soak_one_million_agent_steps(policy: str) -> None:
