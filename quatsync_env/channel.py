@@ -138,3 +138,14 @@ class Channel:
             shape = self.lost.shape[1:]
             for b, rng in enumerate(rngs):
                 self.lost[b] = rng.random(shape) < cfg.link_loss
+
+
+def state_bytes(config) -> int:
+    """Bytes of the channel's state for one environment copy of ``config`` (0 when the channel is
+    inactive): the report history (largest delay + link_jitter + 1 steps of every agent's m vectors),
+    the values the slots hold and their integer bookkeeping, as :class:`Channel` allocates them."""
+    if not config.channel_active:
+        return 0
+    N, D, m = config.n_agents, config.graph_obj.max_degree, config.n_vectors
+    h = config.max_delay + config.link_jitter + 1
+    return 8 * (h * N * m * 3 + N * D * m * 3 + 3 * N * D) + N * D

@@ -45,6 +45,11 @@ MAX_OBS_BOUND = 1e30
 MAX_NOISE_STD = 100.0
 """Largest ``measurement_noise_std`` (at 1 the measured unit vectors are mostly noise already)."""
 MAX_REWARD_TERM = 1e300
+MAX_INERTIA = 1e100
+"""Largest magnitude of an inertia entry [kg m^2]."""
+MAX_CHANNEL_BYTES = 2**30
+"""Largest channel state of one environment copy [bytes] (:func:`quatsync_env.channel.state_bytes`: the
+report history, ``(largest delay + link_jitter + 1) x N x m x 3`` float64, and the slots)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -262,6 +267,10 @@ class SyncConfig:
             j = np.broadcast_to(j, (n, 3, 3))
         if j.shape != (n, 3, 3):
             raise ValueError(f"inertia must have shape (3, 3) or ({n}, 3, 3), got {j.shape}")
+        if j.size and np.abs(j).max() > MAX_INERTIA:  # beyond it the eigenvalues below overflow
+            raise ValueError(
+                f"inertia entries must be at most {MAX_INERTIA:g} kg m^2 in magnitude, got {np.abs(j).max():g}"
+            )
         # all agents at once (vectorised: 10^6 agents validate in a second); the first bad one is named
         # relative tolerance: an inertia of 1e-12 kg m^2 may not be asymmetric by 1e-12
         asym = np.abs(j - np.swapaxes(j, -1, -2)).max(axis=(-2, -1)) > 1e-12 * np.abs(j).max(axis=(-2, -1))
@@ -331,6 +340,8 @@ class SyncConfig:
                     + f": lower {' or '.join(names)}"
                 )
 
+        self._check_precision(terms)
+
         # explicit initial conditions
         if self.init_quat is not None:
             set_(self, "init_quat", _readonly(check_quaternions("init_quat", self.init_quat, (n, 4))))
@@ -338,6 +349,35 @@ class SyncConfig:
             set_(self, "init_omega", _readonly(check_omega("init_omega", self.init_omega, n, self.max_rate)))
         if self.quat_d is not None:
             set_(self, "quat_d", _readonly(check_quaternions("quat_d", self.quat_d, (4,))))
+        self._check_memory()
+
+    def _check_precision(self, terms: dict[tuple[str, ...], float]) -> None:
+        """With ``w_precision > 0``: ``cost / precision_eps`` must stay within float range (else the
+        precision term is infinite) and the term itself below ``MAX_REWARD_TERM``."""
+        if not self.w_precision > 0.0:
+            return
+        cost = sum(v for k, v in terms.items() if k[0] != "w_effort")  # the cost the precision term reads
+        ratio = cost / self.precision_eps
+        if not math.isfinite(ratio) or not self.dt * self.w_precision * math.log10(1.0 + ratio) < MAX_REWARD_TERM:
+            raise ValueError(
+                f"precision_eps = {self.precision_eps!r} with w_precision = {self.w_precision!r}: the precision term "
+                f"reads cost / precision_eps up to {ratio:.3g} (the cost can reach {cost:.3g}), beyond float range "
+                "or above the largest reward term: raise precision_eps or lower the reward weights"
+            )
+
+    def _check_memory(self) -> None:
+        """The channel's state of one copy must fit ``MAX_CHANNEL_BYTES`` (the delay history grows with
+        ``N x (largest delay + link_jitter)``)."""
+        from .channel import state_bytes
+
+        size = state_bytes(self)
+        if size > MAX_CHANNEL_BYTES:
+            raise ValueError(
+                f"the channel state needs {size / 2**30:.3g} GiB per environment copy (n_agents = {self.n_agents}, "
+                f"largest delay {self.max_delay} + link_jitter {self.link_jitter} control periods, "
+                f"{self.n_vectors} vectors), above the {MAX_CHANNEL_BYTES / 2**30:g} GiB cap: lower link_delay / "
+                "edge_delays, link_jitter or n_agents"
+            )
 
     def _switching_graphs(self) -> list[graph_mod.Graph] | None:
         """Validate ``switching_edges`` (stored as a tuple of edge tuples) and build each graph."""
@@ -385,7 +425,9 @@ class SyncConfig:
         if not isinstance(self.observe_link_age, (bool, np.bool_)):
             raise ValueError(f"observe_link_age must be a bool, got {self.observe_link_age!r}")
         set_(self, "observe_link_age", bool(self.observe_link_age))
-        set_(self, "switch_period", _float_field("switch_period", self.switch_period, 0.0, math.inf, positive=True))
+        # at most MAX_STEPS control periods (an episode's longest), so the period in steps is a finite integer
+        longest = MAX_STEPS * self.dt
+        set_(self, "switch_period", _float_field("switch_period", self.switch_period, 0.0, longest, positive=True))
         if not isinstance(self.switch_mode, str) or self.switch_mode not in SWITCH_MODES:
             raise ValueError(f"switch_mode must be one of {SWITCH_MODES}, got {self.switch_mode!r}")
         set_(
@@ -401,6 +443,13 @@ class SyncConfig:
             set_(self, name, _readonly(v))
         if np.any(self.quat_d_rate != 0.0) and not self.leader_follower:
             raise ValueError("quat_d_rate moves the leader's reference: it needs mode='leader_follower'")
+        with np.errstate(over="ignore"):
+            rate = float(np.linalg.norm(self.quat_d_rate))
+        if not rate <= self.max_rate:  # also an overflowing norm
+            raise ValueError(
+                f"quat_d_rate = {self.quat_d_rate.tolist()} turns the reference at {rate:.3g} rad/s, above "
+                f"max_rate = {self.max_rate:g}: a leader tracking it would end the episode"
+            )
 
     # ------------------------------------------------------------------------------------
     @property

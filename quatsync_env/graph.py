@@ -93,6 +93,9 @@ class Graph:
             if any(isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)) for x in e):
                 raise ValueError(f"graph edge {e!r} must hold two integer agent indices")
             u, v = (int(x) for x in e)
+            if not (-(2**62) < u < 2**62 and -(2**62) < v < 2**62):  # beyond int64: the range check below could not run
+                x = u if not 0 <= u < n_agents else v
+                raise ValueError(f"graph edge ({u}, {v}): agent index {x} out of range [0, {n_agents - 1}]")
             pairs.append((u, v))
         # the checks below are vectorised (10^6 edges validate in about a second); each names the first bad edge
         arr = np.array(pairs, dtype=np.int64).reshape(-1, 2)

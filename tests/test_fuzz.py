@@ -228,6 +228,16 @@ def test_explicit_edges_survive_replace() -> None:
         (dict(omega_obs_bound=1e40), "omega_obs_bound"),
         (dict(edges=((0, 1.0), (1, 2))), "edges"),
         (dict(n_agents=3, edges=((0, True), (1, 2))), "edges"),
+        (dict(n_agents=2, edges=[(0, 10**20)]), r"edges: graph edge \(0, 100000000000000000000\): agent index"),
+        (dict(n_agents=3, switching_edges=[[(0, 1), (1, 2)], [(0, 2**64)]]), r"switching_edges\[1\]"),
+        (dict(mode="leader_follower", quat_d_rate=(1e300, 0, 0)), "quat_d_rate .* above max_rate"),
+        (dict(mode="leader_follower", quat_d_rate=(0, 0, 101.0)), "quat_d_rate"),
+        (dict(w_precision=1.0, precision_eps=1e-320), "precision_eps = 1e-320 with w_precision = 1.0"),
+        (dict(w_precision=1.0, w_attitude=1e300), "precision_eps"),
+        (dict(n_agents=3, switching_edges=[[(0, 1), (1, 2)], [(0, 2)]], switch_period=1e308), "switch_period"),
+        (dict(inertia=np.diag([1e308, 1e308, 1e-3])), "inertia entries must be at most 1e.100"),
+        (dict(n_agents=1000, graph="path", link_delay=100000), r"channel state needs 4.47 GiB per environment copy"),
+        (dict(n_agents=1000, graph="path", link_delay=50000, link_jitter=50000), "link_jitter"),
     ],
 )
 def test_values_valid_in_type_but_not_in_practice(overrides, match) -> None:
@@ -238,3 +248,36 @@ def test_values_valid_in_type_but_not_in_practice(overrides, match) -> None:
         return
     with pytest.raises(ValueError, match=match):
         SyncConfig(**overrides)
+
+
+def test_bounded_values_near_their_bounds_run_finite() -> None:
+    """Just inside each new bound the scenario is accepted and runs finite."""
+    edge = [(0, 1), (1, 2)]
+    for kw in (
+        dict(mode="leader_follower", quat_d_rate=(0.0, 0.0, 100.0), max_steps=5),
+        dict(w_precision=1.0, precision_eps=1e-290, max_steps=5),
+        dict(n_agents=3, switching_edges=[edge, [(0, 2)]], switch_period=1e10, max_steps=5),
+        dict(n_agents=100, graph="path", link_delay=10_000, max_steps=5),
+    ):
+        _assert_runs_finite(SyncConfig(**kw))
+
+
+def test_config_fuzz_sample_is_clean_or_finite() -> None:
+    """A sample of ``scripts/fuzz_configs.py``'s cases (small networks only, for time): every case is a clean
+    error naming a field or runs finite; none overflows, none gives NaN or inf."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "scripts" / "fuzz_configs.py"
+    spec = importlib.util.spec_from_file_location("fuzz_configs", path)
+    assert spec is not None and spec.loader is not None
+    fz = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fz)
+    todo = [kw for kw in fz.cases(400, seed=7) if not (isinstance(kw.get("n_agents"), int) and kw["n_agents"] > 1000)]
+    assert len(todo) > 350
+    outcomes = {}
+    for kw in todo:
+        outcome, msg = fz.run_case(kw)
+        outcomes.setdefault(outcome, []).append((kw, msg))
+    assert set(outcomes) <= {"clean", "finite"}, {k: v[:2] for k, v in outcomes.items() if k not in ("clean", "finite")}
+    assert len(outcomes.get("clean", [])) > 100 and len(outcomes.get("finite", [])) > 100
