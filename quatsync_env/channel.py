@@ -27,6 +27,9 @@ from numpy.typing import NDArray
 
 from ._jit import njit
 
+MAX_TOTAL_BYTES = 2**32
+"""Largest channel state of all the copies of one simulator [bytes] (4 GiB, as an observation array may be)."""
+
 
 @njit(inline="always")
 def _record(b, measured, hist, h):
@@ -96,6 +99,12 @@ class Channel:
     def __init__(self, config, n_envs: int) -> None:
         g = config.graph_obj
         B, N, D, m = n_envs, config.n_agents, g.max_degree, config.n_vectors
+        size = state_bytes(config)
+        if B * size > MAX_TOTAL_BYTES:  # one copy is bounded by the config (config.MAX_CHANNEL_BYTES)
+            raise ValueError(
+                f"n_envs = {B} copies x {size / 2**20:.3g} MiB of channel state = {B * size / 2**30:.3g} GiB, above "
+                f"the {MAX_TOTAL_BYTES / 2**30:g} GiB cap: fewer copies, or shorter delays (link_delay, link_jitter)"
+            )
         self.config = config
         self.active = config.channel_active
         h = config.max_delay + config.link_jitter + 1 if self.active else 1

@@ -340,3 +340,21 @@ def test_strong_disturbances_stay_finite_or_are_refused_by_name() -> None:
         if sim.terminated.all():
             break
     assert sim.terminated.all() and info["max_omega"].min() > 100.0
+
+
+def test_channel_memory_is_bounded_per_copy_and_per_simulator():
+    """The delay history grows with N x delay: a config needing more than 1 GiB a copy is refused with the
+    size, and so are copies that together need more than 4 GiB."""
+    from quatsync_env.channel import state_bytes
+
+    with pytest.raises(ValueError, match=r"channel state needs 4.47 GiB per environment copy"):
+        SyncConfig(n_agents=1000, graph="path", link_delay=100_000)
+    cfg = SyncConfig(n_agents=1000, graph="path", link_delay=20_000)
+    assert 0.8 * 2**30 < state_bytes(cfg) < 2**30
+    with pytest.raises(ValueError, match=r"n_envs = 5 copies x .* MiB of channel state = 4.4\d GiB"):
+        Simulator(cfg, n_envs=5)
+    assert state_bytes(SyncConfig()) == 0  # no channel state without delays or losses
+    small = SyncConfig(n_agents=3, graph="path", link_delay=4, link_jitter=1)
+    ch = Simulator(small, n_envs=2).channel
+    held = sum(a.nbytes for a in (ch.hist, ch.received, ch.sent_time, ch.delay, ch.age, ch.lost))
+    assert held == 2 * state_bytes(small)
