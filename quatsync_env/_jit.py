@@ -23,9 +23,11 @@ import ast
 import functools
 import hashlib
 import os
+import warnings
 from pathlib import Path
 
 try:  # numba is a declared dependency, but the plain-Python execution must keep working without it
+    from numba import __version__ as _numba_version
     from numba import njit as _numba_njit
     from numba.core import caching as _caching
     from numba.core.dispatcher import Dispatcher as _Dispatcher
@@ -178,6 +180,17 @@ if AVAILABLE:
 
 def _enable_cache(dispatcher):
     if not isinstance(dispatcher, _Dispatcher):  # NUMBA_DISABLE_JIT=1: numba returned the function
+        return dispatcher
+    if not isinstance(getattr(dispatcher, "_cache", None), _caching.NullCache):  # pragma: no cover
+        # a numba whose dispatcher no longer keeps its cache there: without a cache the stages would
+        # recompile in every process, so use numba's own (fresh only while the defining file is unchanged)
+        warnings.warn(
+            f"numba {_numba_version}: cannot key the compile cache on the imported modules' sources; edits to a "
+            "stage in another module need the package's __pycache__/*.nbi removed",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        dispatcher.enable_caching()
         return dispatcher
     dispatcher._cache = _ClosureFunctionCache(dispatcher.py_func)  # what Dispatcher.enable_caching sets
     return dispatcher
