@@ -118,11 +118,28 @@ def _action_values():
 
 
 @SETTINGS
-@given(value=_action_values(), front=st.sampled_from(["parallel", "gym", "sim"]))
+@given(value=_action_values(), front=st.sampled_from(["parallel", "gym", "sim", "vector", "aec"]))
 def test_actions(value, front: str) -> None:
     n = 3
     try:
-        if front == "parallel":
+        if front == "vector":
+            from quatsync_env.vector_env import QuatSyncVectorEnv
+
+            venv = QuatSyncVectorEnv(2, n_agents=n, graph="path")
+            venv.reset(seed=0)
+            row = value if isinstance(value, list) and len(value) == 3 else [value] * 3
+            a = [[0.0] * 3 * n, [0.0] * 3 + list(row) + [0.0] * 3]  # a nested list: no object array
+            obs, rew, *_ = venv.step(a)
+            assert venv.observation_space.contains(obs) and np.isfinite(rew).all()
+        elif front == "aec":
+            import quatsync_env
+
+            env = quatsync_env.env(n_agents=n, graph="path")
+            env.reset(seed=0)
+            env.step(np.zeros(3))
+            env.step(value)
+            assert env.agent_selection == "agent_2"
+        elif front == "parallel":
             env = QuatSyncParallelEnv(n_agents=n, graph="path")
             env.reset(seed=0)
             out = env.step({a: (value if a == "agent_1" else np.zeros(3)) for a in env.agents})
