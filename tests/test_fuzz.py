@@ -40,7 +40,7 @@ arrays = st.one_of(
     st.lists(st.lists(st.floats(-2, 2), min_size=4, max_size=4), min_size=10, max_size=10),
 )
 FIELDS = [f.name for f in dataclasses.fields(SyncConfig)]
-OPTIONAL = {"max_steps", "edges", "init_quat", "init_omega", "quat_d", "switching_edges"}
+OPTIONAL = {"max_steps", "edges", "edge_delays", "init_quat", "init_omega", "quat_d", "switching_edges"}
 NOT_NUMERIC = {
     "mode",
     "graph",
