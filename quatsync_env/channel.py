@@ -27,6 +27,9 @@ from numpy.typing import NDArray
 
 from ._jit import njit
 
+MAX_TOTAL_BYTES = 2**32
+"""Largest channel state of all the copies of one simulator [bytes] (4 GiB, as an observation array may be)."""
+
 
 @njit(inline="always")
 def _record(b, measured, hist, h):
@@ -96,6 +99,12 @@ class Channel:
     def __init__(self, config, n_envs: int) -> None:
         g = config.graph_obj
         B, N, D, m = n_envs, config.n_agents, g.max_degree, config.n_vectors
+        size = state_bytes(config)
+        if B * size > MAX_TOTAL_BYTES:  # one copy is bounded by the config (config.MAX_CHANNEL_BYTES)
+            raise ValueError(
+                f"n_envs = {B} copies x {size / 2**20:.3g} MiB of channel state = {B * size / 2**30:.3g} GiB, above "
+                f"the {MAX_TOTAL_BYTES / 2**30:g} GiB cap: fewer copies, or shorter delays (link_delay, link_jitter)"
+            )
         self.config = config
         self.active = config.channel_active
         h = config.max_delay + config.link_jitter + 1 if self.active else 1
@@ -138,3 +147,14 @@ class Channel:
             shape = self.lost.shape[1:]
             for b, rng in enumerate(rngs):
                 self.lost[b] = rng.random(shape) < cfg.link_loss
+
+
+def state_bytes(config) -> int:
+    """Bytes of the channel's state for one environment copy of ``config`` (0 when the channel is
+    inactive): the report history (largest delay + link_jitter + 1 steps of every agent's m vectors),
+    the values the slots hold and their integer bookkeeping, as :class:`Channel` allocates them."""
+    if not config.channel_active:
+        return 0
+    N, D, m = config.n_agents, config.graph_obj.max_degree, config.n_vectors
+    h = config.max_delay + config.link_jitter + 1
+    return 8 * (h * N * m * 3 + N * D * m * 3 + 3 * N * D) + N * D

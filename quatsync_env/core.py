@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from . import _jit, pipeline, so3
 from .channel import Channel
-from .checks import as_real_array, check_omega, check_quaternions
+from .checks import as_real_array, check_action, check_omega, check_quaternions
 from .config import SyncConfig
 from .layout import ObsLayout
 from .measurements import body_vectors
@@ -128,7 +128,7 @@ class Simulator:
         self.steps = np.zeros(B, dtype=np.int64)
         self.terminated = np.zeros(B, dtype=bool)
         """(B,) True for a copy in which some body exceeded ``config.max_rate``; it coasts torque-free
-        (its actions are ignored) until it is reset."""
+        (its actions are ignored, no disturbance acts) until it is reset."""
         self._any_terminated = False
         self._peak_rate = 0.0  # largest |omega_i| over all copies after the last step
         self.obs = np.zeros((B, N, self.obs_dim))
@@ -349,7 +349,8 @@ class Simulator:
         cfg = self.config
         B, N = self.n_envs, self.n_agents
         rngs = self.rngs if self._draws else []
-        disturbance = self.plant.draw(rngs) if self.plant.disturbed else self.plant.torque
+        coasting = self.terminated if self._any_terminated else None  # torque-free: no disturbance either
+        disturbance = self.plant.draw(rngs, coasting) if self.plant.disturbed else self.plant.torque
         self.steps += 1
         if self.plant.moving_reference:
             self.quat_d = self.plant.reference(self._quat_d0, self.steps)
@@ -405,16 +406,12 @@ class Simulator:
 
     def check_action(self, action: Any) -> NDArray:
         """Validate a (B, N, 3) action array: shape, real numbers, finite (naming the bad agent)."""
-        a = as_real_array("action", action)
-        expected = (self.n_envs, self.n_agents, 3)
-        if a.shape != expected:
-            raise ValueError(f"action must have shape {expected}, got {a.shape}")
-        finite = np.isfinite(a)
-        if not finite.all():
-            b, i, _ = np.argwhere(~finite)[0]
-            where = f"{agent_name(int(i))}" + (f" of environment copy {b}" if self.n_envs > 1 else "")
-            raise ValueError(f"action for {where} is not finite: {a[b, i].tolist()}")
-        return a
+        multi = self.n_envs > 1
+
+        def where(bi: tuple[int, ...]) -> str:
+            return f" for {agent_name(bi[1])}" + (f" of environment copy {bi[0]}" if multi else "")
+
+        return check_action("action", action, (self.n_envs, self.n_agents, 3), where)
 
     # ----------------------------------------------------------------------------------------
     def measurements(self, env_indices: NDArray | None = None) -> NDArray:
