@@ -143,16 +143,16 @@ def sweep(args: Args, scenario: str, key: str, values: list[float]) -> list[dict
             res = ev.rollout(pol, cfg, args.episodes, args.seed)
             agg = ev.aggregate(ev.pool([res]), reps=args.reps)
             row["policies"][name] = {
-                k: agg[k] for k in ("success_1deg", "success_1deg_ci", "median_final_error_deg", "iqm_final_error_deg")
+                k: agg[k] for k in ("success_1deg", "success_1deg_ci", "median_steady_error_deg", "iqm_steady_error_deg")
             }
-            row["policies"][name]["median_final_error_deg_ci"] = agg["median_final_error_deg_ci"]
+            row["policies"][name]["median_steady_error_deg_ci"] = agg["median_steady_error_deg_ci"]
             finals[name] = res["final_error_deg"]
         for other in (RAW, LOWPASS):
             row[f"paper_vs_{other}"] = _paired(finals[PAPER], finals[other], args.reps)
         rows.append(row)
         print(
             f"  {scenario} {key}={v:g}: "
-            + ", ".join(f"{n} {p['median_final_error_deg']:.3g} deg" for n, p in row["policies"].items())
+            + ", ".join(f"{n} {p['median_steady_error_deg']:.3g} deg" for n, p in row["policies"].items())
             + f" ({time.time() - t0:.0f} s)",
             flush=True,
         )
@@ -186,7 +186,7 @@ def markdown(results: dict[str, Any]) -> str:
             out.append("|" + "---|" * (len(names) + 1))
             for r in rows:
                 cells = [
-                    f"{100 * p['success_1deg']:.0f}% / {_fmt_ci(p, 'median_final_error_deg', '{:.2g}')}"
+                    f"{100 * p['success_1deg']:.0f}% / {_fmt_ci(p, 'median_steady_error_deg', '{:.2g}')}"
                     for p in r["policies"].values()
                 ]
                 out.append(f"| {r[key]:g} | " + " | ".join(cells) + " |")
@@ -218,9 +218,9 @@ def plot(results: dict[str, Any], path: Path) -> None:
             x = np.array([r[key] for r in rows], dtype=float)
             xs = np.where(x == 0, x[x > 0].min() / 3 if (x > 0).any() else 1e-5, x) if key != "dt" else x
             for k, name in enumerate(rows[0]["policies"]):
-                med = np.array([r["policies"][name]["median_final_error_deg"] for r in rows])
-                lo = np.array([r["policies"][name]["median_final_error_deg_ci"][0] for r in rows])
-                hi = np.array([r["policies"][name]["median_final_error_deg_ci"][1] for r in rows])
+                med = np.array([r["policies"][name]["median_steady_error_deg"] for r in rows])
+                lo = np.array([r["policies"][name]["median_steady_error_deg_ci"][0] for r in rows])
+                hi = np.array([r["policies"][name]["median_steady_error_deg_ci"][1] for r in rows])
                 ax.plot(xs, np.maximum(med, 1e-7), "o-", color=f"C{k}", label=name)
                 ax.fill_between(xs, np.maximum(lo, 1e-7), np.maximum(hi, 1e-7), color=f"C{k}", alpha=0.15)
             ax.set_yscale("log")
