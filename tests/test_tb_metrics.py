@@ -19,14 +19,14 @@ def test_tracker_matches_the_evaluation_metrics(scenario):
     """Per-episode final error, time to 1 deg, success and saturation as train.evaluate computes them."""
     from baselines import VelocityFreeController
 
-    # the paper's gains on a 4-agent star from within 4 deg, torque bound 0.3 N m: after 6 s some
+    # the paper's gains on a 4-agent star from within 4 deg, torque bound 0.3 N m: after 10 s some
     # leaderless episodes are within 1 deg and some not, and a few torque components saturate
     # (leader-follower: Q_d is random, so no episode is within 1 deg of it yet)
     cfg = scenarios.make_scenario(
         scenario,
         **dict(n_agents=4, graph="star", init_quat=None, init_omega=None),
         **dict(init_attitude="near", init_max_angle_deg=4.0, max_torque=0.3),
-        max_steps=600 if scenario == "paper_leaderless" else 1500,
+        max_steps=1000 if scenario == "paper_leaderless" else 1500,
         **({"quat_d": None} if scenario == "paper_leader_follower" else {}),
     )
     with warnings.catch_warnings():

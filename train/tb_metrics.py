@@ -6,8 +6,8 @@ runs on the evaluation env):
 
 - ``final_error_deg``: the synchronisation error of :mod:`train.evaluate` at the episode end (the largest
   edge angle; leader-follower: also the largest angle to ``Q_d``), and ``final_max_edge_deg``;
-- ``success_1deg``: the fraction of episodes whose error stays below 1 deg (``threshold_deg``) from some
-  time to the end (:func:`train.evaluate.settle_time`);
+- ``success_1deg``: the fraction of episodes that end in the desired set at 1 deg (``threshold_deg``),
+  attitudes and rates, by the final-window rule of :func:`train.evaluate.desired_set_time`;
 - ``time_to_1deg_s``: that time, over the successful episodes (not logged when none succeeded);
 - ``saturation``: the fraction of torque components at the action bound over the episode (``|a| = 1``, or
   ``|a| = action_scale`` for a run trained with a reduced torque authority);
@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 from stable_baselines3.common.callbacks import BaseCallback
 
-from .evaluate import SATURATED, not_below, settle_from_last, step_error_deg, sync_error_deg
+from .evaluate import SATURATED, desired_set_time, rate_error_deg_s, step_error_deg, sync_error_deg
 
 
 class SyncEpisodeTracker:
@@ -45,31 +45,44 @@ class SyncEpisodeTracker:
         self.n_agents, self.dt, self.threshold_deg = n_agents, dt, float(threshold_deg)
         self.action_bound = float(action_bound)  # the largest |action| the simulator gets (the env's action_scale)
         self._steps = np.zeros(n_copies, dtype=np.int64)
-        self._last_not_below = np.full(n_copies, -1, dtype=np.int64)  # last sample index not below the threshold
+        # each copy's error and rate-error series of its current episode (row b, samples 0 .. steps)
+        self._err = np.zeros((n_copies, 1024))
+        self._rate = np.zeros((n_copies, 1024))
         self._saturated = np.zeros(n_copies, dtype=np.int64)
+        self._sim: Any = None
         self.finished: list[dict[str, float]] = []
+
+    def _record(self, idx: NDArray, err: NDArray, rate: NDArray) -> None:
+        k = self._steps[idx]
+        if k.size and k.max() >= self._err.shape[1]:  # a longer episode: double the buffers
+            grow = np.zeros((self._err.shape[0], self._err.shape[1]))
+            self._err, self._rate = np.hstack((self._err, grow)), np.hstack((self._rate, grow))
+        self._err[idx, k] = err
+        self._rate[idx, k] = rate
 
     def on_reset(self, sim: Any, env_indices: NDArray | None = None) -> None:
         """The given copies (all by default) start a new episode in ``sim``'s current state (sample 0)."""
         idx = np.arange(self._steps.size) if env_indices is None else np.asarray(env_indices)
-        err0 = sync_error_deg(sim)[idx]
+        self._sim = sim
         self._steps[idx] = 0
-        self._last_not_below[idx] = np.where(not_below(err0, self.threshold_deg), 0, -1)
+        self._record(idx, sync_error_deg(sim)[idx], rate_error_deg_s(sim)[idx])
         self._saturated[idx] = 0
 
     def on_step(self, action: NDArray, info: dict[str, NDArray], ended: NDArray) -> None:
-        """One simulator step; the copies flagged in ``ended`` (B,) (truncated or terminated at
-        ``max_rate``) finish their episode here."""
+        """One simulator step (the simulator of :meth:`on_reset`, in its state after the step); the copies
+        flagged in ``ended`` (B,) (truncated or terminated at ``max_rate``) finish their episode here."""
         lf = "max_angle_to_ref_deg" in info
         err = step_error_deg(info, lf)
         self._steps += 1
-        nb = not_below(err, self.threshold_deg)
-        self._last_not_below[nb] = self._steps[nb]
+        every = np.arange(self._steps.size)
+        self._record(every, err, rate_error_deg_s(self._sim))
         self._saturated += np.count_nonzero(np.abs(action) >= SATURATED * self.action_bound, axis=(1, 2))
         for b in np.flatnonzero(ended):
             steps = int(self._steps[b])
             # samples k = 0 .. steps at k dt (k = 0: the initial state)
-            t_settle = float(settle_from_last(self._last_not_below[b], steps + 1, self.dt))
+            t = self.dt * np.arange(steps + 1)
+            series = self._err[b : b + 1, : steps + 1], self._rate[b : b + 1, : steps + 1]
+            t_settle = float(desired_set_time(*series, t, self.threshold_deg)[0])
             ep = {
                 "final_error_deg": float(err[b]),
                 "final_max_edge_deg": float(info["max_edge_angle_deg"][b]),
@@ -112,6 +125,7 @@ def attach_tracker(env: Any, threshold_deg: float = 1.0) -> SyncEpisodeTracker:
     """A :class:`SyncEpisodeTracker` listening to the ``QuatSyncVecEnv`` inside ``env``."""
     vec = quatsync_vec_env(env)
     tracker = SyncEpisodeTracker(vec.n_copies, vec.n_agents, vec.config.dt, threshold_deg, vec.action_scale)
+    tracker._sim = vec.sim  # the episodes under way when it is attached are tracked from here on
     vec.listeners.append(tracker)
     return tracker
 
