@@ -9,7 +9,8 @@ law's parameters (:mod:`baselines.tuned`; log-uniform ranges below) minimises, o
 
 with the convention of :mod:`train.evaluate` (the desired set: attitudes and rates; ``H`` the horizon
 [s], a time that never comes counting ``2 H``): success is the constraint, time to 0.1 deg the aim. The
-law's untuned parameters are the first trial, so the tuned row is never worse than the untuned one on the
+law's untuned parameters are the first trial (moved to the edge of a range they lie outside of, as a
+``filter_time`` of 0 for a log-uniform range), so the tuned row is never worse than that start on the
 search episodes. Results are written, with the command, budget and seeds, into
 ``baselines/tuned_gains.json`` (updated in place under a file lock, one pair at a time, so several
 processes can tune different scenarios at once).
@@ -122,9 +123,12 @@ def tune(scenario: str, law: str, trials: int, episodes: int, seed: int, sampler
     keys = search_space(law, config)
     base = tuned.default_params(law, config)
     study = optuna.create_study(sampler=optuna.samplers.TPESampler(seed=sampler_seed, n_startup_trials=8))
-    starts = [{k: base[k] for k in keys}] + [
-        {**{k: base[k] for k in keys}, **{k: v for k, v in s.items() if k in keys}} for s in EXTRA_STARTS.get(law, [])
-    ]
+    def in_range(k: str, v: float) -> float:  # a start outside the search range (filter_time 0) at its edge
+        lo, hi = RANGES["slew_k_w" if (law == "slew" and k == "k_w") else k]
+        return min(max(v, lo), hi)
+
+    first = {k: in_range(k, base[k]) for k in keys}
+    starts = [first] + [{**first, **{k: v for k, v in s.items() if k in keys}} for s in EXTRA_STARTS.get(law, [])]
     for s in starts:
         study.enqueue_trial(s, skip_if_exists=True)
     evals: dict[int, dict[str, Any]] = {}
