@@ -154,7 +154,9 @@ def assert_agrees(rec: dict, out: dict, config: SyncConfig) -> None:
             np.testing.assert_allclose(out["info"][k], v, rtol=1e-12, atol=TOL * 1e3 if "deg" in k else TOL, err_msg=k)
 
 
-@pytest.mark.parametrize("name", list(CONFIGS))
+@pytest.mark.parametrize(
+    "name", [n if n not in ("noise", "lossy") else pytest.param(n, marks=pytest.mark.slow) for n in CONFIGS]
+)
 def test_twin_equals_numba_batched(name):
     config = SyncConfig(**CONFIGS[name])
     rec = record(config, 4, STEPS, sign=-1.0 if name in SPIN_UP else 1.0)
