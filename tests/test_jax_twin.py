@@ -356,3 +356,15 @@ def test_params_refuse_bad_input():
         twin.TwinParams.from_config(SyncConfig(), dtype=jnp.float16)
     with pytest.raises(ValueError, match="substep_bound"):
         twin.TwinParams.from_config(SyncConfig(), substep_bound=0)
+
+
+def test_every_config_field_is_covered(monkeypatch):
+    """The twin implements every SyncConfig field; a field it does not know, set away from its default, is
+    refused by name (a new field must be added to the twin, or stay at its default, before the twin runs it)."""
+    import dataclasses
+
+    assert {f.name for f in dataclasses.fields(SyncConfig)} == set(twin.COVERED_FIELDS)
+    monkeypatch.setattr(twin, "COVERED_FIELDS", twin.COVERED_FIELDS - {"link_jitter"})
+    twin.TwinParams.from_config(SyncConfig())  # at its default: accepted
+    with pytest.raises(ValueError, match="SyncConfig.link_jitter"):
+        twin.TwinParams.from_config(SyncConfig(link_jitter=2, link_delay=1))

@@ -64,6 +64,28 @@ DEG = 180.0 / math.pi
 INT = jnp.int32
 
 
+COVERED_FIELDS = frozenset(
+    """n_agents mode graph edges graph_seed directed link_delay edge_delays link_jitter link_loss observe_link_age
+    switching_edges switch_period switch_mode inertia ref_vectors measurement_noise_std measurement_bias_std
+    disturbance_torque disturbance_std quat_d_rate dt substeps max_rate max_steps max_torque include_angular_velocity
+    omega_obs_bound reward_vector_weights w_attitude w_leader w_kinetic w_effort shared_reward w_precision
+    precision_eps init_attitude init_max_angle_deg init_max_rate init_quat init_omega quat_d""".split()
+)
+"""The :class:`~quatsync_env.config.SyncConfig` fields the twin implements; a config that sets any other
+field away from its default is refused by :meth:`TwinParams.from_config`, naming it."""
+
+
+def _check_covered(config: SyncConfig) -> None:
+    default = SyncConfig()
+    for f in dataclasses.fields(SyncConfig):
+        if f.name in COVERED_FIELDS:
+            continue
+        v, d = getattr(config, f.name), getattr(default, f.name)
+        same = v is d or (v is not None and d is not None and np.array_equal(np.asarray(v), np.asarray(d)))
+        if not same:
+            raise ValueError(f"the JAX twin does not implement SyncConfig.{f.name} (= {v!r}); leave it at {d!r}")
+
+
 @dataclasses.dataclass(frozen=True)
 class TwinParams:
     """The scenario as a pytree: arrays (leaves) and the static structure (hashable metadata).
@@ -147,13 +169,15 @@ class TwinParams:
         """The twin's parameters for ``config``.
 
         Args:
-            config: the scenario; every :class:`~quatsync_env.config.SyncConfig` option is covered.
+            config: the scenario: every :class:`~quatsync_env.config.SyncConfig` field of :data:`COVERED_FIELDS`
+                (all of them at present); another set away from its default raises ``ValueError`` naming it.
             dtype: ``jnp.float64`` or ``jnp.float32``; None takes float64 when x64 is enabled, else float32.
             substep_bound: None for the exact adaptive substeps (``lax.while_loop``), or a fixed number
                 ``K >= config.substeps`` of masked substep iterations (differentiable; module docstring).
         """
         if not isinstance(config, SyncConfig):
             raise TypeError(f"config must be a SyncConfig, got {type(config).__name__}")
+        _check_covered(config)
         x64 = bool(jax.config.jax_enable_x64)
         if dtype is None:
             dtype = jnp.float64 if x64 else jnp.float32
@@ -402,6 +426,11 @@ def transition(quat, omega, torque, params: TwinParams):
         return jnp.where(live, q2, q), jnp.where(live, w2, w)
 
     if bound is None:
+        # every body takes at least `substeps` substeps: those run unmasked, the rest in a while_loop
+        # (no iteration at ordinary rates)
+        q, w = quat, omega
+        for _ in range(params.substeps):
+            q, w = _rk4(q, w, torque, J, Ji, h)
         top = jnp.max(used)
 
         def cond(c):
@@ -412,7 +441,7 @@ def transition(quat, omega, torque, params: TwinParams):
             q, w = body(it, (q, w))
             return it + 1, q, w
 
-        _, q, w = jax.lax.while_loop(cond, loop, (jnp.asarray(0, INT), quat, omega))
+        _, q, w = jax.lax.while_loop(cond, loop, (jnp.asarray(params.substeps, INT), q, w))
     elif bound == 1:
         q, w = body(0, (quat, omega))
     else:
