@@ -39,8 +39,8 @@ CONFIGS = {
         shared_reward=True,
         init_attitude="near",
     ),  # fmt: skip
-    # per-edge delays with jitter, the link age observed
-    "delayed": dict(n_agents=5, edge_delays=(3, 0, 5, 1), link_jitter=2, observe_link_age=True),
+    # per-edge delays with jitter, the link age observed; 5 fixed substeps
+    "delayed": dict(n_agents=5, edge_delays=(3, 0, 5, 1), link_jitter=2, observe_link_age=True, substeps=5),
     # losses with age on a directed tree
     "lossy": dict(
         n_agents=6,

@@ -45,7 +45,7 @@ class PPOConfig:
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     hidden: tuple[int, ...] = (128, 128)
-    log_std_init: float = 0.0
+    log_std_init: float = -1.5
 
 
 class ActorCritic(nn.Module):
@@ -198,7 +198,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     env = QuatSyncMARLEnv(include_angular_velocity=True)
-    cfg = PPOConfig(num_envs=args.num_envs, num_updates=args.updates)
+    per_update = args.num_envs * env.num_agents * PPOConfig.num_steps
+    cfg = PPOConfig(num_envs=args.num_envs, num_updates=args.updates, num_minibatches=max(1, per_update // 1024))
     train = jax.jit(make_train(env, cfg))
     t0 = time.perf_counter()
     out = jax.block_until_ready(train(jax.random.PRNGKey(args.seed)))

@@ -428,9 +428,15 @@ def transition(quat, omega, torque, params: TwinParams):
     if bound is None:
         # every body takes at least `substeps` substeps: those run unmasked, the rest in a while_loop
         # (no iteration at ordinary rates)
-        q, w = quat, omega
-        for _ in range(params.substeps):
-            q, w = _rk4(q, w, torque, J, Ji, h)
+        def plain(_, qw):
+            return _rk4(qw[0], qw[1], torque, J, Ji, h)
+
+        if params.substeps <= 4:  # unrolled
+            q, w = quat, omega
+            for k in range(params.substeps):
+                q, w = plain(k, (q, w))
+        else:
+            q, w = jax.lax.fori_loop(0, params.substeps, plain, (quat, omega))
         top = jnp.max(used)
 
         def cond(c):
