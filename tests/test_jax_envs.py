@@ -103,3 +103,41 @@ def test_ippo_update_runs_on_the_marl_env():
     moved = jax.tree.map(lambda a, b: float(jnp.abs(a - b).max()), out["params"], params0)
     assert max(jax.tree.leaves(moved)) > 0.0  # the update changed the shared policy
     assert np.isfinite(metrics["episode_return"]).all()
+
+
+class _Bandit:
+    """A two-agent contextual bandit with the MARL env's interface: observe x in [-0.5, 0.5]^3, reward
+    ``-|a - x|^2``, every step a new episode. PPO must learn ``a = x``."""
+
+    num_agents = 2
+    agents = ["agent_0", "agent_1"]
+
+    class layout:  # noqa: N801 - mimics ObsLayout's dim
+        dim = 3
+
+    def reset(self, key):
+        x = jax.random.uniform(key, (2, 3), minval=-0.5, maxval=0.5)
+        return {a: x[i] for i, a in enumerate(self.agents)}, x
+
+    def batch_obs(self, obs):
+        return jnp.stack([obs[a] for a in self.agents], axis=-2)
+
+    def step(self, key, state, actions):
+        a = jnp.stack([actions[k] for k in self.agents])
+        r = -jnp.sum((a - state) ** 2, axis=-1)
+        obs, new = self.reset(key)
+        dones = dict.fromkeys([*self.agents, "__all__"], jnp.asarray(True))
+        return obs, new, {k: r[i] for i, k in enumerate(self.agents)}, dones, {}
+
+
+def test_ppo_learns_a_contextual_bandit():
+    """The trainer's algorithm (rollout, GAE, clipped surrogate, Adam) on a problem with a known answer."""
+    from train import jax_ppo
+
+    cfg = jax_ppo.PPOConfig(
+        num_envs=16, num_steps=16, num_updates=40, num_minibatches=4, lr=1e-3, hidden=(32, 32), log_std_init=-1.0
+    )
+    m = jax.device_get(jax.jit(jax_ppo.make_train(_Bandit(), cfg))(jax.random.PRNGKey(0))["metrics"])
+    # a random policy scores about -0.65 (variance of x plus exploration); learning a = x removes most of it
+    assert m["mean_reward"][0] < -0.4 and m["mean_reward"][-1] > -0.15
+    assert m["log_std"][-1] < -1.3  # and exploration shrinks

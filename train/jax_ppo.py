@@ -176,6 +176,8 @@ def make_train(env: QuatSyncMARLEnv, cfg: PPOConfig):
             (params, opt_state, key), losses = jax.lax.scan(epoch, (params, opt_state, key), None, cfg.update_epochs)
             metrics = {
                 "loss": losses.mean(),
+                "log_std": params["params"]["log_std"].mean(),
+                "mean_abs_action": jnp.abs(acts).mean(),
                 "mean_reward": rews.mean(),
                 "episode_return": jnp.where(n_done > 0, last_ret.mean(), 0.0),
             }
