@@ -77,7 +77,12 @@ def test_marl_env_interface_and_autoreset():
     # truncated at step 3, then the automatic reset starts a new episode
     assert dones == [False, False, True, False]
     assert int(state.steps) == 1
-    # batched: vmap over copies
+
+
+@pytest.mark.slow
+def test_marl_env_vmaps():
+    env = QuatSyncMARLEnv(n_agents=5, max_steps=3, link_delay=1, link_loss=0.2, observe_link_age=True)
+    key = jax.random.PRNGKey(0)
     keys = np.asarray(jax.random.split(key, 8))
     obs_b, state_b = jax.jit(jax.vmap(env.reset))(keys)
     acts_b = {a: np.zeros((8, 3)) for a in env.agents}

@@ -298,31 +298,37 @@ def test_jit_vmap_and_batched_equals_single():
 
 
 def test_float32_runs_finite_and_close_to_float64():
+    """The float32 twin runs the float64 model in single precision: over 300 steps of an open-loop action
+    pattern from the numba simulator's initial state, its returns agree with the numba (float64) ones."""
     config = SyncConfig(**CONFIGS["leader_follower"])
     p32 = twin.TwinParams.from_config(config, dtype=jnp.float32)
-    p64 = twin.TwinParams.from_config(config, dtype=jnp.float64)
-    B, T = 2, 300
-    # one initial state for both (JAX draws differ between dtypes); the config has no per-step draws
-    init = jax.jit(jax.vmap(twin.draw_reset, in_axes=(0, None)))(jax.random.split(jax.random.PRNGKey(0), B), p64)
+    B, T, N = 2, 300, config.n_agents
+    sim = Simulator(config, B)
+    sim.reset(seed=5)
+    phase = np.random.default_rng(0).uniform(0, 2 * np.pi, (N, 3))
+    actions = np.stack([np.broadcast_to(0.3 * np.sin(0.05 * t + phase), (B, N, 3)) for t in range(T)])
+    ref = np.stack([sim.step(a)[1] for a in actions])  # (T, B, N) float64 rewards
+    zeros = np.zeros((B, N, config.n_vectors, 3))
 
-    def run(params):
-        state, obs = jax.vmap(twin.reset_core, in_axes=(0, 0, 0, 0, 0, 0, None))(*init, params)
+    def run(quat, omega, quat_d, acts):
+        state, _ = jax.vmap(twin.reset_core, in_axes=(0, 0, 0, 0, 0, None, None))(
+            quat, omega, quat_d, zeros, zeros, 0, p32
+        )
 
-        def body(carry, key):
-            state, obs = carry
-            action = -0.5 * jnp.tanh(obs[..., -3:])  # damp the observed rate
-            state, obs, reward, _, _ = twin.step_batch(key, state, action, params)
-            return (state, obs), reward
+        def body(state, a):
+            state, obs, reward, _, _ = twin.step_batch(jax.random.PRNGKey(0), state, a, p32)
+            return state, (reward, obs)
 
-        (state, _), rewards = jax.lax.scan(body, (state, obs), jax.random.split(jax.random.PRNGKey(1), T))
-        return state, rewards
+        return jax.lax.scan(body, state, acts)
 
-    s32, r32 = jax.jit(run)(p32)
-    s64, r64 = jax.jit(run)(p64)
-    assert s32.quat.dtype == jnp.float32 and r32.dtype == jnp.float32 and s32.obs.dtype == jnp.float32
-    assert np.isfinite(np.asarray(r32)).all() and np.isfinite(np.asarray(s32.quat)).all()
-    # float32 rounding, not a different model: the returns agree to a few parts in 1e4 over 3 s
-    np.testing.assert_allclose(np.asarray(r32.sum(0)), np.asarray(r64.sum(0)), rtol=1e-3)
+    init = Simulator(config, B)
+    init.reset(seed=5)
+    state, (r32, obs32) = jax.device_get(jax.jit(run)(init.quat, init.omega, init.quat_d, actions))
+    assert state.quat.dtype == np.float32 and r32.dtype == np.float32 and obs32.dtype == np.float32
+    assert np.isfinite(r32).all() and np.isfinite(obs32).all()
+    # float32 rounding, not a different model: the returns agree to 1e-3 relative over 3 s
+    np.testing.assert_allclose(r32.sum(0), ref.sum(0), rtol=1e-3)
+    assert not np.allclose(r32.sum(0), ref.sum(0), rtol=1e-12)  # and it did run in single precision
 
 
 def test_reset_draws_follow_the_config():
