@@ -135,6 +135,7 @@ class _Bandit:
         return obs, new, {k: r[i] for i, k in enumerate(self.agents)}, dones, {}
 
 
+@pytest.mark.slow
 def test_ppo_learns_a_contextual_bandit():
     """The trainer's algorithm (rollout, GAE, clipped surrogate, Adam) on a problem with a known answer."""
     from train import jax_ppo
