@@ -171,7 +171,9 @@ def test_twin_equals_numba_batched(name):
 
 
 @pytest.mark.parametrize(
-    "name", ["default"] + [pytest.param(n, marks=pytest.mark.slow) for n in ("leader_follower", "lossy", "switching")]
+    "name",
+    ["default"]
+    + [pytest.param(n, marks=pytest.mark.slow) for n in ("leader_follower", "noise", "delayed", "lossy", "switching")],
 )
 def test_twin_equals_numba_single(name):
     config = SyncConfig(**CONFIGS[name])
