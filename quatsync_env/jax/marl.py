@@ -10,8 +10,9 @@ each action a (3,) torque command in [-1, 1]. The infos hold per-agent (N,) arra
 ``clipped``, and the copy's metrics repeated per agent), as JaxMARL's IPPO reshapes them per actor.
 
 When the ``jaxmarl`` package is importable, :class:`QuatSyncMARLEnv` subclasses its ``MultiAgentEnv``
-and uses its ``Box`` space; otherwise it stands alone with the same interface (``pip install jaxmarl``
-currently pulls gymnasium 1.3, which our gymnasium 1.4 pin excludes, so the extra does not install it).
+and uses its ``Box`` space; otherwise it stands alone with the same interface. ``pip install jaxmarl``
+(0.2.0) pulls gymnax 1.1.0, which requires gymnasium < 1.4 and so would replace our gymnasium 1.4: the
+``jax`` extra does not install it.
 """
 
 from __future__ import annotations
