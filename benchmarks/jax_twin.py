@@ -4,7 +4,8 @@ Prints agent-steps/s (environment copies x agents x steps per second of wall tim
 of this process) of the twin's step (``jax.vmap`` over B copies, ``lax.scan`` over steps, all inside one
 ``jax.jit``; compile time reported apart) for B = 1, 16, 256, 1024, 4096 (16384 and 65536 with
 ``--huge``) on the device JAX sees (``jax.devices()``), and of the numba :class:`~quatsync_env.core.Simulator`
-at B = 1024 measured in the same run, on the default scenario (N = 10). Each rate is the best of
+at B = 1024 measured in the same run, its windows interleaved with the twin's at B = 1024 (so that
+load from other processes hits both alike), on the default scenario (N = 10). Each rate is the best of
 ``--repeats`` windows of about ``--budget`` s. The actions are a smooth open-loop pattern (a few
 percent of the torque bound), so the bodies stay in the fixed-substep regime in both.
 
@@ -29,23 +30,26 @@ import time
 import numpy as np
 
 
-def _rate(run, budget: float, repeats: int) -> tuple[float, float]:
-    """Best calls per wall second and per CPU second of ``run()`` over ``repeats`` windows of ~``budget`` s."""
-    best_wall = best_cpu = 0.0
+def _rates(calls: dict, budget: float, repeats: int) -> dict[str, tuple[float, float]]:
+    """Best calls per wall second and per CPU second of each ``calls[name]()`` over ``repeats`` rounds of
+    windows of ~``budget`` s, the entries' windows interleaved within each round (a burst of load from other
+    processes then hits all of them alike)."""
+    best = {k: (0.0, 0.0) for k in calls}
     for _ in range(repeats):
-        n = 0
-        c0, t0 = time.process_time(), time.perf_counter()
-        while n < 2 or time.perf_counter() - t0 < budget:
-            run()
-            n += 1
-        wall = time.perf_counter() - t0
-        cpu = max(time.process_time() - c0, 1e-9)
-        best_wall, best_cpu = max(best_wall, n / wall), max(best_cpu, n / cpu)
-    return best_wall, best_cpu
+        for name, run in calls.items():
+            n = 0
+            c0, t0 = time.process_time(), time.perf_counter()
+            while n < 2 or time.perf_counter() - t0 < budget:
+                run()
+                n += 1
+            wall = time.perf_counter() - t0
+            cpu = max(time.process_time() - c0, 1e-9)
+            best[name] = (max(best[name][0], n / wall), max(best[name][1], n / cpu))
+    return best
 
 
-def _twin_rate(params, phase, B: int, budget: float, repeats: int) -> dict:
-    """The twin's agent-steps/s at B copies (one jitted scan of K steps per call)."""
+def _twin_call(params, phase, B: int):
+    """A call of K jitted twin steps at B copies: ``(call, agent-steps per call, compile seconds)``."""
     import jax
     import jax.numpy as jnp
 
@@ -77,24 +81,11 @@ def _twin_rate(params, phase, B: int, budget: float, repeats: int) -> dict:
         r.block_until_ready()
 
     call()
-    wall, cpu = _rate(call, budget, repeats)
-    row = {"B": B, "agent_steps_per_s": wall * K * B * N, "per_cpu_s": cpu * K * B * N, "compile_s": compile_s}
-    print(f"  twin B = {B:6d}: {row['agent_steps_per_s']:14,.0f} agent-steps/s (wall), "
-          f"{row['per_cpu_s']:14,.0f} per CPU s, compile {compile_s:.1f} s", flush=True)  # fmt: skip
-    return row
+    return call, K * B * N, compile_s
 
 
-def twin_rates(config, sizes, budget: float, repeats: int) -> list[dict]:
-    import jax.numpy as jnp
-
-    from quatsync_env.jax import twin
-
-    params = twin.TwinParams.from_config(config)
-    phase = jnp.asarray(np.random.default_rng(0).uniform(0, 2 * np.pi, (config.n_agents, 3)))
-    return [_twin_rate(params, phase, B, budget, repeats) for B in sizes]
-
-
-def numba_rate(config, B: int, budget: float, repeats: int) -> dict:
+def _numba_call(config, B: int):
+    """A call of 20 numba steps at B copies (reset at truncation): ``(call, agent-steps per call)``."""
     from quatsync_env import Simulator
 
     sim = Simulator(config, B)
@@ -113,10 +104,49 @@ def numba_rate(config, B: int, budget: float, repeats: int) -> dict:
                 sim.reset()
 
     call()
-    wall, cpu = _rate(call, budget, repeats)
-    out = {"B": B, "agent_steps_per_s": wall * K * B * N, "per_cpu_s": cpu * K * B * N}
-    print(f"  numba B = {B:5d}: {out['agent_steps_per_s']:14,.0f} agent-steps/s (wall), "
-          f"{out['per_cpu_s']:14,.0f} per CPU s", flush=True)  # fmt: skip
+    return call, K * B * N
+
+
+def _row(B: int, rate: tuple[float, float], per_call: int, what: str, compile_s: float | None = None) -> dict:
+    row = {"B": B, "agent_steps_per_s": rate[0] * per_call, "per_cpu_s": rate[1] * per_call}
+    tail = ""
+    if compile_s is not None:
+        row["compile_s"] = compile_s
+        tail = f", compile {compile_s:.1f} s"
+    print(f"  {what} B = {B:6d}: {row['agent_steps_per_s']:14,.0f} agent-steps/s (wall), "
+          f"{row['per_cpu_s']:14,.0f} per CPU s{tail}", flush=True)  # fmt: skip
+    return row
+
+
+def twin_rates(config, sizes, budget: float, repeats: int) -> list[dict]:
+    import jax.numpy as jnp
+
+    from quatsync_env.jax import twin
+
+    params = twin.TwinParams.from_config(config)
+    phase = jnp.asarray(np.random.default_rng(0).uniform(0, 2 * np.pi, (config.n_agents, 3)))
+    rows = []
+    for B in sizes:
+        call, per_call, compile_s = _twin_call(params, phase, B)
+        rows.append(_row(B, _rates({"t": call}, budget, repeats)["t"], per_call, "twin ", compile_s))
+    return rows
+
+
+def twin_vs_numba(config, B: int, budget: float, repeats: int) -> dict:
+    """The twin and the numba core at B copies, their windows interleaved: the ratio of the run."""
+    import jax.numpy as jnp
+
+    from quatsync_env.jax import twin
+
+    params = twin.TwinParams.from_config(config)
+    phase = jnp.asarray(np.random.default_rng(0).uniform(0, 2 * np.pi, (config.n_agents, 3)))
+    t_call, t_per, _ = _twin_call(params, phase, B)
+    n_call, n_per = _numba_call(config, B)
+    best = _rates({"twin": t_call, "numba": n_call}, budget, repeats)
+    out = {"twin": _row(B, best["twin"], t_per, "twin "), "numba": _row(B, best["numba"], n_per, "numba")}
+    out["ratio_wall"] = out["twin"]["agent_steps_per_s"] / out["numba"]["agent_steps_per_s"]
+    out["ratio_cpu"] = out["twin"]["per_cpu_s"] / out["numba"]["per_cpu_s"]
+    print(f"  twin / numba at B = {B} (interleaved): {out['ratio_wall']:.2f}x wall, {out['ratio_cpu']:.2f}x CPU")
     return out
 
 
@@ -193,11 +223,7 @@ def main(argv: list[str] | None = None) -> dict:
           f"{'float64' if args.x64 else 'float32'}; {platform.processor() or platform.machine()}")  # fmt: skip
     res = {"device": f"{dev.platform} {dev.device_kind}", "dtype": "float64" if args.x64 else "float32"}
     res["twin"] = twin_rates(config, sizes, args.budget, args.repeats)
-    res["numba"] = numba_rate(config, 1024, args.budget, args.repeats)
-    twin1024 = [r for r in res["twin"] if r["B"] == 1024]
-    if twin1024:
-        ratio = twin1024[0]["agent_steps_per_s"] / res["numba"]["agent_steps_per_s"]
-        print(f"  twin / numba at B = 1024: {ratio:.2f}x")
+    res["twin_vs_numba_1024"] = twin_vs_numba(config, 1024, args.budget, args.repeats)
     if args.ppo:
         res["ppo"] = ppo_rates(config, args.ppo_updates)
     if args.json:
