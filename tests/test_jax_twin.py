@@ -376,3 +376,38 @@ def test_every_config_field_is_covered(monkeypatch):
     twin.TwinParams.from_config(SyncConfig())  # at its default: accepted
     with pytest.raises(ValueError, match="SyncConfig.link_jitter"):
         twin.TwinParams.from_config(SyncConfig(link_jitter=2, link_delay=1))
+
+
+@pytest.mark.slow
+def test_analytic_gradients_improve_a_linear_policy():
+    """Back-propagation through 200 steps (B = 8 copies) as a policy optimiser: 30 Adam steps on a
+    tanh-linear policy of the observation (rates observed) raise the return by more than 40%."""
+    import optax
+
+    config = SyncConfig(n_agents=4, include_angular_velocity=True, init_max_rate=0.5, max_steps=200)
+    params = twin.TwinParams.from_config(config, substep_bound=1)
+    keys = np.asarray(jax.random.split(jax.random.PRNGKey(0), 8))
+
+    def ret(W):
+        state, obs = jax.vmap(twin.reset, in_axes=(0, None))(keys, params)
+
+        def body(carry, _):
+            state, obs = carry
+            step = jax.vmap(twin.step, in_axes=(None, 0, 0, None))
+            state, obs, reward, _, _ = step(jax.random.PRNGKey(0), state, jnp.tanh(obs @ W), params)
+            return (state, obs), jnp.mean(jnp.sum(reward, axis=-1))
+
+        return jnp.sum(jax.lax.scan(body, (state, obs), None, 200)[1])
+
+    value_and_grad = jax.jit(jax.value_and_grad(ret))
+    W = np.zeros((params.obs_dim, 3))
+    opt = optax.adam(0.02)
+    opt_state = opt.init(W)
+    first = None
+    for _ in range(30):
+        value, grad = value_and_grad(W)
+        first = float(value) if first is None else first
+        updates, opt_state = opt.update(-grad, opt_state, W)
+        W = optax.apply_updates(W, updates)
+    last = float(value_and_grad(W)[0])
+    assert first < 0 and last > 0.6 * first, (first, last)
