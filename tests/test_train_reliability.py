@@ -66,6 +66,9 @@ BAD_PPO = [
     (["--error-scaling", "--pretrain", "diff", "--pretrain-epochs", "0"], "--pretrain-epochs 0"),
     (["--pretrain", "diff"], "needs --error-scaling"),
     (["--residual", "lqr"], "--residual 'lqr': must be one of"),
+    (["--anchor-coef", "-1"], "--anchor-coef -1.0"),
+    (["--anchor-coef", "nan"], "--anchor-coef nan"),
+    (["--recurrent", "--anchor-coef", "1"], "the anchor is for the MLP policy, not --recurrent"),
 ]
 
 

@@ -144,6 +144,7 @@ RULES: dict[str, Callable[[Any], str | None]] = {
     "error_level_low": _below(ErrorScaling.level_high),
     "residual": _choice_or_none(_residual_bases),
     "pretrain": _choice_or_none(_experts),
+    "anchor_coef": _float(0.0),
     "pretrain_rounds": _int(1),
     "pretrain_steps": _int(1),
     "pretrain_epochs": _int(1),
@@ -165,6 +166,15 @@ def validate_args(args: Any) -> None:
         problems.append(
             f"--pretrain {args.pretrain!r}: clones the expert in error-scaled units, so it needs --error-scaling"
         )
+    if getattr(args, "pretrain", None) in _experts() and getattr(args, "resume", None) is None:
+        from .pretrain import expert_params
+
+        try:  # a tuned expert needs tuned gains for the training scenario
+            expert_params(args.pretrain, getattr(args, "scenario", None))
+        except ValueError as e:
+            problems.append(str(e))
+    if getattr(args, "anchor_coef", 0.0) not in (0, 0.0) and getattr(args, "recurrent", False):
+        problems.append(f"--anchor-coef {args.anchor_coef!r}: the anchor is for the MLP policy, not --recurrent")
     if problems:
         raise ValueError("invalid arguments:\n  " + "\n  ".join(problems))
 

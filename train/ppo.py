@@ -19,13 +19,14 @@ gives the measurements behind the defaults.
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import cli, common
-from .atomic import save_atomic
+from .atomic import save_atomic, write_atomic
 from .recipe import callbacks, check_args, finish, prepare
 
 ALGO = "ppo"
@@ -65,7 +66,17 @@ class Args:
     )
     pretrain: str | None = field(
         default=None,
-        metadata={"help": "warm start by behaviour cloning + DAgger from an expert: 'diff' (needs --error-scaling)"},
+        metadata={
+            "help": "warm start by behaviour cloning + DAgger from an expert: 'diff', or 'diff_tuned' / "
+            "'slew_tuned' with the scenario's tuned gains (train/pretrain.py; needs --error-scaling)"
+        },
+    )
+    anchor_coef: float = field(
+        default=0.0,
+        metadata={
+            "help": "PPO loss += this x KL(pi_start || pi) on the rollout states, pi_start the policy PPO starts "
+            "from (the clone of --pretrain); 0 = plain PPO (train/anchor.py)"
+        },
     )
     pretrain_rounds: int = field(default=3, metadata={"help": "pretraining: 1 expert-driven + (n - 1) DAgger rounds"})
     pretrain_steps: int = field(default=4000, metadata={"help": "pretraining: control periods per round (40 s)"})
@@ -99,8 +110,9 @@ class Args:
     verbose: int = field(default=0, metadata={"help": "SB3 verbosity"})
 
 
-def _pretrain(args, model, config) -> None:
-    """Behaviour cloning + DAgger (:mod:`train.pretrain`) on 40 s episodes of the training stack, seeded apart."""
+def _pretrain(args, model, config, run_dir: Path) -> None:
+    """Behaviour cloning + DAgger (:mod:`train.pretrain`) on 40 s episodes of the training stack, seeded apart;
+    the expert, its parameters and the losses go to ``RUN/pretrain.json``."""
     from . import pretrain
     from .evaluate import PRETRAIN_OFFSET
 
@@ -117,9 +129,32 @@ def _pretrain(args, model, config) -> None:
         error_scaling=common.error_scaling_of(vars(args)),
         residual=args.residual,
     )
-    pretrain.pretrain(
-        model, bc_env, config, args.pretrain, args.pretrain_rounds, args.pretrain_steps, args.pretrain_epochs, args.seed
+    law, params = pretrain.expert_params(args.pretrain, args.scenario)
+    losses = pretrain.pretrain(
+        model,
+        bc_env,
+        config,
+        args.pretrain,
+        args.pretrain_rounds,
+        args.pretrain_steps,
+        args.pretrain_epochs,
+        args.seed,
+        scenario=args.scenario,
     )
+    record = {"expert": args.pretrain, "law": law, "params": params, "scenario": args.scenario, "mse": losses}
+    write_atomic(run_dir / "pretrain.json", lambda fh: json.dump(record, fh, indent=2), overwrite=False)
+
+
+def _anchor(args, model, run_dir: Path) -> None:
+    """``--anchor-coef``: anchor PPO to the run's clone (``pretrained_model.zip``) or, without one, to the
+    policy this ``learn`` starts from (train/anchor.py)."""
+    if args.anchor_coef <= 0:
+        return
+    clone = run_dir / "pretrained_model.zip"
+    if args.resume is not None and (Path(args.resume) / "pretrained_model.zip").is_file():
+        clone = Path(args.resume) / "pretrained_model.zip"
+    start = type(model).load(str(clone), device="cpu").policy if clone.is_file() else model.policy
+    model.set_anchor(start, args.anchor_coef)
 
 
 def train(args: Args) -> Path:
@@ -129,6 +164,10 @@ def train(args: Args) -> Path:
         from sb3_contrib import RecurrentPPO as Algo
 
         policy = "MlpLstmPolicy"
+    elif args.anchor_coef > 0:
+        from .anchor import AnchoredPPO as Algo
+
+        policy = "MlpPolicy"
     else:
         from stable_baselines3 import PPO as Algo
 
@@ -159,9 +198,10 @@ def train(args: Args) -> Path:
         )
         steps_before, remaining, reset = 0, args.total_timesteps, True
         if args.pretrain is not None:
-            _pretrain(args, model, config)
+            _pretrain(args, model, config, run_dir)
             # the clone before PPO, for comparison
             save_atomic(run_dir / "pretrained_model.zip", model.save, overwrite=False)
+    _anchor(args, model, run_dir)
     cbs = callbacks(args, run_dir, env, eval_env, config.n_agents)
     model.learn(
         total_timesteps=remaining,

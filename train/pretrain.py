@@ -1,7 +1,19 @@
 """Behaviour cloning with DAgger from an analytic expert, as a warm start for PPO (``train.ppo --pretrain``).
 
-The expert is velocity-free by differentiation (``baselines.DifferentiatedRateController``): it reads
-the same observation rows as the policy, is precise (1e-6 deg without noise) and cheap. It runs on the
+The expert (``--pretrain``, :data:`EXPERTS`) is velocity-free: it reads the same observation rows as the
+policy, is precise (1e-6 deg without noise) and cheap:
+
+- ``diff``: velocity-free by differentiation (``baselines.DifferentiatedRateController``) with its default
+  gains (the paper's ``k_Q``, ``k_w = 0.03``): precise but slow (about 10 s to 1 deg on the default scenario);
+- ``diff_tuned``: the same law (raw difference, ``baselines.tuned`` law ``diff_raw``) with the gains tuned for
+  the training scenario, ``baselines.tuned.tuned_params("diff_raw", scenario)``;
+- ``slew_tuned``: the saturation-aware slew law (``baselines.saturated``, law ``slew``) with its tuned gains.
+
+A tuned expert needs a tuned entry for the run's named scenario (``python -m train.tune_gains``); the run
+refuses to start without one and writes the expert's parameters to ``RUN/pretrain.json``. A tuned law
+asks for more torque per unit error than the default ``--error-gain 0.2`` gives the policy (its targets
+clip at 1 on about 17% of the tuned ``diff_raw`` law's samples of the default scenario, 0.8% at gain 1):
+pair it with ``--error-gain 1`` or more. The expert runs on the
 simulator's raw observations; the policy learns on the error-scaled features of its own training stack
 (:mod:`train.features`), with targets ``clip(a_expert / (gain * min(s, scale_cap)), -1, 1)``, the expert's
 action in the policy's units, so one MSE weighs every scale alike.
@@ -20,15 +32,45 @@ from typing import Any
 
 import numpy as np
 
-EXPERTS = ("diff",)
+EXPERTS = ("diff", "diff_tuned", "slew_tuned")
+"""The demonstrators ``--pretrain`` accepts (module docstring)."""
+
+TUNED_EXPERTS = {"diff_tuned": "diff_raw", "slew_tuned": "slew"}
+"""Expert name -> the :mod:`baselines.tuned` law it runs with the training scenario's tuned gains."""
 
 
-def _expert(name: str, config: Any, n_envs: int):
+def expert_params(name: str, scenario: str | None) -> tuple[str, dict[str, float]]:
+    """The :mod:`baselines.tuned` law and parameters of expert ``name`` for named scenario ``scenario``:
+    ``("diff_raw", {})`` (the law's default gains) for ``diff``; the tuned gains for ``diff_tuned`` / ``slew_tuned``.
+
+    Raises ``ValueError`` naming the expert, the law and the scenario when no tuned entry exists."""
     if name not in EXPERTS:
         raise ValueError(f"--pretrain must be one of {EXPERTS} (or omitted), got {name!r}")
-    from baselines import DifferentiatedRateController
+    if name not in TUNED_EXPERTS:
+        return "diff_raw", {}
+    from baselines.tuned import TUNED_FILE, tuned_params
 
-    return DifferentiatedRateController(config, n_envs=n_envs)
+    law = TUNED_EXPERTS[name]
+    params = None if scenario is None else tuned_params(law, scenario)
+    if params is None:
+        raise ValueError(
+            f"--pretrain {name!r} needs the gains of law {law!r} tuned for scenario {scenario!r}, and "
+            f"{TUNED_FILE.name} has none (python -m train.tune_gains --scenarios {scenario} --laws {law})"
+        )
+    return law, params
+
+
+def _expert(name: str, config: Any, n_envs: int, scenario: str | None = None):
+    """Expert ``name`` (:data:`EXPERTS`) on ``config`` for ``n_envs`` copies; ``scenario`` names the tuned
+    gains of a tuned expert."""
+    law, params = expert_params(name, scenario)
+    if name not in TUNED_EXPERTS:  # the untuned expert, built exactly as before the tuned ones existed
+        from baselines import DifferentiatedRateController
+
+        return DifferentiatedRateController(config, n_envs=n_envs)
+    from baselines.tuned import make_law
+
+    return make_law(law, config, params, n_envs=n_envs)
 
 
 def collect(model: Any, env: Any, expert: Any, steps: int, use_policy: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -90,10 +132,21 @@ def fit(model: Any, x: np.ndarray, y: np.ndarray, epochs: int, batch: int = 4096
     return float(loss.detach())
 
 
-def pretrain(model: Any, env: Any, config: Any, expert: str, rounds: int, steps: int, epochs: int, seed: int) -> list:
-    """Behaviour cloning (round 0) then ``rounds - 1`` DAgger rounds; returns the loss after each round."""
+def pretrain(
+    model: Any,
+    env: Any,
+    config: Any,
+    expert: str,
+    rounds: int,
+    steps: int,
+    epochs: int,
+    seed: int,
+    scenario: str | None = None,
+) -> list:
+    """Behaviour cloning (round 0) then ``rounds - 1`` DAgger rounds; returns the loss after each round.
+    ``scenario``: the named training scenario whose tuned gains a tuned expert uses."""
     sim = env.unwrapped.sim
-    exp = _expert(expert, config, sim.n_envs)
+    exp = _expert(expert, config, sim.n_envs, scenario)
     xs, ys, losses = [], [], []
     for r in range(rounds):
         x, y = collect(model, env, exp, steps, use_policy=r > 0)
