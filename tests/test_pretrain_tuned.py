@@ -163,3 +163,31 @@ def test_the_anchor_keeps_ppo_near_its_start():
     assert kls[0.0] > 0 and kls[100.0] < 0.2 * kls[0.0], kls
     with pytest.raises(ValueError, match="anchor coefficient must be a finite number >= 0, got -1"):
         _tiny_model(0.0).set_anchor(_tiny_model(0.0).policy, -1)
+
+
+def test_settled_samples_can_be_left_out(table):
+    from train.features import ErrorScaling
+
+    cfg = common.make_config("default", ["n_agents=4", "max_steps=30"])
+
+    def fresh():  # the same initial conditions each time
+        env = common.build_env(cfg, 2, 11, 1, False, False, 0.99, frame_diff=True, error_scaling=ErrorScaling(gain=1.0))
+        return env, pretrain._expert("diff_tuned", cfg, 2, "default")
+
+    x, y = pretrain.collect(None, *fresh(), 20, use_policy=False)
+    assert x.shape == (20 * 8, x.shape[1]) and y.shape == (20 * 8, 3)
+    env, expert = fresh()  # replay the expert-driven samples to read their error scales
+    es = pretrain._find(env, "VecErrorScaling")
+    env.reset()
+    expert.reset()
+    scales = []
+    for _ in range(20):
+        scales.append(es._scale.copy())
+        env.step(np.clip(expert.act_batch(env.unwrapped.sim.obs).reshape(8, 3) / es._scale[:, None], -1, 1))
+    scales = np.concatenate(scales)
+    cut = float(np.median(scales))
+    xk, yk = pretrain.collect(None, *fresh(), 20, use_policy=False, min_scale=cut)
+    keep = scales >= cut
+    assert 0 < len(xk) == keep.sum() < len(x)
+    np.testing.assert_array_equal(xk, x[keep])
+    np.testing.assert_array_equal(yk, y[keep])

@@ -145,6 +145,7 @@ RULES: dict[str, Callable[[Any], str | None]] = {
     "residual": _choice_or_none(_residual_bases),
     "pretrain": _choice_or_none(_experts),
     "anchor_coef": _float(0.0),
+    "pretrain_min_scale": _float(0.0),
     "pretrain_rounds": _int(1),
     "pretrain_steps": _int(1),
     "pretrain_epochs": _int(1),

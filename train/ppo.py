@@ -78,6 +78,13 @@ class Args:
             "from (the clone of --pretrain); 0 = plain PPO (train/anchor.py)"
         },
     )
+    pretrain_min_scale: float = field(
+        default=0.0,
+        metadata={
+            "help": "pretraining: leave out samples of error scale below this (settled beyond float32 resolution; "
+            "0 keeps all; train/pretrain.py)"
+        },
+    )
     pretrain_rounds: int = field(default=3, metadata={"help": "pretraining: 1 expert-driven + (n - 1) DAgger rounds"})
     pretrain_steps: int = field(default=4000, metadata={"help": "pretraining: control periods per round (40 s)"})
     pretrain_epochs: int = field(default=3, metadata={"help": "pretraining: epochs over the data after each round"})
@@ -140,6 +147,7 @@ def _pretrain(args, model, config, run_dir: Path) -> None:
         args.pretrain_epochs,
         args.seed,
         scenario=args.scenario,
+        min_scale=args.pretrain_min_scale,
     )
     record = {"expert": args.pretrain, "law": law, "params": params, "scenario": args.scenario, "mse": losses}
     write_atomic(run_dir / "pretrain.json", lambda fh: json.dump(record, fh, indent=2), overwrite=False)

@@ -18,6 +18,16 @@ simulator's raw observations; the policy learns on the error-scaled features of 
 (:mod:`train.features`), with targets ``clip(a_expert / (gain * min(s, scale_cap)), -1, 1)``, the expert's
 action in the policy's units, so one MSE weighs every scale alike.
 
+**Settled samples** (``--pretrain-min-scale``, off by default). A fast expert spends most of an episode
+settled: under the tuned ``diff_raw`` law of the default scenario the median error is 2e-4 deg at 5 s and
+1e-14 deg at 20 s, far below what the float32 observations resolve (about 1e-7 in a unit vector, so the
+rate parts of the frame difference are mostly quantisation noise below an error scale of about 1e-5). Such
+samples pair noise features with targets near zero. ``min_scale`` leaves out the samples of a smaller error
+scale (below ``10**level_low`` = 1e-2 the features are scale-free, so the samples above ``min_scale`` still
+teach the settled regime). Measured on the default scenario (seed 1, gain 1, 100 held-out episodes): it did
+not help the clone of the tuned law (72% / 49% at 1 / 0.1 deg with every sample; 59% / 17% with
+``min_scale`` 1e-3, 49% / 34% with 1e-4), since it also leaves out about 90% of the expert-driven round.
+
 Round 0 is driven by the expert; each later round is driven by the current policy (deterministic mean)
 and labelled by the expert (DAgger, Ross et al. 2011), so the clone also learns to recover from its own
 mistakes. The data of every round is kept. Then PPO starts from the cloned actor.
@@ -73,9 +83,12 @@ def _expert(name: str, config: Any, n_envs: int, scenario: str | None = None):
     return make_law(law, config, params, n_envs=n_envs)
 
 
-def collect(model: Any, env: Any, expert: Any, steps: int, use_policy: bool) -> tuple[np.ndarray, np.ndarray]:
+def collect(
+    model: Any, env: Any, expert: Any, steps: int, use_policy: bool, min_scale: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
     """``steps`` control periods of ``env`` (an error-scaled training stack) driven by the expert or by the
-    policy's mean; returns (features (steps * slots, F), expert targets (steps * slots, 3))."""
+    policy's mean; returns (features (n, F), expert targets (n, 3)) of the ``n <= steps * slots`` samples
+    whose error scale is at least ``min_scale`` (all with the default 0)."""
     es_env = _find(env, "VecErrorScaling")
     sim = env.unwrapped.sim
     B, N = sim.n_envs, sim.n_agents
@@ -86,8 +99,9 @@ def collect(model: Any, env: Any, expert: Any, steps: int, use_policy: bool) -> 
         a_exp = expert.act_batch(sim.obs).reshape(B * N, 3)
         scale = np.minimum(es_env._scale, es_env.params.scale_cap)
         target = np.clip(a_exp / (es_env.params.gain * scale[:, None]), -1.0, 1.0)
-        feats.append(obs.copy())
-        targets.append(target.astype(np.float32))
+        keep = es_env._scale >= min_scale
+        feats.append(obs[keep])
+        targets.append(target[keep].astype(np.float32))
         if use_policy:
             act, _ = model.predict(obs, deterministic=True)
         else:
@@ -142,14 +156,16 @@ def pretrain(
     epochs: int,
     seed: int,
     scenario: str | None = None,
+    min_scale: float = 0.0,
 ) -> list:
     """Behaviour cloning (round 0) then ``rounds - 1`` DAgger rounds; returns the loss after each round.
-    ``scenario``: the named training scenario whose tuned gains a tuned expert uses."""
+    ``scenario``: the named training scenario whose tuned gains a tuned expert uses; ``min_scale``: samples
+    of a smaller error scale are left out (see the module docstring)."""
     sim = env.unwrapped.sim
     exp = _expert(expert, config, sim.n_envs, scenario)
     xs, ys, losses = [], [], []
     for r in range(rounds):
-        x, y = collect(model, env, exp, steps, use_policy=r > 0)
+        x, y = collect(model, env, exp, steps, use_policy=r > 0, min_scale=min_scale)
         xs.append(x)
         ys.append(y)
         losses.append(fit(model, np.concatenate(xs), np.concatenate(ys), epochs, seed=seed + r))
