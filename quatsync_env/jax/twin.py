@@ -44,6 +44,7 @@ import numpy as np
 from ..config import DISTURBANCE_SIGMAS, SyncConfig
 from ..dynamics import MAX_SUBSTEPS
 from ..layout import ObsLayout
+from ..rewards import link_share
 
 __all__ = [
     "Draws",
@@ -100,6 +101,7 @@ class TwinParams:
     inertia_inv: Any  # (N, 3, 3)
     ref_vectors: Any  # (m, 3) the a_l
     weights: Any  # (m,) the c_l
+    link_share: Any  # the share of an edge's term each receiving end pays (rewards.link_share)
     leader_flag: Any  # (N,)
     nbr_mask: Any  # (N, D) 1.0 for a used slot
     switch_masks: Any  # (G, N, D) (G = 1 without switching: the fixed mask)
@@ -220,6 +222,7 @@ class TwinParams:
             inertia_inv=f(np.linalg.inv(config.inertia)),
             ref_vectors=f(config.ref_vectors),
             weights=f(config.reward_vector_weights),
+            link_share=f(link_share(config.directed)),
             leader_flag=f(leader_flag),
             nbr_mask=f(g.neighbor_mask),
             switch_masks=f(masks),
@@ -519,7 +522,7 @@ def reward_stage(exact, ref_b, omega, torque_ctrl, params: TwinParams):
     ``w_precision > 0``, ``precision`` (N,)."""
     valid = (params.nbr_index >= 0).astype(exact.dtype)
     d = exact[:, None] - exact[_safe_nbr(params)]  # (N, D, m, 3)
-    att = jnp.sum(0.5 * _weighted_sq(d, params.weights) * valid, axis=-1)
+    att = jnp.sum(params.link_share * _weighted_sq(d, params.weights) * valid, axis=-1)
     if params.leader_follower:
         lead = jnp.zeros_like(att).at[0].set(_weighted_sq(exact[0] - ref_b, params.weights))
     else:
