@@ -66,6 +66,8 @@ BAD_PPO = [
     (["--error-scaling", "--pretrain", "diff", "--pretrain-epochs", "0"], "--pretrain-epochs 0"),
     (["--pretrain", "diff"], "needs --error-scaling"),
     (["--residual", "lqr"], "--residual 'lqr': must be one of"),
+    (["--scenario", "paper_leaderless", "--residual", "slew_tuned"], "--residual 'slew_tuned' needs the gains"),
+    (["--error-scaling", "--pretrain", "diff", "--residual", "paper"], "the clone learns the expert's action"),
     (["--anchor-coef", "-1"], "--anchor-coef -1.0"),
     (["--anchor-coef", "nan"], "--anchor-coef nan"),
     (["--recurrent", "--anchor-coef", "1"], "the anchor is for the MLP policy, not --recurrent"),

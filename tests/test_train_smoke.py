@@ -270,9 +270,11 @@ def test_error_scaled_model_reloads_and_applies_the_same_torques(es_run):
     assert np.all(np.abs(obs) <= 1.0)
 
 
-def test_residual_model_drives_the_same_trajectory_as_its_training_stack(tmp_path):
-    """A residual (paper's law + learned correction) model: the training stack and LoadedPolicy on a separate
-    Simulator, from the same seed, give the same states step by step (base law state reset included)."""
+@pytest.mark.parametrize("base", ["paper", "slew_tuned"])
+def test_residual_model_drives_the_same_trajectory_as_its_training_stack(tmp_path, base):
+    """A residual (analytic law + learned correction) model: the training stack and LoadedPolicy on a separate
+    Simulator, from the same seed, give the same states step by step (base law state reset included); the
+    slew law with the default scenario's tuned gains as well as the paper's law."""
     from quatsync_env.core import Simulator
 
     run = ppo.main(
@@ -284,7 +286,7 @@ def test_residual_model_drives_the_same_trajectory_as_its_training_stack(tmp_pat
             "--eval-freq",
             "0",
             "--residual",
-            "paper",
+            base,
             "--error-scaling",
             "--run-dir",
             str(tmp_path / "res"),
@@ -303,8 +305,10 @@ def test_residual_model_drives_the_same_trajectory_as_its_training_stack(tmp_pat
         training=False,
         frame_diff=True,
         error_scaling=common.error_scaling_of(meta["args"]),
-        residual="paper",
+        residual=base,
+        scenario="default",
     )
+    assert meta["args"]["residual"] == base
     model = PPO.load(str(run / "final_model.zip"), device="cpu")
     pol = LoadedPolicy(run, which="final", n_envs=2)
     sim = Simulator(cfg, 2)

@@ -174,6 +174,19 @@ def validate_args(args: Any) -> None:
             expert_params(args.pretrain, getattr(args, "scenario", None))
         except ValueError as e:
             problems.append(str(e))
+    residual = getattr(args, "residual", None)
+    if residual is not None and getattr(args, "pretrain", None) is not None:
+        problems.append(
+            f"--pretrain {args.pretrain!r} with --residual {residual!r}: the clone learns the expert's action, a "
+            "residual policy a correction of its law; use one of them"
+        )
+    if residual in _residual_bases() and residual != "paper" and getattr(args, "resume", None) is None:
+        from .pretrain import expert_params
+
+        try:  # a tuned base needs tuned gains for the training scenario
+            expert_params(residual, getattr(args, "scenario", None))
+        except ValueError as e:
+            problems.append(str(e).replace("--pretrain", "--residual"))
     if getattr(args, "anchor_coef", 0.0) not in (0, 0.0) and getattr(args, "recurrent", False):
         problems.append(f"--anchor-coef {args.anchor_coef!r}: the anchor is for the MLP policy, not --recurrent")
     if problems:

@@ -199,13 +199,22 @@ def checkpoint_problem(path: str | os.PathLike) -> str | None:
 # env stacks
 
 
-RESIDUAL_BASES = ("paper",)
+RESIDUAL_BASES = ("paper", "slew_tuned", "diff_tuned")
+"""Analytic laws a residual policy can correct (``--residual``): the paper's law at the scenario's gains, or
+the slew law (:mod:`baselines.saturated`) / the raw differentiated law with the gains tuned for the
+training scenario (``baselines/tuned_gains.json``, as ``--pretrain slew_tuned`` / ``diff_tuned``)."""
 
 
-def residual_base(name: str, config: SyncConfig, n_envs: int):
-    """The analytic law under a residual policy: ``"paper"``, the velocity-free controller with the scenario's gains."""
+def residual_base(name: str, config: SyncConfig, n_envs: int, scenario: str | None = None):
+    """The analytic law under a residual policy (:data:`RESIDUAL_BASES`): ``"paper"``, the velocity-free
+    controller with the scenario's gains; ``"slew_tuned"`` / ``"diff_tuned"``, the law with the gains tuned
+    for named scenario ``scenario`` (``ValueError`` naming the law and scenario when none are recorded)."""
     if name not in RESIDUAL_BASES:
         raise ValueError(f"residual must be one of {RESIDUAL_BASES} or None, got {name!r}")
+    if name != "paper":
+        from .pretrain import _expert
+
+        return _expert(name, config, n_envs, scenario)
     import warnings
 
     from baselines import RepeatedEigenvalueWarning, VelocityFreeController
@@ -264,10 +273,13 @@ def build_env(
     action_scale: float = 1.0,
     error_scaling: Any = None,
     residual: str | None = None,
+    scenario: str | None = None,
 ):
     """``VecNormalize(VecFrameStack(VecErrorScaling(VecFrameDelta(VecMonitor(QuatSyncVecEnv)))))``; all but the
     innermost two are optional (``error_scaling``: a :class:`train.features.ErrorScaling`, needs ``frame_diff``).
-    ``residual="paper"`` puts :class:`train.vec_env.VecResidual` with the paper's law right above the monitor.
+    ``residual`` (:data:`RESIDUAL_BASES`) puts :class:`train.vec_env.VecResidual` with that law right above the
+    monitor (``scenario``: the named scenario whose tuned gains a tuned base uses). With ``error_scaling`` the
+    learner's correction is scaled by the error scale too, so it fades as the formation settles.
 
     VecNormalize is outermost (SB3's convention: off-policy algorithms store its
     ``get_original_obs()``, which must have the stacked shape).
@@ -285,7 +297,7 @@ def build_env(
     if residual is not None:
         from .vec_env import VecResidual
 
-        env = VecResidual(env, residual_base(residual, config, n_copies))
+        env = VecResidual(env, residual_base(residual, config, n_copies, scenario))
     if frame_diff:
         env = VecFrameDelta(env, config.dt)
     if error_scaling is not None:

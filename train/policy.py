@@ -88,7 +88,7 @@ class LoadedPolicy:
     Applies the run's frame difference, error scaling (:mod:`train.features`), frame stack and observation
     normalisation (frozen VecNormalize statistics) through the training wrappers themselves (see the module
     docstring), and carries the LSTM state of a recurrent policy. Deterministic actions (the Gaussian mean,
-    clipped to [-1, 1]); a residual run adds the paper's law, and the result is scaled by the run's
+    clipped to [-1, 1]); a residual run adds its analytic law (``train.common.RESIDUAL_BASES``), and the result is scaled by the run's
     ``action_scale`` (:attr:`action_bound`). :attr:`last_features` is the policy's input of the last step.
 
     ``torch_threads`` (default 1) is applied with :func:`train.common.set_torch_threads`, which also flushes
@@ -128,10 +128,10 @@ class LoadedPolicy:
         if self.residual is not None:
             if self.n_agents != self.config.n_agents:
                 raise ValueError(
-                    f"residual model {str(self.run_dir)!r} drives the paper's law of its own "
+                    f"residual model {str(self.run_dir)!r} drives its analytic law ({self.residual}) on its own "
                     f"{self.config.n_agents}-agent scenario, not {self.n_agents} agents"
                 )
-            self._base = residual_base(self.residual, self.config, n_envs)
+            self._base = residual_base(self.residual, self.config, n_envs, args.get("scenario"))
         model_path, vn_path = self._pick(which)
         self.model_path = model_path
         cls = self._algo_class()

@@ -59,7 +59,8 @@ class Args:
     error_gain: float = field(default=0.2, metadata={"help": "error scaling: applied action = gain * scale * a"})
     error_rate_time: float = field(default=1.0, metadata={"help": "error scaling: weight T [s] of the rates"})
     residual: str | None = field(
-        default=None, metadata={"help": "residual policy over an analytic law: 'paper' (applied = law + a)"}
+        default=None, metadata={"help": "residual policy over an analytic law (applied = law + a): 'paper', or 'slew_tuned' / "
+            "'diff_tuned' with the training scenario's tuned gains (train.common.RESIDUAL_BASES)"}
     )
     error_scale_cap: float = field(
         default=float("inf"), metadata={"help": "error scaling: the action uses min(scale, this) (inf: no cap)"}
@@ -135,6 +136,7 @@ def _pretrain(args, model, config, run_dir: Path) -> None:
         action_scale=args.action_scale,
         error_scaling=common.error_scaling_of(vars(args)),
         residual=args.residual,
+        scenario=args.scenario,
     )
     law, params = pretrain.expert_params(args.pretrain, args.scenario)
     losses = pretrain.pretrain(

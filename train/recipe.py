@@ -59,6 +59,7 @@ def prepare(args, algo: str):
         action_scale=args.action_scale,
         error_scaling=common.error_scaling_of(vars(args)),
         residual=getattr(args, "residual", None),
+        scenario=getattr(args, "scenario", None),
     )
     env = run_stack(config, args.n_copies, args.seed, vecnormalize_path=vn)
     eval_env = run_stack(eval_config, args.eval_copies, args.seed + EVAL_CALLBACK_OFFSET, training=False)
