@@ -143,7 +143,8 @@ def sweep(args: Args, scenario: str, key: str, values: list[float]) -> list[dict
             res = ev.rollout(pol, cfg, args.episodes, args.seed)
             agg = ev.aggregate(ev.pool([res]), reps=args.reps)
             row["policies"][name] = {
-                k: agg[k] for k in ("success_1deg", "success_1deg_ci", "median_steady_error_deg", "iqm_steady_error_deg")
+                k: agg[k]
+                for k in ("success_1deg", "success_1deg_ci", "median_steady_error_deg", "iqm_steady_error_deg")
             }
             row["policies"][name]["median_steady_error_deg_ci"] = agg["median_steady_error_deg_ci"]
             finals[name] = res["final_error_deg"]

@@ -88,8 +88,9 @@ class LoadedPolicy:
     Applies the run's frame difference, error scaling (:mod:`train.features`), frame stack and observation
     normalisation (frozen VecNormalize statistics) through the training wrappers themselves (see the module
     docstring), and carries the LSTM state of a recurrent policy. Deterministic actions (the Gaussian mean,
-    clipped to [-1, 1]); a residual run adds its analytic law (``train.common.RESIDUAL_BASES``), and the result is scaled by the run's
-    ``action_scale`` (:attr:`action_bound`). :attr:`last_features` is the policy's input of the last step.
+    clipped to [-1, 1]); a residual run adds its analytic law (``train.common.RESIDUAL_BASES``), and the
+    result is scaled by the run's ``action_scale`` (:attr:`action_bound`). :attr:`last_features` is the
+    policy's input of the last step.
 
     ``torch_threads`` (default 1) is applied with :func:`train.common.set_torch_threads`, which also flushes
     subnormals (None leaves torch's settings alone).

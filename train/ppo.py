@@ -59,8 +59,11 @@ class Args:
     error_gain: float = field(default=0.2, metadata={"help": "error scaling: applied action = gain * scale * a"})
     error_rate_time: float = field(default=1.0, metadata={"help": "error scaling: weight T [s] of the rates"})
     residual: str | None = field(
-        default=None, metadata={"help": "residual policy over an analytic law (applied = law + a): 'paper', or 'slew_tuned' / "
-            "'diff_tuned' with the training scenario's tuned gains (train.common.RESIDUAL_BASES)"}
+        default=None,
+        metadata={
+            "help": "residual policy over an analytic law (applied = law + a): 'paper', or 'slew_tuned' / "
+            "'diff_tuned' with the training scenario's tuned gains (train.common.RESIDUAL_BASES)"
+        },
     )
     error_scale_cap: float = field(
         default=float("inf"), metadata={"help": "error scaling: the action uses min(scale, this) (inf: no cap)"}
