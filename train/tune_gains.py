@@ -123,6 +123,7 @@ def tune(scenario: str, law: str, trials: int, episodes: int, seed: int, sampler
     keys = search_space(law, config)
     base = tuned.default_params(law, config)
     study = optuna.create_study(sampler=optuna.samplers.TPESampler(seed=sampler_seed, n_startup_trials=8))
+
     def in_range(k: str, v: float) -> float:  # a start outside the search range (filter_time 0) at its edge
         lo, hi = RANGES["slew_k_w" if (law == "slew" and k == "k_w") else k]
         return min(max(v, lo), hi)
