@@ -510,3 +510,32 @@ def test_loaded_policy_action_bound_is_the_runs_action_scale(ppo_run, tmp_path):
     assert pol.action_bound == 0.5 and full.action_bound == 1.0
     obs = np.random.default_rng(1).normal(size=(2, 4, pol.obs_dim))
     np.testing.assert_array_equal(pol.act_batch(obs), 0.5 * full.act_batch(obs))
+
+
+@pytest.mark.slow
+def test_main_job_trains_compares_and_shows_the_residual_beside_its_law(tmp_path, capsys):
+    """``python -m train.main`` on a tiny budget: a residual run of the tuned slew law, then the comparison
+    whose table holds the run's best and final models, the slew law they correct and the plant limit."""
+    from train import main as main_job
+
+    run, out = main_job.main(
+        [
+            "--total-timesteps",
+            "256",
+            "--episodes",
+            "2",
+            "--runs-root",
+            str(tmp_path / "runs"),
+            "--results-root",
+            str(tmp_path / "results"),
+            "--no-progress-bar",
+        ]
+    )
+    meta = common.read_config_json(run)
+    assert meta["args"]["residual"] == "slew_tuned" and meta["args"]["error_scaling"]
+    table = (out / "results.md").read_text()
+    assert "residual=slew_tuned" in table and "#2" in table  # best and final
+    assert "velocity-free slew law (saturation-aware), tuned" in table
+    assert "plant limit" in table
+    assert (out / "trajectories.png").stat().st_size > 0
+    assert "[main] results folder" in capsys.readouterr().out

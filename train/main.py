@@ -1,15 +1,19 @@
 """The main job: train a velocity-free policy for a few minutes on the default scenario, then compare it
-on held-out initial conditions with the paper's velocity-free law, the differentiated laws, zero torque and
-the rate-feedback reference.
+on held-out initial conditions with every analytic law (at the paper's gains and tuned), the plant limit and
+zero torque.
 
 ``python -m train.main [--episodes 100] [--seed 1]``: prints the ranked table and where the run folder
-(``runs/``) and the results folder (``results/``) went. The recipe (docs/training.md has the ablations
-behind it): ``train.ppo --error-scaling --log-std-init -2 --override w_precision=1 --pretrain diff`` on 10 s
-training episodes: behaviour cloning + DAgger from velocity-free-by-differentiation in error-scaled units,
-then 1 M agent-steps of PPO with the precision reward term. The table shows both the clone
-(``RUN::pretrained``) and the PPO-tuned policy (about 2 minutes of CPU in all; the step cap, not the
-wall-time cap ``--minutes``, ends the training, so the result is the same on any machine). The comparison
-runs the scenario's full 40 s episodes with the paper's quadratic reward.
+(``runs/``) and the results folder (``results/``) went. The recipe: ``train.ppo --error-scaling
+--log-std-init -2 --residual slew_tuned --override w_precision=1`` on 10 s training episodes: PPO learns a
+correction of the slew law (:mod:`baselines.saturated`) with the default scenario's tuned gains (residual
+RL), scaled by the error scale so that it fades as the formation settles; 1 M agent-steps. The table shows
+the run's best (by its evaluation return) and final models beside the slew law it corrects, its start.
+The step cap, not the wall-time cap ``--minutes``, ends the training, so the result is the same on any
+machine. The comparison runs the scenario's full 40 s episodes with the paper's quadratic reward.
+
+The earlier recipe (behaviour cloning + DAgger from the untuned differentiated law, then PPO:
+``--pretrain diff``) reached 0.1 deg but took 11.7 s to 1 deg, and its PPO stage was seed-fragile
+(docs/training.md).
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ from pathlib import Path
 
 from . import compare, ppo
 
-RECIPE = ["--error-scaling", "--log-std-init", "-2", "--pretrain", "diff"]
+RECIPE = ["--error-scaling", "--log-std-init", "-2", "--residual", "slew_tuned"]
 """The training recipe's flags beside the precision reward override (``w_precision=1``)."""
 
 
@@ -47,8 +51,8 @@ def main(argv: list[str] | None = None) -> tuple[Path, Path]:
         p.error(f"--episodes must be >= 1, got {a.episodes}")
     t0 = time.time()
     print(
-        f"[main] training on the default scenario: behaviour cloning + DAgger, then {int(a.total_timesteps):,} "
-        "agent-steps of PPO ...",
+        f"[main] training on the default scenario: {int(a.total_timesteps):,} agent-steps of PPO on a residual "
+        "of the tuned slew law ...",
         flush=True,
     )
     run = ppo.main(
@@ -73,7 +77,7 @@ def main(argv: list[str] | None = None) -> tuple[Path, Path]:
     )
     t1 = time.time()
     print(f"[main] comparing on {a.episodes} held-out episodes of the default scenario (40 s each) ...", flush=True)
-    models = [f"{run}{compare.SPEC_SEP}pretrained", f"{run}{compare.SPEC_SEP}best"]
+    models = [f"{run}{compare.SPEC_SEP}best", f"{run}{compare.SPEC_SEP}final"]
     out = compare.main(["--episodes", str(a.episodes), "--models", *models, "--out-root", a.results_root])
     print(f"[main] training {t1 - t0:.0f} s, comparison {time.time() - t1:.0f} s")
     print(f"[main] run folder:     {run}/  (.venv/bin/tensorboard --logdir {run}/tb)")
