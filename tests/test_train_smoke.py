@@ -271,7 +271,7 @@ def test_error_scaled_model_reloads_and_applies_the_same_torques(es_run):
 
 
 @pytest.mark.parametrize("base", ["paper", "slew_tuned"])
-def test_residual_model_drives_the_same_trajectory_as_its_training_stack(tmp_path, base):
+def test_residual_model_drives_the_same_trajectory_as_its_training_stack(tmp_path, base, monkeypatch):
     """A residual (analytic law + learned correction) model: the training stack and LoadedPolicy on a separate
     Simulator, from the same seed, give the same states step by step (base law state reset included); the
     slew law with the default scenario's tuned gains as well as the paper's law."""
@@ -307,8 +307,16 @@ def test_residual_model_drives_the_same_trajectory_as_its_training_stack(tmp_pat
         error_scaling=common.error_scaling_of(meta["args"]),
         residual=base,
         scenario="default",
+        residual_recorded=meta.get("residual_params"),
     )
     assert meta["args"]["residual"] == base
+    if base == "slew_tuned":  # the run records its base's gains and keeps them when the tuned file changes
+        from baselines.tuned import tuned_params
+
+        assert meta["residual_params"] == {"law": "slew", "params": tuned_params("slew", "default")}
+        monkeypatch.setattr("baselines.tuned.tuned_params", lambda law, scenario: {"k_e": 1.0, "a_c": 1.0, "k_w": 1.0})
+    else:
+        assert meta["residual_params"] is None
     model = PPO.load(str(run / "final_model.zip"), device="cpu")
     pol = LoadedPolicy(run, which="final", n_envs=2)
     sim = Simulator(cfg, 2)

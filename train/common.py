@@ -205,16 +205,33 @@ the slew law (:mod:`baselines.saturated`) / the raw differentiated law with the 
 training scenario (``baselines/tuned_gains.json``, as ``--pretrain slew_tuned`` / ``diff_tuned``)."""
 
 
-def residual_base(name: str, config: SyncConfig, n_envs: int, scenario: str | None = None):
+def residual_params(name: str | None, scenario: str | None) -> dict[str, Any] | None:
+    """The :mod:`baselines.tuned` law and gains of residual base ``name`` for named scenario ``scenario``,
+    ``{"law": ..., "params": {...}}`` (None for the paper's law or no residual). A run records them in its
+    ``config.json`` (``residual_params``), so its base stays the same when ``baselines/tuned_gains.json``
+    is re-tuned later."""
+    if name is None or name == "paper":
+        return None
+    from .pretrain import expert_params
+
+    law, params = expert_params(name, scenario)
+    return {"law": law, "params": dict(params)}
+
+
+def residual_base(
+    name: str, config: SyncConfig, n_envs: int, scenario: str | None = None, recorded: dict[str, Any] | None = None
+):
     """The analytic law under a residual policy (:data:`RESIDUAL_BASES`): ``"paper"``, the velocity-free
-    controller with the scenario's gains; ``"slew_tuned"`` / ``"diff_tuned"``, the law with the gains tuned
-    for named scenario ``scenario`` (``ValueError`` naming the law and scenario when none are recorded)."""
+    controller with the scenario's gains; ``"slew_tuned"`` / ``"diff_tuned"``, the law with the gains
+    ``recorded`` by the run (:func:`residual_params`), or else those tuned for named scenario ``scenario``
+    now (``ValueError`` naming the law and scenario when none are recorded)."""
     if name not in RESIDUAL_BASES:
         raise ValueError(f"residual must be one of {RESIDUAL_BASES} or None, got {name!r}")
     if name != "paper":
-        from .pretrain import _expert
+        from baselines.tuned import make_law
 
-        return _expert(name, config, n_envs, scenario)
+        rec = recorded if recorded is not None else residual_params(name, scenario)
+        return make_law(rec["law"], config, rec["params"], n_envs=n_envs)
     import warnings
 
     from baselines import RepeatedEigenvalueWarning, VelocityFreeController
@@ -274,11 +291,13 @@ def build_env(
     error_scaling: Any = None,
     residual: str | None = None,
     scenario: str | None = None,
+    residual_recorded: dict[str, Any] | None = None,
 ):
     """``VecNormalize(VecFrameStack(VecErrorScaling(VecFrameDelta(VecMonitor(QuatSyncVecEnv)))))``; all but the
     innermost two are optional (``error_scaling``: a :class:`train.features.ErrorScaling`, needs ``frame_diff``).
     ``residual`` (:data:`RESIDUAL_BASES`) puts :class:`train.vec_env.VecResidual` with that law right above the
-    monitor (``scenario``: the named scenario whose tuned gains a tuned base uses). With ``error_scaling`` the
+    monitor (``residual_recorded``: the gains of a tuned base, :func:`residual_params`; else those tuned for
+    named scenario ``scenario`` now). With ``error_scaling`` the
     learner's correction is scaled by the error scale too, so it fades as the formation settles.
 
     VecNormalize is outermost (SB3's convention: off-policy algorithms store its
@@ -297,7 +316,7 @@ def build_env(
     if residual is not None:
         from .vec_env import VecResidual
 
-        env = VecResidual(env, residual_base(residual, config, n_copies, scenario))
+        env = VecResidual(env, residual_base(residual, config, n_copies, scenario, residual_recorded))
     if frame_diff:
         env = VecFrameDelta(env, config.dt)
     if error_scaling is not None:

@@ -132,7 +132,9 @@ class LoadedPolicy:
                     f"residual model {str(self.run_dir)!r} drives its analytic law ({self.residual}) on its own "
                     f"{self.config.n_agents}-agent scenario, not {self.n_agents} agents"
                 )
-            self._base = residual_base(self.residual, self.config, n_envs, args.get("scenario"))
+            self._base = residual_base(
+                self.residual, self.config, n_envs, args.get("scenario"), meta.get("residual_params")
+            )
         model_path, vn_path = self._pick(which)
         self.model_path = model_path
         cls = self._algo_class()

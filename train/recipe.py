@@ -41,10 +41,12 @@ def prepare(args, algo: str):
             )
         args, config = common.resumed_args(args, algo, set(checks.RESUME_MAY_CHANGE))
         ckpt, vn, n_done = common.latest_checkpoint(args.resume)
+        res_rec = common.read_config_json(args.resume).get("residual_params")
         resumed_from = {"run_dir": str(args.resume), "checkpoint": str(ckpt), "timesteps": n_done}
     else:
         config = common.make_config(args.scenario, args.override)
         ckpt = vn = None
+        res_rec = common.residual_params(getattr(args, "residual", None), args.scenario)
     eval_config = config.replace(**common.parse_overrides(args.eval_override)) if args.eval_override else config
     if args.run_dir is not None and Path(args.run_dir).exists():  # before building anything
         raise FileExistsError(f"run folder {args.run_dir!r} already exists; refusing to overwrite it")
@@ -60,6 +62,7 @@ def prepare(args, algo: str):
         error_scaling=common.error_scaling_of(vars(args)),
         residual=getattr(args, "residual", None),
         scenario=getattr(args, "scenario", None),
+        residual_recorded=res_rec,
     )
     env = run_stack(config, args.n_copies, args.seed, vecnormalize_path=vn)
     eval_env = run_stack(eval_config, args.eval_copies, args.seed + EVAL_CALLBACK_OFFSET, training=False)
@@ -73,7 +76,13 @@ def prepare(args, algo: str):
         overrides=args.override,
     )
     common.write_config_json(
-        run_dir, algo, args, config, eval_sync_config=eval_config.to_dict(), resumed_from=resumed_from
+        run_dir,
+        algo,
+        args,
+        config,
+        eval_sync_config=eval_config.to_dict(),
+        resumed_from=resumed_from,
+        residual_params=res_rec,
     )
     return args, config, eval_config, run_dir, env, eval_env, ckpt, resumed_from
 
