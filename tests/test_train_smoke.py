@@ -526,7 +526,7 @@ def test_loaded_policy_action_bound_is_the_runs_action_scale(ppo_run, tmp_path):
 @pytest.mark.slow
 def test_main_job_trains_compares_and_shows_the_residual_beside_its_law(tmp_path, capsys):
     """``python -m train.main`` on a tiny budget: a residual run of the tuned slew law, then the comparison
-    whose table holds the run's best and final models, the slew law they correct and the plant limit."""
+    whose table holds the run's best model, the slew law it corrects and the plant limit."""
     from train import main as main_job
 
     run, out = main_job.main(
@@ -545,7 +545,7 @@ def test_main_job_trains_compares_and_shows_the_residual_beside_its_law(tmp_path
     meta = common.read_config_json(run)
     assert meta["args"]["residual"] == "slew_tuned" and meta["args"]["error_scaling"]
     table = (out / "results.md").read_text()
-    assert "residual=slew_tuned" in table and "#2" in table  # best and final
+    assert table.count("residual=slew_tuned") == 1  # the best model
     assert "velocity-free slew law (saturation-aware), tuned" in table
     assert "plant limit" in table
     assert (out / "trajectories.png").stat().st_size > 0

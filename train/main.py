@@ -7,7 +7,8 @@ zero torque.
 --log-std-init -2 --residual slew_tuned --override w_precision=1`` on 10 s training episodes: PPO learns a
 correction of the slew law (:mod:`baselines.saturated`) with the default scenario's tuned gains (residual
 RL), scaled by the error scale so that it fades as the formation settles; 1 M agent-steps. The table shows
-the run's best (by its evaluation return) and final models beside the slew law it corrects, its start.
+the run's best model (by its evaluation return) beside the slew law it corrects, its start (the final
+model: ``python -m train.compare --models RUN::final``).
 The step cap, not the wall-time cap ``--minutes``, ends the training, so the result is the same on any
 machine. The comparison runs the scenario's full 40 s episodes with the paper's quadratic reward.
 
@@ -77,7 +78,7 @@ def main(argv: list[str] | None = None) -> tuple[Path, Path]:
     )
     t1 = time.time()
     print(f"[main] comparing on {a.episodes} held-out episodes of the default scenario (40 s each) ...", flush=True)
-    models = [f"{run}{compare.SPEC_SEP}best", f"{run}{compare.SPEC_SEP}final"]
+    models = [f"{run}{compare.SPEC_SEP}best"]
     out = compare.main(["--episodes", str(a.episodes), "--models", *models, "--out-root", a.results_root])
     print(f"[main] training {t1 - t0:.0f} s, comparison {time.time() - t1:.0f} s")
     print(f"[main] run folder:     {run}/  (.venv/bin/tensorboard --logdir {run}/tb)")
