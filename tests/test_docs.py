@@ -51,12 +51,21 @@ def test_named_commands_have_help(module):
     assert "usage" in out.stdout.lower()
 
 
+def _slug(heading: str) -> str:
+    """GitHub's anchor of a Markdown heading: lower case, punctuation dropped, spaces to hyphens."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
 def test_relative_links_resolve():
     for page in PAGES:
-        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", page.read_text()):
+        for target, anchor in re.findall(r"\]\(([^)#\s]*)(?:#([^)\s]*))?\)", page.read_text()):
             if "://" in target or target.startswith("mailto:"):
                 continue
-            assert (page.parent / target).exists(), f"{page.name} links to missing {target}"
+            path = page.parent / target if target else page
+            assert path.exists(), f"{page.name} links to missing {target}"
+            if anchor and path.suffix == ".md":
+                heads = {_slug(h) for h in re.findall(r"^#+ (.*)$", path.read_text(), re.M)}
+                assert anchor in heads, f"{page.name} links to {target or page.name}#{anchor}: no such heading"
 
 
 def test_docs_never_point_at_internal_notes():
