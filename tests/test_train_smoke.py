@@ -544,9 +544,9 @@ def test_main_job_trains_compares_and_shows_the_residual_beside_its_law(tmp_path
     )
     meta = common.read_config_json(run)
     assert meta["args"]["residual"] == "slew_tuned" and meta["args"]["error_scaling"]
-    table = (out / "results.md").read_text()
-    assert table.count("residual=slew_tuned") == 1  # the best model
-    assert "velocity-free slew law (saturation-aware), tuned" in table
-    assert "plant limit" in table
+    (rows,) = json.loads((out / "results.json").read_text())["tables"].values()
+    names = [r["policy"] for r in rows]
+    assert sum("residual=slew_tuned" in n for n in names) == 1  # the best model
+    assert f"{compare.SLEW}{compare.TUNED}" in names and compare.LIMIT in names
     assert (out / "trajectories.png").stat().st_size > 0
     assert "[main] results folder" in capsys.readouterr().out
