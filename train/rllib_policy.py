@@ -90,9 +90,10 @@ class RLlibPolicy:
 
 def evaluate(run_dir: str | os.PathLike, episodes: int, seed: int, which: str = "final") -> list[dict[str, Any]]:
     """The run's policy and the analytic rivals of :mod:`train.compare` (the paper's law, both differentiated
-    laws, zero torque) on the same ``episodes`` full-length episodes (the run's ``max_steps`` override and
-    precision term are dropped), ranked by :mod:`train.evaluate`. Prints its table; writes
-    ``eval_<which>_<episodes>x_seed<seed>.md`` and ``.json`` into the run folder (never overwritten)."""
+    laws, the slew law, zero torque, and the plant-limit row first) on the same ``episodes`` full-length
+    episodes (the run's ``max_steps`` override and precision term are dropped), ranked by
+    :mod:`train.evaluate`. Prints its table; writes ``eval_<which>_<episodes>x_seed<seed>.md`` and ``.json``
+    into the run folder (never overwritten)."""
     from . import compare
     from . import evaluate as ev
 
@@ -109,7 +110,8 @@ def evaluate(run_dir: str | os.PathLike, episodes: int, seed: int, which: str = 
     }
     row["score"] = (row["mean_return"] - r_zero) / (r_base - r_zero) if r_base != r_zero else float("nan")
     row.update(seeds=1, note=f"RLlib PPO, {pol.model_path}")
-    rows = ev.rank([*rows, row])
+    bounds = [r for r in rows if r.get("kind") == "bound"]  # the plant limit: first, unranked
+    rows = [*bounds, *ev.rank([*(r for r in rows if r.get("kind") != "bound"), row])]
     stem = Path(run_dir) / f"eval_{which}_{episodes}x_seed{seed}"
     table = compare.markdown_table(rows)
     with open(stem.with_suffix(".md"), "x") as fh:
