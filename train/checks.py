@@ -167,26 +167,21 @@ def validate_args(args: Any) -> None:
         problems.append(
             f"--pretrain {args.pretrain!r}: clones the expert in error-scaled units, so it needs --error-scaling"
         )
-    if getattr(args, "pretrain", None) in _experts() and getattr(args, "resume", None) is None:
-        from .pretrain import expert_params
-
-        try:  # a tuned expert needs tuned gains for the training scenario
-            expert_params(args.pretrain, getattr(args, "scenario", None))
-        except ValueError as e:
-            problems.append(str(e))
     residual = getattr(args, "residual", None)
     if residual is not None and getattr(args, "pretrain", None) is not None:
         problems.append(
             f"--pretrain {args.pretrain!r} with --residual {residual!r}: the clone learns the expert's action, a "
             "residual policy a correction of its law; use one of them"
         )
-    if residual in _residual_bases() and residual != "paper" and getattr(args, "resume", None) is None:
-        from .pretrain import expert_params
+    tuned = [("--pretrain", getattr(args, "pretrain", None)), ("--residual", residual if residual != "paper" else None)]
+    for flag, name in tuned:  # a tuned expert or base needs tuned gains for the training scenario
+        if name in _experts() and getattr(args, "resume", None) is None:
+            from .pretrain import expert_params
 
-        try:  # a tuned base needs tuned gains for the training scenario
-            expert_params(residual, getattr(args, "scenario", None))
-        except ValueError as e:
-            problems.append(str(e).replace("--pretrain", "--residual"))
+            try:
+                expert_params(name, getattr(args, "scenario", None), flag)
+            except ValueError as e:
+                problems.append(str(e))
     if getattr(args, "anchor_coef", 0.0) not in (0, 0.0) and getattr(args, "recurrent", False):
         problems.append(f"--anchor-coef {args.anchor_coef!r}: the anchor is for the MLP policy, not --recurrent")
     if problems:

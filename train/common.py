@@ -214,7 +214,7 @@ def residual_params(name: str | None, scenario: str | None) -> dict[str, Any] | 
         return None
     from .pretrain import expert_params
 
-    law, params = expert_params(name, scenario)
+    law, params = expert_params(name, scenario, flag="--residual")
     return {"law": law, "params": dict(params)}
 
 

@@ -49,13 +49,14 @@ TUNED_EXPERTS = {"diff_tuned": "diff_raw", "slew_tuned": "slew"}
 """Expert name -> the :mod:`baselines.tuned` law it runs with the training scenario's tuned gains."""
 
 
-def expert_params(name: str, scenario: str | None) -> tuple[str, dict[str, float]]:
+def expert_params(name: str, scenario: str | None, flag: str = "--pretrain") -> tuple[str, dict[str, float]]:
     """The :mod:`baselines.tuned` law and parameters of expert ``name`` for named scenario ``scenario``:
-    ``("diff_raw", {})`` (the law's default gains) for ``diff``; the tuned gains for ``diff_tuned`` / ``slew_tuned``.
+    ``("diff_raw", {})`` (the law's default gains) for ``diff``; the tuned gains for ``diff_tuned`` / ``slew_tuned``
+    (also the tuned bases of ``--residual``: ``flag`` names the option in the errors).
 
     Raises ``ValueError`` naming the expert, the law and the scenario when no tuned entry exists."""
     if name not in EXPERTS:
-        raise ValueError(f"--pretrain must be one of {EXPERTS} (or omitted), got {name!r}")
+        raise ValueError(f"{flag} must be one of {EXPERTS} (or omitted), got {name!r}")
     if name not in TUNED_EXPERTS:
         return "diff_raw", {}
     from baselines.tuned import TUNED_FILE, tuned_params
@@ -64,7 +65,7 @@ def expert_params(name: str, scenario: str | None) -> tuple[str, dict[str, float
     params = None if scenario is None else tuned_params(law, scenario)
     if params is None:
         raise ValueError(
-            f"--pretrain {name!r} needs the gains of law {law!r} tuned for scenario {scenario!r}, and "
+            f"{flag} {name!r} needs the gains of law {law!r} tuned for scenario {scenario!r}, and "
             f"{TUNED_FILE.name} has none (python -m train.tune_gains --scenarios {scenario} --laws {law})"
         )
     return law, params
