@@ -16,7 +16,17 @@ from .features import ErrorScaling
 
 # flags that a resumed run may change: its budget and bookkeeping (the rest comes from the run)
 RESUME_MAY_CHANGE = frozenset(
-    {"total_timesteps", "run_dir", "runs_root", "resume", "progress_bar", "verbose", "torch_threads", "max_minutes"}
+    {
+        "total_timesteps",
+        "run_dir",
+        "runs_root",
+        "resume",
+        "progress_bar",
+        "progress_every",
+        "verbose",
+        "torch_threads",
+        "max_minutes",
+    }
 )
 
 
@@ -106,7 +116,8 @@ def _residual_bases() -> tuple[str, ...]:
 
 
 RULES: dict[str, Callable[[Any], str | None]] = {
-    "total_timesteps": _int(1),
+    "total_timesteps": lambda v: None if v is None else _int(1)(v),  # None: the default or the resumed budget
+    "progress_every": _int(0),
     "n_copies": _int(1, 1_000_000),
     "seed": _training_seed,  # train.evaluate.TRAIN_SEED_LIMIT (SB3's 32-bit legacy seeds are far above it)
     "frame_stack": _int(1, 1000),

@@ -1,25 +1,44 @@
-"""The command lines of the training scripts: a CleanRL-style ``Args`` dataclass -> argparse.
+"""The command lines of every ``python -m train.*`` script: one style, one parser helper.
 
+A dataclass script: a CleanRL-style ``Args`` dataclass -> argparse (:func:`build_parser`, :func:`parse_args`).
 Field ``foo_bar`` becomes ``--foo-bar``, its help text comes from ``field(metadata={"help": ...})`` and its
-default is shown. ``bool`` fields take an optional value (``--flag``, ``--flag false``), ``int`` fields also
-accept ``2e6`` and ``2_000_000``, ``list`` fields take any number of values; every script also has
-``--list-scenarios``. :func:`parse_args` turns a ``validate`` ``ValueError`` into a usage error (exit status 2).
+default is shown. ``bool`` fields are ``--flag`` / ``--no-flag`` (``argparse.BooleanOptionalAction``; the
+older spelling ``--flag false`` is still read), ``int`` fields also accept ``2e6`` and ``2_000_000``,
+``list`` fields take any number of values; every script also has ``--list-scenarios``. A hand-written
+parser starts from :func:`parser`, which gives the same usage line (``usage: python -m train.NAME``) and
+help layout.
+
+:func:`run` is every script's ``__main__``: it turns a user mistake (``ValueError``, a missing or
+unwritable file) into one usage-style line on stderr (``python -m train.NAME: error: ...``, exit status 2)
+instead of a traceback, and Ctrl-C into one line (exit status 130; a training run saves a checkpoint
+first and says how to resume, :class:`Interrupted`). ``QUATSYNC_TRACEBACK=1`` shows the traceback.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
+import sys
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from quatsync_env.scenarios import SCENARIOS
 
+_TRUE = ("1", "true", "yes", "y", "on")
+_FALSE = ("0", "false", "no", "n", "off")
+
+
+class Interrupted(Exception):
+    """Ctrl-C during training, after the run saved a checkpoint: the message says where and how to resume.
+    :func:`run` prints it as one line (exit status 130)."""
+
 
 def _parse_bool(s: str) -> bool:
     v = s.strip().lower()
-    if v in ("1", "true", "yes", "y", "on"):
+    if v in _TRUE:
         return True
-    if v in ("0", "false", "no", "n", "off"):
+    if v in _FALSE:
         return False
     raise argparse.ArgumentTypeError(f"expected a boolean, got {s!r}")
 
@@ -61,13 +80,71 @@ class _ListScenarios(argparse.Action):
         parser.exit()
 
 
+def module_name(module: str) -> str:
+    """``train.ppo`` for a module's ``__name__`` (also when it runs as ``python -m train.ppo``, ``__main__``)."""
+    if module == "__main__":
+        spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+        if spec is not None and spec.name:
+            return spec.name.removesuffix(".__main__")
+    return module
+
+
+def prog(module: str) -> str:
+    """The usage line's program: ``python -m train.ppo``."""
+    return f"python -m {module_name(module)}"
+
+
+def parser(module: str, description: str | None, epilog: str | None = None, **kw: Any) -> argparse.ArgumentParser:
+    """An ``ArgumentParser`` in the scripts' style: ``usage: python -m train.NAME``, defaults shown, the
+    description's paragraphs kept. Boolean flags: ``add_argument("--x", action=argparse.BooleanOptionalAction)``
+    (and :func:`parse_known_bools` for the older ``--x false`` spelling)."""
+    return argparse.ArgumentParser(
+        prog=prog(module), description=description, epilog=epilog, formatter_class=_HelpFormatter, **kw
+    )
+
+
+def bool_flags(p: argparse.ArgumentParser) -> set[str]:
+    """The ``--x`` spellings of the parser's ``BooleanOptionalAction`` flags."""
+    return {
+        o
+        for a in p._actions
+        if isinstance(a, argparse.BooleanOptionalAction)
+        for o in a.option_strings
+        if not o.startswith("--no-")
+    }
+
+
+def legacy_bools(argv: Sequence[str], flags: set[str]) -> list[str]:
+    """Rewrite the older boolean spelling to ``--x`` / ``--no-x``: ``--x false`` and ``--x=false`` (any of
+    1/0, true/false, yes/no, on/off); ``--no-x VALUE`` and a value that is no boolean are left for argparse."""
+    out: list[str] = []
+    it = list(argv)
+    k = 0
+    while k < len(it):
+        a = it[k]
+        name, eq, val = a.partition("=")
+        if name in flags and eq and val.strip().lower() in _TRUE + _FALSE:
+            out.append(name if _parse_bool(val) else "--no-" + name[2:])
+        elif a in flags and k + 1 < len(it) and it[k + 1].strip().lower() in _TRUE + _FALSE:
+            out.append(a if _parse_bool(it[k + 1]) else "--no-" + a[2:])
+            k += 1
+        else:
+            out.append(a)
+        k += 1
+    return out
+
+
+def parse(p: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:
+    """``p.parse_args`` after :func:`legacy_bools` (``argv`` None: ``sys.argv[1:]``)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    return p.parse_args(legacy_bools(argv, bool_flags(p)))
+
+
 def build_parser(args_cls: type, description: str) -> argparse.ArgumentParser:
     """An argparse parser from a CleanRL-style ``Args`` dataclass: field ``foo_bar`` -> ``--foo-bar``;
     the docstring attribute comments are not available at runtime, so help text comes from
     ``field(metadata={"help": ...})``."""
-    p = argparse.ArgumentParser(
-        description=description, formatter_class=_HelpFormatter, epilog="scenarios:\n" + scenario_lines()
-    )
+    p = parser(args_cls.__module__, description, epilog="scenarios:\n" + scenario_lines())
     p.add_argument("--list-scenarios", action=_ListScenarios, help="print the scenario names and descriptions")
     for f in dataclasses.fields(args_cls):
         flag = "--" + f.name.replace("_", "-")
@@ -75,7 +152,7 @@ def build_parser(args_cls: type, description: str) -> argparse.ArgumentParser:
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
         kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
         if kind == "bool":
-            p.add_argument(flag, type=_parse_bool, nargs="?", const=True, default=default, help=help_)
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_)
         elif kind == "int":
             p.add_argument(flag, type=_parse_int, default=default, help=help_)
         elif kind == "float":
@@ -94,11 +171,47 @@ def build_parser(args_cls: type, description: str) -> argparse.ArgumentParser:
 def parse_args(args_cls: type, argv: list[str] | None, description: str, validate: Any = None):
     """Parse ``argv`` into ``args_cls``; ``validate(args)`` raising ``ValueError`` becomes a usage error
     (the parser's usage line and the message, exit status 2), as a bad type does."""
-    parser = build_parser(args_cls, description)
-    ns = parser.parse_args(argv)
+    p = build_parser(args_cls, description)
+    ns = parse(p, argv)
     if validate is not None:
         try:
             validate(args_cls(**vars(ns)))
         except (ValueError, TypeError) as e:  # TypeError: an unknown SyncConfig key in --override
-            parser.error(str(e))
+            p.error(str(e))
     return args_cls(**vars(ns))
+
+
+USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError)
+"""What :func:`run` reports as a one-line error: bad values, missing, existing or unwritable files."""
+
+
+def run(main: Callable[[list[str] | None], Any], argv: list[str] | None = None) -> Any:
+    """A script's ``__main__``: ``main(argv)``, with a user mistake reported as one line on stderr,
+    ``python -m train.NAME: error: MESSAGE`` (exit status 2), and Ctrl-C as one line (exit status 130);
+    :class:`Interrupted` carries the training scripts' where-to-resume message. ``QUATSYNC_TRACEBACK=1``
+    lets the exception through (with its traceback)."""
+    name = prog(main.__module__)
+    try:
+        return main(sys.argv[1:] if argv is None else argv)
+    except Interrupted as e:
+        if os.environ.get("QUATSYNC_TRACEBACK"):
+            raise
+        print(f"{name}: interrupted: {e}", file=sys.stderr, flush=True)
+        raise SystemExit(130) from None
+    except KeyboardInterrupt:
+        if os.environ.get("QUATSYNC_TRACEBACK"):
+            raise
+        print(f"{name}: interrupted (Ctrl-C)", file=sys.stderr, flush=True)
+        raise SystemExit(130) from None
+    except USER_ERRORS as e:
+        if os.environ.get("QUATSYNC_TRACEBACK"):
+            raise
+        msg = str(e) if not isinstance(e, OSError) or not e.filename else _os_message(e)
+        print(f"{name}: error: {msg}", file=sys.stderr, flush=True)
+        raise SystemExit(2) from None
+
+
+def _os_message(e: OSError) -> str:
+    """``[Errno 13] Permission denied: 'x'`` -> ``cannot write 'x': permission denied``-like plain text."""
+    what = (e.strerror or type(e).__name__).lower()
+    return f"{e.filename!r}: {what}" + (f" ({e.filename2!r})" if e.filename2 else "")

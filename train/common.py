@@ -148,10 +148,13 @@ def read_config_json(run_dir: str | os.PathLike) -> dict[str, Any]:
         return json.load(fh)
 
 
-def resumed_args(args: Any, algo: str, keep: set[str]) -> tuple[Any, SyncConfig]:
-    """``args`` with the settings of the run folder ``args.resume`` (except the fields in ``keep``: budget and
-    bookkeeping), and that run's SyncConfig. Raises if the folder is a run of another algorithm."""
-    meta = read_config_json(args.resume)
+def resumed_args(
+    args: Any, algo: str, keep: set[str], run_dir: str | os.PathLike | None = None
+) -> tuple[Any, SyncConfig]:
+    """``args`` with the settings of the run folder ``run_dir`` (default ``args.resume``; except the fields in
+    ``keep``: budget and bookkeeping), and that run's SyncConfig. Raises if the folder is a run of another
+    algorithm."""
+    meta = read_config_json(args.resume if run_dir is None else run_dir)
     if meta["algo"] != algo:
         raise ValueError(f"--resume {args.resume!r} is a {meta['algo']} run, not {algo}")
     known = {f.name for f in dataclasses.fields(args)}
@@ -180,19 +183,122 @@ def latest_checkpoint(run_dir: str | os.PathLike) -> tuple[Path, Path | None, in
 
 def checkpoint_problem(path: str | os.PathLike) -> str | None:
     """Why the SB3 model zip at ``path`` cannot be loaded (None if it looks complete): not a zip, a
-    member failing its CRC, or no ``data`` / ``policy.pth`` member."""
+    member failing its CRC, no ``data`` / ``policy.pth`` member, a ``data`` member that is no JSON object,
+    or a ``policy.pth`` that torch cannot read (a valid zip with garbage inside)."""
+    import io
+
     try:
         with zipfile.ZipFile(path) as zf:
             bad = zf.testzip()
             names = set(zf.namelist())
+            missing = {"data", "policy.pth"} - names
+            if bad is not None or missing:
+                data = pth = b""
+            else:
+                data, pth = zf.read("data"), zf.read("policy.pth")
     except (zipfile.BadZipFile, OSError, EOFError) as e:
         return f"{type(e).__name__}: {e}"
     if bad is not None:
         return f"member {bad!r} fails its CRC check"
-    missing = {"data", "policy.pth"} - names
     if missing:
         return f"missing {sorted(missing)}"
+    try:
+        ok = isinstance(json.loads(data), dict)
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        return f"its 'data' member is not JSON ({type(e).__name__}: {e})"
+    if not ok:
+        return "its 'data' member is not a JSON object"
+    import torch
+
+    try:
+        torch.load(io.BytesIO(pth), map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any failure to read the weights makes the file unusable
+        return f"its 'policy.pth' member cannot be read ({type(e).__name__})"
     return None
+
+
+def checkpoint_timesteps(path: str | os.PathLike) -> int | None:
+    """The ``num_timesteps`` an SB3 model zip records (None when it records none)."""
+    with zipfile.ZipFile(path) as zf:
+        n = json.loads(zf.read("data")).get("num_timesteps")
+    return int(n) if isinstance(n, (int, float)) else None
+
+
+# ----------------------------------------------------------------------------------------------
+# model specs: RUN, RUN::best, RUN::final, RUN::pretrained
+
+WHICH = ("best", "final", "pretrained")
+"""The models of a run folder a spec can name (``RUN::WHICH``)."""
+SPEC_SEP = "::"
+MODEL_FILES: dict[str, tuple[str, str | None]] = {
+    "best": ("best_model.zip", "best_vecnormalize.pkl"),
+    "final": ("final_model.zip", "vecnormalize.pkl"),
+    "pretrained": ("pretrained_model.zip", None),
+}
+"""Each model's file in a run folder and its VecNormalize statistics (the clone has none)."""
+
+
+def model_spec(spec: str | os.PathLike, default_which: str | None = None) -> tuple[str, str | None]:
+    """The one parser of a model spec, for every tool that takes a model: ``RUN`` or ``RUN::WHICH`` (``best``,
+    ``final``, ``pretrained``) -> ``(RUN, WHICH)``; ``RUN`` alone gives ``default_which`` (None: the tool's
+    default, :func:`model_files`). ``ValueError`` naming the spec for another ``WHICH``."""
+    spec = str(spec)
+    path, sep, which = spec.rpartition(SPEC_SEP)
+    if not sep:
+        path, which = spec, default_which
+    if which is not None and which not in WHICH:
+        raise ValueError(f"model {spec!r}: the model after {SPEC_SEP!r} must be one of {WHICH}, got {which!r}")
+    if not path:
+        raise ValueError(f"model {spec!r}: no run folder before {SPEC_SEP!r}")
+    return path, which
+
+
+def model_files(run_dir: str | os.PathLike, which: str | None = None) -> tuple[Path, Path | None]:
+    """The model zip and VecNormalize statistics (or None) of model ``which`` of a run folder, checked.
+
+    ``which`` None: ``best_model.zip``, or ``final_model.zip`` when the run has no best model (trained without
+    periodic evaluation). A named model must be there: ``ValueError`` naming the missing file (and what the run
+    has), never another model in its place; a model zip that cannot be loaded (:func:`checkpoint_problem`) is a
+    ``ValueError`` naming the file and the problem."""
+    d = Path(run_dir)
+    read_config_json(d)  # a run folder at all
+    if which is not None and which not in WHICH:
+        raise ValueError(f"which must be one of {WHICH} (or None), got {which!r}")
+    order = [which] if which is not None else ["best", "final"]
+    for k in order:
+        model = d / MODEL_FILES[k][0]
+        if model.is_file():
+            break
+    else:
+        have = [f"{d / MODEL_FILES[k][0]}" for k in WHICH if (d / MODEL_FILES[k][0]).is_file()]
+        try:
+            have.append(f"checkpoint {latest_checkpoint(d)[0]} (python -m train.ppo --resume {d})")
+        except ValueError:
+            pass
+        missing = " or ".join(repr(str(d / MODEL_FILES[k][0])) for k in order)
+        hint = ""
+        if which == "pretrained":
+            hint = " (trained without --pretrain)"
+        raise ValueError(
+            f"model {str(d) + (SPEC_SEP + which if which else '')!r}: no {missing}{hint}; the run has "
+            + (", ".join(have) if have else "no model")
+        )
+    problem = checkpoint_problem(model)
+    if problem is not None:
+        raise ValueError(f"model file {str(model)!r} cannot be loaded: {problem}")
+    vn_name = MODEL_FILES[k][1]
+    vn = d / vn_name if vn_name is not None else None
+    return model, (vn if vn is not None and vn.is_file() else None)
+
+
+def resolve_model(spec: str | os.PathLike, default_which: str | None = None) -> tuple[str, str, Path]:
+    """A model spec (:func:`model_spec`) checked and resolved: ``(RUN, which, model zip)``, ``which`` the model
+    :func:`model_files` picked (``best`` or ``final`` for ``RUN`` alone)."""
+    run, which = model_spec(spec, default_which)
+    model, _ = model_files(run, which)
+    if which is None:
+        which = next(k for k, (name, _) in MODEL_FILES.items() if name == model.name)
+    return run, which, model
 
 
 # ----------------------------------------------------------------------------------------------

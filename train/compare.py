@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -60,6 +59,7 @@ BOOKKEEPING_ARGS = {
     "runs_root",
     "resume",
     "progress_bar",
+    "progress_every",
     "verbose",
     "torch_threads",
     "eval_freq",
@@ -76,9 +76,15 @@ class Args:
     override: list[str] = field(default_factory=list, metadata={"help": "SyncConfig overrides key=value (JSON)"})
     models: list[str] = field(
         default_factory=list,
-        metadata={"help": "run folders of trained models, RUN or RUN::best|final|pretrained (default --which)"},
+        metadata={"help": "trained models: RUN or RUN::best|final|pretrained (RUN alone: --which)"},
     )
-    which: str = field(default="best", metadata={"help": "model of each run folder: best, final or pretrained"})
+    which: str | None = field(
+        default=None,
+        metadata={
+            "help": "model of a RUN given alone: best, final or pretrained (default: best, or final for a run "
+            "trained without periodic evaluation)"
+        },
+    )
     episodes: int = field(default=100, metadata={"help": "held-out episodes (initial conditions) per policy"})
     seed: int = field(default=ev.EVAL_SEED, metadata={"help": "seed of the initial conditions (copy b: seed + b)"})
     reps: int = field(default=2000, metadata={"help": "bootstrap resamples of the confidence intervals"})
@@ -117,25 +123,33 @@ def recipe_key(meta: dict[str, Any], which: str = "best") -> str:
     return json.dumps({"algo": meta["algo"], "args": args}, sort_keys=True, default=str)
 
 
-def _default_args(algo: str) -> dict[str, Any]:
+def _defaults(algo: str) -> Any:
+    """The ``Args()`` of ``train.<algo>`` (None for another algorithm), its budget the one a new run gets."""
     import dataclasses
 
     from . import ppo, sac
 
-    cls = {"ppo": ppo.Args, "sac": sac.Args}.get(algo)
-    return json.loads(json.dumps(dataclasses.asdict(cls()), default=str)) if cls is not None else {}
+    mod = {"ppo": ppo, "sac": sac}.get(algo)
+    if mod is None:
+        return None
+    d = mod.Args()
+    return dataclasses.replace(d, total_timesteps=mod.DEFAULT_TOTAL_TIMESTEPS) if d.total_timesteps is None else d
+
+
+def _default_args(algo: str) -> dict[str, Any]:
+    import dataclasses
+
+    d = _defaults(algo)
+    return json.loads(json.dumps(dataclasses.asdict(d), default=str)) if d is not None else {}
 
 
 def recipe_label(meta: dict[str, Any], which: str = "best") -> str:
     """``ppo (error_scaling, w_precision=1, ...)``: the algorithm and the settings that differ from its defaults
     (``[pretrained]``: the behaviour-cloned model before PPO, ``--which pretrained``)."""
-    from . import ppo, sac
-
     algo = meta["algo"]
-    defaults = {"ppo": ppo.Args, "sac": sac.Args}.get(algo)
+    d = _defaults(algo)
     parts: list[str] = []
-    if defaults is not None:
-        d = defaults()
+    if d is not None:
         for k, v in meta["args"].items():
             if k in BOOKKEEPING_ARGS or k in ("scenario",) or not hasattr(d, k) or getattr(d, k) == v:
                 continue
@@ -304,23 +318,14 @@ def _check_layout(pol: Any, config: SyncConfig, path: str) -> None:
 # ----------------------------------------------------------------------------------------------
 
 
-WHICH = ("best", "final", "pretrained")
-SPEC_SEP = "::"
-
-
-def model_spec(spec: str, default_which: str) -> tuple[str, str]:
-    """``RUN`` or ``RUN::which`` (``best``, ``final``, ``pretrained``) -> ``(RUN, which)``."""
-    path, sep, which = spec.rpartition(SPEC_SEP)
-    if not sep:
-        path, which = spec, default_which
-    if which not in WHICH:
-        raise ValueError(f"model {spec!r}: the model after {SPEC_SEP!r} must be one of {WHICH}, got {which!r}")
-    return path, which
+WHICH = common.WHICH
+SPEC_SEP = common.SPEC_SEP
+model_spec = common.model_spec  # the one parser of RUN::best|final|pretrained (train.common)
 
 
 def plan(args: Args) -> tuple[dict[str, SyncConfig], dict[str, dict[str, list[str]]], dict[str, str]]:
     """Scenarios to run, the model groups on each, and the groups' labels (validates before any rollout)."""
-    specs = [model_spec(m, args.which) for m in args.models]
+    specs = [common.resolve_model(m, args.which)[:2] for m in args.models]
     metas = {p: common.read_config_json(p) for p, _ in specs}
     groups: dict[str, list[str]] = {}
     labels: dict[str, str] = {}
@@ -359,28 +364,54 @@ def check_args(args: Args) -> None:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     if args.reps < 1:
         raise ValueError(f"--reps must be >= 1, got {args.reps}")
-    if args.which not in WHICH:
+    if args.which is not None and args.which not in WHICH:
         raise ValueError(f"--which must be 'best', 'final' or 'pretrained', got {args.which!r}")
     for name in args.scenario or ["default"]:
         common.make_config(name, args.override)
-    for m in args.models:
-        common.read_config_json(model_spec(m, args.which)[0])
+    for m in args.models:  # every model file there and loadable, before any rollout
+        common.resolve_model(m, args.which)
+
+
+def prepare_out_dir(args: Args) -> Path:
+    """The new results folder, created and checked writable before any rollout (an unwritable ``--out-root``
+    or an existing ``--out-dir`` fails at once, not after the evaluation)."""
+    if args.out_dir is not None and Path(args.out_dir).exists():
+        raise FileExistsError(f"results folder {args.out_dir!r} already exists; refusing to overwrite it")
+    try:
+        out = common.new_results_dir(args.out_root, args.out_dir)
+    except OSError as e:
+        where = args.out_dir if args.out_dir is not None else args.out_root
+        raise ValueError(f"cannot create the results folder under {where!r}: {e.strerror or e}") from None
+    probe = out / ".write-test"
+    try:
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        out.rmdir()
+        raise ValueError(f"cannot write to the results folder {str(out)!r}: {e.strerror or e}") from None
+    return out
 
 
 def run(args: Args) -> tuple[Path, dict[str, list[dict[str, Any]]]]:
     check_args(args)
-    if args.out_dir is not None and Path(args.out_dir).exists():
-        raise FileExistsError(f"results folder {args.out_dir!r} already exists; refusing to overwrite it")
     configs, per_scenario, labels = plan(args)
-    tables: dict[str, list[dict[str, Any]]] = {}
-    all_series: dict[str, dict[str, dict[str, NDArray]]] = {}
-    for title, cfg in configs.items():
-        print(
-            f"[compare] scenario {title}: {args.episodes} held-out episodes of {cfg.horizon * cfg.dt:g} s", flush=True
-        )
-        name = title if title in SCENARIOS else None  # tuned gains belong to a named scenario without overrides
-        tables[title], all_series[title] = evaluate_scenario(cfg, per_scenario[title], labels, args, name)
-    out = common.new_results_dir(args.out_root, args.out_dir)
+    for m in args.models:
+        print(f"[compare] model {m}: {common.resolve_model(m, args.which)[2]}", flush=True)
+    out = prepare_out_dir(args)
+    try:
+        tables: dict[str, list[dict[str, Any]]] = {}
+        all_series: dict[str, dict[str, dict[str, NDArray]]] = {}
+        for title, cfg in configs.items():
+            print(
+                f"[compare] scenario {title}: {args.episodes} held-out episodes of {cfg.horizon * cfg.dt:g} s",
+                flush=True,
+            )
+            name = title if title in SCENARIOS else None  # tuned gains belong to a named scenario without overrides
+            tables[title], all_series[title] = evaluate_scenario(cfg, per_scenario[title], labels, args, name)
+    except BaseException:
+        if not any(out.iterdir()):
+            out.rmdir()  # no half-empty results folder after a failed or interrupted evaluation
+        raise
     curves = learning_curves(list(dict.fromkeys(model_spec(m, args.which)[0] for m in args.models)))
     write_outputs(out, args, tables, configs, curves)
     if args.plots:
@@ -399,4 +430,4 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    cli.run(main)

@@ -22,7 +22,6 @@ Writes ``crossover.md``, ``crossover.json`` and ``crossover.png`` to a new resul
 from __future__ import annotations
 
 import json
-import sys
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -61,7 +60,9 @@ class Args:
         default_factory=lambda: ["0.005", "0.01", "0.02", "0.03", "0.04", "0.05"],
         metadata={"help": "control periods [s] (no noise)"},
     )
-    models: list[str] = field(default_factory=list, metadata={"help": "run folders of learned policies"})
+    models: list[str] = field(
+        default_factory=list, metadata={"help": "learned policies: RUN or RUN::best|final|pretrained"}
+    )
     episodes: int = field(default=40, metadata={"help": "held-out episodes per point"})
     seed: int = field(default=ev.EVAL_SEED, metadata={"help": "seed of the initial conditions and noise"})
     reps: int = field(default=2000, metadata={"help": "bootstrap resamples"})
@@ -101,11 +102,10 @@ def _policies(config, episodes: int, models: list[str]) -> dict[str, Any]:
             RAW: DifferentiatedRateController(config, n_envs=episodes),
             LOWPASS: DifferentiatedRateController(config, filter_time=DEFAULT_FILTER_TIME, n_envs=episodes),
         }
-    from .compare import model_spec
     from .policy import LoadedPolicy
 
     for spec in models:
-        path, which = model_spec(spec, "best")
+        path, which, _ = common.resolve_model(spec)
         out[f"learned {Path(path).name} [{which}]"] = LoadedPolicy(
             path, which=which, n_envs=episodes, n_agents=config.n_agents
         )
@@ -245,6 +245,8 @@ def check_args(args: Args) -> None:
         raise ValueError(f"--episodes must be >= 2 (intervals), got {args.episodes}")
     for name in args.scenario:
         common.make_config(name, args.override)
+    for m in args.models:  # every model file there and loadable, before any rollout
+        common.resolve_model(m)
 
 
 def run(args: Args) -> tuple[Path, dict[str, Any]]:
@@ -253,6 +255,8 @@ def run(args: Args) -> tuple[Path, dict[str, Any]]:
     dts = _floats("dts", args.dts, positive=True)
     if args.out_dir is not None and Path(args.out_dir).exists():
         raise FileExistsError(f"results folder {args.out_dir!r} already exists; refusing to overwrite it")
+    for m in args.models:
+        print(f"[crossover] model {m}: {common.resolve_model(m)[2]}", flush=True)
     results: dict[str, Any] = {}
     for scen in args.scenario:
         print(f"[crossover] {scen}: {args.episodes} held-out episodes per point", flush=True)
@@ -286,4 +290,4 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    cli.run(main)

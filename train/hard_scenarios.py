@@ -17,13 +17,12 @@ from __future__ import annotations
 import argparse
 import math
 import re
-import sys
 from pathlib import Path
 from typing import Any
 
 from quatsync_env.hard_scenarios import HARD_SCENARIOS
 
-from . import atomic, common, compare
+from . import atomic, cli, common, compare
 
 ANALYTIC = (compare.BASELINE, compare.DIFF_RAW, compare.DIFF_LP, compare.RATE, compare.ZERO)
 """The analytic rows of a comparison, in the summary's column order."""
@@ -73,13 +72,18 @@ def summary(tables: dict[str, list[dict[str, Any]]]) -> str:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = cli.parser(__name__, __doc__.splitlines()[0])
     p.add_argument("--scenarios", nargs="+", default=["default", *HARD_SCENARIOS], help="scenario names")
     p.add_argument("--models", nargs="*", default=[], help="run folders (RUN or RUN::best|final|pretrained)")
     p.add_argument("--episodes", type=int, default=100, help="held-out episodes per policy and scenario")
     p.add_argument("--out-root", default="results", help="parent of the results folder")
-    p.add_argument("--no-rate-reference", action="store_true", help="skip the rate-feedback reference")
-    a = p.parse_args(argv)
+    p.add_argument(
+        "--rate-reference",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="evaluate the rate-feedback reference (it measures omega)",
+    )
+    a = cli.parse(p, argv)
     known = set(HARD_SCENARIOS) | {"default"}
     bad = [s for s in a.scenarios if s not in known]
     if bad:
@@ -87,15 +91,15 @@ def main(argv: list[str] | None = None) -> Path:
     if a.episodes < 1:
         p.error(f"--episodes must be >= 1, got {a.episodes}")
     common_flags = ["--episodes", str(a.episodes), "--out-root", a.out_root]
-    if a.no_rate_reference:
-        common_flags += ["--include-rate-reference", "false"]
+    if not a.rate_reference:
+        common_flags += ["--no-include-rate-reference"]
     tables: dict[str, list[dict[str, Any]]] = {}
     out: Path | None = None
     # runs on their own training scenarios, with the analytic rivals there (same held-out seeds)
     covered = set()
     if a.models:
         for m in a.models:
-            covered.add(compare.evaluation_config(common.read_config_json(compare.model_spec(m, "best")[0]))[0])
+            covered.add(compare.evaluation_config(common.read_config_json(common.model_spec(m)[0]))[0])
         args = compare.cli.parse_args(compare.Args, ["--models", *a.models, *common_flags], compare.__doc__)
         out, t = compare.run(args)
         for title, rows in t.items():
@@ -118,4 +122,4 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    cli.run(main)

@@ -14,7 +14,6 @@ package (and the package does not install beside our gymnasium pin), and the upd
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import time
 from typing import Any
@@ -26,6 +25,7 @@ import numpy as np
 import optax
 
 from quatsync_env.jax.marl import QuatSyncMARLEnv
+from train import cli
 
 
 @dataclasses.dataclass(frozen=True)
@@ -194,11 +194,11 @@ def agent_steps_per_update(env: QuatSyncMARLEnv, cfg: PPOConfig) -> int:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = cli.parser(__name__, __doc__.splitlines()[0])
     ap.add_argument("--updates", type=int, default=20)
     ap.add_argument("--num-envs", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args(argv)
+    args = cli.parse(ap, argv)
     env = QuatSyncMARLEnv(include_angular_velocity=True)
     per_update = args.num_envs * env.num_agents * PPOConfig.num_steps
     cfg = PPOConfig(num_envs=args.num_envs, num_updates=args.updates, num_minibatches=max(1, per_update // 1024))
@@ -213,4 +213,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -1,5 +1,10 @@
 """A trained SB3 policy from a run folder, acting on raw simulator observations: :class:`LoadedPolicy`.
 
+It is called exactly as the analytic baselines are (:mod:`baselines.controllers`): ``policy(obs_dict)``
+(``{agent: obs}`` -> ``{agent: action}``, the PettingZoo loop), ``policy.act_batch(obs)`` ((B, N, obs_dim) ->
+(B, N, 3)) and ``policy.reset()``. The model is named by a run folder and a model spec, ``RUN``,
+``RUN::best``, ``RUN::final`` or ``RUN::pretrained`` (:func:`train.common.model_spec`).
+
 The observation transforms are the training ones, not copies: the raw observations are fed into the
 same wrapper stack :func:`train.common.build_env` builds (:class:`train.vec_env.VecFrameDelta`,
 :class:`train.vec_env.VecErrorScaling`, SB3's ``VecFrameStack`` and the run's frozen ``VecNormalize``),
@@ -19,12 +24,14 @@ from numpy.typing import NDArray
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
 from quatsync_env.config import SyncConfig
-from quatsync_env.core import ObsLayout
+from quatsync_env.core import ObsLayout, agent_name
 
 from .common import (
+    SPEC_SEP,
     error_scaling_of,
     flush_subnormals,
-    latest_checkpoint,
+    model_files,
+    model_spec,
     read_config_json,
     residual_base,
     set_torch_threads,
@@ -83,7 +90,19 @@ class ObservationFeed(VecEnv):
 
 
 class LoadedPolicy:
-    """A trained SB3 policy from a run folder, acting on raw simulator observations (B, N, obs_dim).
+    """A trained SB3 policy from a run folder, acting on raw simulator observations, with the baselines' interface.
+
+    - ``policy(observations)``: dict ``{agent_name: obs (obs_dim,)}`` -> dict ``{agent_name: action (3,)}``, one
+      control period (needs ``n_envs == 1`` and every agent: the frame difference and stack are per agent);
+    - ``policy.act_batch(obs)``: ``obs`` (B, N, obs_dim) -> actions (B, N, 3) in ``[-action_bound, action_bound]``;
+    - ``policy.reset(env_indices=None)``: start new episodes (the frame stack, the frame difference, the LSTM
+      state and a residual law's state).
+
+    ``run_dir`` is a run folder or a model spec ``RUN::best|final|pretrained`` (:func:`train.common.model_spec`;
+    ``which`` names the model instead, and must agree with a spec's). ``which`` None (the default): the best model,
+    or the final one for a run trained without periodic evaluation; a named model that is missing or cannot be
+    loaded is a ``ValueError`` naming the file (:func:`train.common.model_files`). :attr:`model_path` is the file
+    loaded and :attr:`spec` says it in one line.
 
     Applies the run's frame difference, error scaling (:mod:`train.features`), frame stack and observation
     normalisation (frozen VecNormalize statistics) through the training wrappers themselves (see the module
@@ -99,13 +118,23 @@ class LoadedPolicy:
     def __init__(
         self,
         run_dir: str | os.PathLike,
-        which: str = "best",
+        which: str | None = None,
         n_envs: int = 1,
         device: str = "cpu",
         n_agents: int | None = None,
         torch_threads: int | None = 1,
     ):
-        self.run_dir = Path(run_dir)
+        path, spec_which = model_spec(run_dir)
+        if spec_which is not None and which is not None and spec_which != which:
+            raise ValueError(f"model {str(run_dir)!r} names {spec_which!r}, which={which!r} another model")
+        which = spec_which if spec_which is not None else which
+        if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
+            raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
+        self.run_dir = Path(path)
+        model_path, vn_path = model_files(self.run_dir, which)  # checked before anything is built
+        self.which = which if which is not None else ("best" if model_path.name.startswith("best") else "final")
+        self.model_path = model_path
+        """The model zip loaded."""
         if torch_threads is not None:
             # one thread: a small MLP on a few hundred rows is fastest so, and on a loaded 2-core machine
             # torch's default (one thread per core) made each linear/tanh call 10-20x slower (spinning threads)
@@ -124,7 +153,9 @@ class LoadedPolicy:
         self.residual = args.get("residual")
         # one shared per-agent policy: it can drive another network size with the same observation layout
         self.n_agents = self.config.n_agents if n_agents is None else int(n_agents)
-        self.n_envs = n_envs
+        self.n_envs = int(n_envs)
+        self.agent_names = [agent_name(i) for i in range(self.n_agents)]
+        self._index = {a: i for i, a in enumerate(self.agent_names)}
         self._base = None
         if self.residual is not None:
             if self.n_agents != self.config.n_agents:
@@ -135,14 +166,20 @@ class LoadedPolicy:
             self._base = residual_base(
                 self.residual, self.config, n_envs, args.get("scenario"), meta.get("residual_params")
             )
-        model_path, vn_path = self._pick(which)
-        self.model_path = model_path
         cls = self._algo_class()
         flush_subnormals()
         self.model = cls.load(str(model_path), device=device)
         self._build_stack(vn_path)
         self.last_features: NDArray | None = None
         self.reset()
+
+    @property
+    def spec(self) -> str:
+        """``RUN::which -> RUN/<model>.zip``: which model this is and the file it came from."""
+        return f"{self.run_dir}{SPEC_SEP}{self.which} -> {self.model_path}"
+
+    def __repr__(self) -> str:
+        return f"LoadedPolicy({self.spec}, n_envs={self.n_envs}, n_agents={self.n_agents})"
 
     @property
     def action_bound(self) -> float:
@@ -191,25 +228,6 @@ class LoadedPolicy:
             return SAC
         raise ValueError(f"unknown algo {self.algo!r} in {self.run_dir}/config.json")
 
-    def _pick(self, which: str) -> tuple[Path, Path | None]:
-        d = self.run_dir
-        cands = {
-            "best": (d / "best_model.zip", d / "best_vecnormalize.pkl"),
-            "final": (d / "final_model.zip", d / "vecnormalize.pkl"),
-            "pretrained": (d / "pretrained_model.zip", d / "no_vecnormalize"),
-        }
-        if which not in cands:
-            raise ValueError(f"which must be 'best', 'final' or 'pretrained', got {which!r}")
-        if which == "pretrained" and not cands[which][0].is_file():
-            raise ValueError(f"{str(d)!r} has no pretrained_model.zip (trained without --pretrain)")
-        order = [which] + [k for k in ("best", "final") if k != which]
-        for k in order:
-            m, v = cands[k]
-            if m.is_file():
-                return m, (v if v.is_file() else None)
-        m, v, _ = latest_checkpoint(d)
-        return m, v
-
     def reset(self, env_indices: NDArray | None = None) -> None:
         """Start new episodes (all copies by default): clears the frame stack, the frame difference and
         the LSTM state of those copies (and the residual law's state)."""
@@ -225,11 +243,39 @@ class LoadedPolicy:
             self._feed.starts[slots] = True
             self._starts[slots] = True
 
+    def __call__(self, observations: dict[str, Any]) -> dict[str, NDArray]:
+        """Dict form, as a baseline's: ``{agent_name: obs (obs_dim,)}`` -> ``{agent_name: action (3,)}`` (float64,
+        one control period) for the one environment copy (``n_envs == 1``); every agent's observation is needed
+        (the frame difference and stack are per agent, so no agent may skip a step)."""
+        if self.n_envs != 1:
+            raise ValueError(f"the dict form drives one environment; this policy has n_envs={self.n_envs}")
+        if not isinstance(observations, dict):
+            raise ValueError(f"observations must be a dict {{agent: obs}}, got {type(observations).__name__}")
+        unknown = sorted(set(observations) - set(self._index), key=str)
+        if unknown:
+            raise ValueError(f"observations for unknown agent(s) {unknown}; agents are {self.agent_names}")
+        missing = [a for a in self.agent_names if a not in observations]
+        if missing:
+            raise ValueError(
+                f"observations of every agent are needed (a learned policy steps them all); missing {missing}"
+            )
+        rows = []
+        for a in self.agent_names:
+            o = np.asarray(observations[a], dtype=np.float64)
+            if o.shape != (self.obs_dim,):
+                raise ValueError(f"observation of {a} must have shape ({self.obs_dim},), got {o.shape}")
+            rows.append(o)
+        act = np.asarray(self.act_batch(np.stack(rows)[None]), dtype=np.float64)
+        return {a: act[0, k] for k, a in enumerate(self.agent_names)}
+
     def act_batch(self, obs: NDArray) -> NDArray:
         """(B, N, obs_dim) raw observations -> (B, N, 3) actions in [-action_bound, action_bound]."""
-        B, N, d = obs.shape
-        if B != self.n_envs or N != self.n_agents or d != self.obs_dim:
+        obs = np.asarray(obs)
+        if obs.shape != (self.n_envs, self.n_agents, self.obs_dim):
             raise ValueError(f"obs must have shape ({self.n_envs}, {self.n_agents}, {self.obs_dim}), got {obs.shape}")
+        if not np.all(np.isfinite(obs)):
+            raise ValueError("observations must be finite")
+        B, N, d = obs.shape
         self._feed.obs = obs.reshape(B * N, d).astype(np.float32)
         if self._fresh:
             x = self._stack.reset()

@@ -20,16 +20,17 @@ gives the measurements behind the defaults.
 from __future__ import annotations
 
 import json
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import cli, common
 from .atomic import save_atomic, write_atomic
-from .recipe import callbacks, check_args, finish, prepare
+from .recipe import callbacks, check_args, finish, learn, prepare
 
 ALGO = "ppo"
+DEFAULT_TOTAL_TIMESTEPS = 2_000_000
+"""The budget of a new run without ``--total-timesteps``."""
 
 
 @dataclass
@@ -41,7 +42,13 @@ class Args:
     eval_override: list[str] = field(
         default_factory=list, metadata={"help": "extra overrides for the evaluation env only"}
     )
-    total_timesteps: int = field(default=2_000_000, metadata={"help": "agent-steps (slots x control periods)"})
+    total_timesteps: int | None = field(
+        default=None,
+        metadata={
+            "help": "agent-steps (slots x control periods); default 2,000,000, with --resume the resumed "
+            "run's own budget"
+        },
+    )
     n_copies: int = field(default=16, metadata={"help": "environment copies; slots = n_copies x N agents"})
     seed: int = field(default=1, metadata={"help": "seed of SB3, torch and the environments"})
     frame_stack: int = field(default=1, metadata={"help": "observations stacked (1 = no stack)"})
@@ -117,7 +124,14 @@ class Args:
     resume: str | None = field(default=None, metadata={"help": "run folder to continue from its latest checkpoint"})
     max_minutes: float = field(default=0.0, metadata={"help": "stop training after this wall time (0 = no limit)"})
     torch_threads: int = field(default=1, metadata={"help": "torch.set_num_threads (1 is fastest at these sizes)"})
-    progress_bar: bool = field(default=True, metadata={"help": "tqdm/rich progress bar"})
+    progress_bar: bool = field(default=True, metadata={"help": "a progress bar when the output is a terminal"})
+    progress_every: int = field(
+        default=100_000,
+        metadata={
+            "help": "without the bar (output not a terminal, or --no-progress-bar): a progress line every "
+            "this many agent-steps (0 = none)"
+        },
+    )
     verbose: int = field(default=0, metadata={"help": "SB3 verbosity"})
 
 
@@ -172,7 +186,7 @@ def _anchor(args, model, run_dir: Path) -> None:
 
 def train(args: Args) -> Path:
     t0 = time.time()
-    args, config, _eval_config, run_dir, env, eval_env, ckpt, _resumed = prepare(args, ALGO)
+    args, config, _eval_config, run_dir, env, eval_env, ckpt, _resumed = prepare(args, ALGO, DEFAULT_TOTAL_TIMESTEPS)
     if args.recurrent:
         from sb3_contrib import RecurrentPPO as Algo
 
@@ -216,13 +230,7 @@ def train(args: Args) -> Path:
             save_atomic(run_dir / "pretrained_model.zip", model.save, overwrite=False)
     _anchor(args, model, run_dir)
     cbs = callbacks(args, run_dir, env, eval_env, config.n_agents)
-    model.learn(
-        total_timesteps=remaining,
-        callback=cbs,
-        progress_bar=args.progress_bar,
-        reset_num_timesteps=reset,
-        tb_log_name=ALGO,
-    )
+    learn(model, args, run_dir, ALGO, remaining, cbs, reset)
     return finish(model, run_dir, args, t0, steps_before, ALGO)
 
 
@@ -232,4 +240,4 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    cli.run(main)

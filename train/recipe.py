@@ -1,20 +1,26 @@
-"""What PPO and SAC training share: argument checks, the run set-up, the callbacks and the final save.
+"""What PPO and SAC training share: argument checks, the run set-up, the callbacks, learning and the final save.
 
 :func:`prepare` checks the arguments, builds the training and evaluation stacks (:func:`train.common.build_env`)
-and only then creates the run folder (:mod:`train.common`); :func:`callbacks` gives the atomic checkpoints,
-the wall-time stop, the periodic evaluation and the TensorBoard synchronisation metrics; :func:`finish`
-writes ``final_model.zip`` and ``timing.txt``.
+and only then creates the run folder (:mod:`train.common`); with ``--resume RUN`` (or ``RUN::best|final|
+pretrained``) it continues that run's newest checkpoint (or the named model) to ``--total-timesteps``, by default
+the budget the run recorded, and says from which file and step. :func:`callbacks` gives the atomic checkpoints,
+the wall-time stop, the periodic evaluation and the TensorBoard synchronisation metrics; :func:`learn` runs
+``model.learn`` with a progress bar on a terminal and progress lines otherwise, and on Ctrl-C saves a checkpoint
+and raises :class:`train.cli.Interrupted` saying how to resume; :func:`finish` writes ``final_model.zip`` and
+``timing.txt``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from . import checks, common
+from . import checks, cli, common
 from .atomic import save_atomic, write_atomic
 from .evaluate import EVAL_CALLBACK_OFFSET
 
@@ -27,23 +33,47 @@ def check_args(args) -> None:
         common.make_config(args.scenario, args.override)  # unknown scenario, bad override values
 
 
-def prepare(args, algo: str):
-    """Config, run folder, train and eval envs (shared by PPO and SAC)."""
+def resume_point(run: str, which: str | None) -> tuple[Path, Path | None, int]:
+    """Where ``--resume RUN[::which]`` starts: (model zip, VecNormalize statistics or None, agent-steps done);
+    ``which`` None: the newest loadable checkpoint (:func:`train.common.latest_checkpoint`, which skips a corrupt
+    one with a warning), else that model (:func:`train.common.model_files`)."""
+    if which is None:
+        return common.latest_checkpoint(run)
+    model, vn = common.model_files(run, which)
+    return model, vn, common.checkpoint_timesteps(model) or 0
+
+
+def prepare(args, algo: str, default_budget: int):
+    """Config, run folder, train and eval envs (shared by PPO and SAC); ``args.total_timesteps`` None becomes the
+    resumed run's recorded budget, or ``default_budget``."""
     check_args(args)  # every flag (incl. the training seed, train.evaluate), before any folder
     resumed_from = None
     if args.resume is not None:
         # the resumed run keeps the original settings; only the budget and bookkeeping change
-        conflicts = checks.resume_conflicts(args, common.read_config_json(args.resume)["args"])
+        run, which = common.model_spec(args.resume)
+        saved = common.read_config_json(run)["args"]
+        conflicts = checks.resume_conflicts(args, saved)
         if conflicts:
             raise ValueError(
                 f"--resume {args.resume!r} continues that run with its own settings; these flags disagree "
                 "with it (drop them, or start a new run):\n  " + "\n  ".join(conflicts)
             )
-        args, config = common.resumed_args(args, algo, set(checks.RESUME_MAY_CHANGE))
-        ckpt, vn, n_done = common.latest_checkpoint(args.resume)
-        res_rec = common.read_config_json(args.resume).get("residual_params")
-        resumed_from = {"run_dir": str(args.resume), "checkpoint": str(ckpt), "timesteps": n_done}
+        args, config = common.resumed_args(args, algo, set(checks.RESUME_MAY_CHANGE), run_dir=run)
+        ckpt, vn, n_done = resume_point(run, which)
+        budget = args.total_timesteps if args.total_timesteps is not None else saved.get("total_timesteps")
+        budget = int(budget if budget is not None else default_budget)
+        if budget <= n_done:
+            raise ValueError(
+                f"--resume {args.resume!r}: {ckpt} is at {n_done:,} agent-steps, the budget is {budget:,} "
+                f"({'--total-timesteps' if args.total_timesteps is not None else 'the run recorded it'}); give "
+                f"--total-timesteps above {n_done} to train further"
+            )
+        args = dataclasses.replace(args, total_timesteps=budget)
+        res_rec = common.read_config_json(run).get("residual_params")
+        resumed_from = {"run_dir": str(run), "checkpoint": str(ckpt), "timesteps": n_done, "model": which or "latest"}
     else:
+        if args.total_timesteps is None:
+            args = dataclasses.replace(args, total_timesteps=int(default_budget))
         config = common.make_config(args.scenario, args.override)
         ckpt = vn = None
         res_rec = common.residual_params(getattr(args, "residual", None), args.scenario)
@@ -84,6 +114,12 @@ def prepare(args, algo: str):
         resumed_from=resumed_from,
         residual_params=res_rec,
     )
+    if resumed_from is not None:
+        print(
+            f"[{algo}] resuming {resumed_from['run_dir']} from {ckpt} at {resumed_from['timesteps']:,} agent-steps; "
+            f"training to {args.total_timesteps:,} agent-steps in {run_dir}",
+            flush=True,
+        )
     return args, config, eval_config, run_dir, env, eval_env, ckpt, resumed_from
 
 
@@ -170,6 +206,87 @@ def callbacks(args, run_dir: Path, env, eval_env, n_agents: int):
 
     cbs += sync_metric_callbacks(env, eval_env if args.eval_freq > 0 else None)
     return cbs
+
+
+def progress_lines(every: int, total: int, algo: str, cbs: list):
+    """A callback printing one line every ``every`` agent-steps: the step count out of ``total``, the agent-steps
+    per second since the start, and the last periodic evaluation of the ``EvalCallback`` in ``cbs`` (mean return;
+    success at 1 deg and the final error from its :mod:`train.tb_metrics` callback). What a log gets when the
+    output is not a terminal."""
+    from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+
+    from .tb_metrics import SyncMetricsCallback
+
+    class ProgressLines(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.evaluation = next((c for c in cbs if isinstance(c, EvalCallback)), None)
+            self.sync_eval = next(
+                (c for c in cbs if isinstance(c, SyncMetricsCallback) and c.prefix == "sync_eval"), None
+            )
+
+        def _on_training_start(self) -> None:
+            self.t0, self.n0 = time.time(), self.num_timesteps
+            self.next = (self.num_timesteps // every + 1) * every
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps >= self.next:
+                self.next = (self.num_timesteps // every + 1) * every
+                print(self.line(), flush=True)
+            return True
+
+        def line(self) -> str:
+            n = self.num_timesteps
+            rate = (n - self.n0) / max(time.time() - self.t0, 1e-9)
+            text = f"[{algo}] {n:,}/{total:,} agent-steps ({100 * n / max(total, 1):.0f}%), {rate:,.0f} agent-steps/s"
+            ev = self.evaluation
+            if ev is not None and ev.evaluations_timesteps:
+                text += f"; eval at {ev.evaluations_timesteps[-1]:,}: return {ev.last_mean_reward:.3g}"
+                s = self.sync_eval.last_summary if self.sync_eval is not None else {}
+                if "success_1deg" in s:
+                    text += f", success 1 deg {100 * s['success_1deg']:.0f}%"
+                if "final_error_deg" in s:
+                    text += f", final error {s['final_error_deg']:.3g} deg"
+            return text
+
+    return ProgressLines()
+
+
+INTERRUPT_CHECKPOINT = "ckpt_{n}_steps.zip"
+"""The checkpoint Ctrl-C leaves (the periodic checkpoints' name, so ``--resume RUN`` picks it up)."""
+
+
+def save_checkpoint(model, run_dir: Path) -> Path:
+    """A checkpoint at the model's step count in ``RUN/checkpoints`` (VecNormalize statistics first), atomically."""
+    ck = run_dir / "checkpoints"
+    ck.mkdir(parents=True, exist_ok=True)
+    n = model.num_timesteps
+    vn = model.get_vec_normalize_env()
+    if vn is not None:
+        save_atomic(ck / f"ckpt_vecnormalize_{n}_steps.pkl", vn.save)
+    return save_atomic(ck / INTERRUPT_CHECKPOINT.format(n=n), model.save)
+
+
+def learn(model, args, run_dir: Path, algo: str, remaining: int, cbs: list, reset: bool) -> None:
+    """``model.learn`` for ``remaining`` agent-steps: SB3's progress bar when ``--progress-bar`` and stdout is a
+    terminal, else a progress line every ``--progress-every`` agent-steps (:func:`progress_lines`). Ctrl-C saves a
+    checkpoint (:func:`save_checkpoint`) and raises :class:`train.cli.Interrupted` naming it and the command that
+    resumes the run."""
+    bar = bool(args.progress_bar) and sys.stdout.isatty()
+    cbs = list(cbs)
+    every = int(getattr(args, "progress_every", 0) or 0)
+    if not bar and every > 0:
+        cbs.append(progress_lines(every, int(args.total_timesteps), algo, cbs))
+    try:
+        model.learn(
+            total_timesteps=remaining, callback=cbs, progress_bar=bar, reset_num_timesteps=reset, tb_log_name=algo
+        )
+    except KeyboardInterrupt:
+        path = save_checkpoint(model, run_dir)
+        raise cli.Interrupted(
+            f"stopped at {model.num_timesteps:,} agent-steps; checkpoint saved to {path}; resume with: "
+            f"python -m train.{algo} --resume {run_dir}"
+        ) from None
 
 
 def finish(model, run_dir: Path, args, t0: float, steps_before: int, algo: str) -> Path:

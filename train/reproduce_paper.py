@@ -30,6 +30,7 @@ from baselines import RepeatedEigenvalueWarning, VelocityFreeController
 from quatsync_env import Simulator, SyncConfig, parallel_env, so3
 from quatsync_env.rewards import angles_to_reference, edge_angles
 from quatsync_env.scenarios import make_scenario
+from train import cli
 from train.atomic import save_atomic, write_atomic
 from train.common import fresh_dir, substeps_for
 
@@ -199,9 +200,7 @@ def plot_leader_follower(config: SyncConfig, run: dict[str, Any], path: Path) ->
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    p = cli.parser(__name__, __doc__.split("\n\n")[0])
     p.add_argument("--duration", type=float, default=40.0, help="simulated time per scenario [s] (default 40)")
     p.add_argument("--dt", type=float, default=0.01, help="control period [s] (default 0.01, the env's)")
     p.add_argument(
@@ -212,8 +211,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     p.add_argument("--out", default="runs", help="parent folder of the run folder (default runs/)")
     p.add_argument("--name", default="reproduce_paper", help="run folder prefix")
-    p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
-    args = p.parse_args(argv)
+    p.add_argument("--plots", action=argparse.BooleanOptionalAction, default=True, help="write the PNG figures")
+    args = cli.parse(p, argv)
     if not args.duration > 0 or not args.dt > 0:
         raise ValueError(f"--duration and --dt must be positive, got {args.duration}, {args.dt}")
     run_dir = make_run_dir(args.out, args.name)
@@ -236,7 +235,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         summary[key]["edges"] = [list(e) for e in cfg.edges]
         for name in ("t", "quat", "omega", "torque"):
             arrays[f"{key}_{name}"] = run[name]
-        if not args.no_plots:
+        if args.plots:
             if key == "leaderless":
                 plot_leaderless(cfg, run, run_dir / "fig2_leaderless.png")
             else:
@@ -261,4 +260,4 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

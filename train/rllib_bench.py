@@ -9,15 +9,13 @@ their ratio to the first runner count, and the load average before and after (th
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
-import sys
 import time
 from pathlib import Path
 
-from . import common, rllib
+from . import cli, common, rllib
 
 
 def measure(runners: int, iterations: int, envs_per_runner: int, train_batch_size: int) -> dict[str, float]:
@@ -52,14 +50,14 @@ def measure(runners: int, iterations: int, envs_per_runner: int, train_batch_siz
 
 
 def main(argv: list[str] | None = None) -> list[dict[str, float]]:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = cli.parser(__name__, __doc__.splitlines()[0])
     p.add_argument("--runners", type=int, nargs="+", default=[1, 2], help="env-runner counts to measure")
     p.add_argument("--iterations", type=int, default=6, help="timed iterations per runner count")
     p.add_argument("--num-envs-per-env-runner", type=int, default=rllib.Args.num_envs_per_env_runner)
     p.add_argument("--train-batch-size", type=int, default=rllib.Args.train_batch_size, help="agent-steps")
     p.add_argument("--address", default=None, help="Ray cluster address (default: start Ray locally)")
     p.add_argument("--out", default=None, help="write the rows as JSON here (must not exist)")
-    a = p.parse_args(argv)
+    a = cli.parse(p, argv)
     if a.out is not None and Path(a.out).exists():
         raise FileExistsError(f"{a.out!r} already exists; refusing to overwrite it")
     common.set_torch_threads(1)
@@ -86,4 +84,4 @@ def main(argv: list[str] | None = None) -> list[dict[str, float]]:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    cli.run(main)

@@ -145,6 +145,8 @@ class SyncMetricsCallback(BaseCallback):
         self.prefix, self.dump, self.threshold_deg = prefix, dump, threshold_deg
         self._vec = quatsync_vec_env(env)
         self.tracker: SyncEpisodeTracker | None = None
+        self.last_summary: dict[str, float] = {}
+        """The means over the episodes of the last batch that finished (the last evaluation, for ``sync_eval``)."""
 
     def _init_callback(self) -> None:  # at each learn(): listen from here on
         self.tracker = attach_tracker(self._vec, self.threshold_deg)
@@ -155,6 +157,7 @@ class SyncMetricsCallback(BaseCallback):
         if not episodes:
             return True
         summary = summarize_episodes(episodes)
+        self.last_summary = summary
         if self.dump:
             for key, value in summary.items():
                 self.logger.record(f"{self.prefix}/{key}", value)

@@ -17,13 +17,11 @@ period of one environment copy, N agent-steps each), as TorchRL does.
 
 from __future__ import annotations
 
-import argparse
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from . import common
+from . import cli, common
 from .torchrl_env import GROUP, make_torchrl_env
 
 
@@ -198,9 +196,7 @@ def train(
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    p = argparse.ArgumentParser(
-        description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
-    )
+    p = cli.parser(__name__, __doc__.splitlines()[0])
     p.add_argument("--scenario", default="default", help="scenario name (quatsync_env.scenarios)")
     p.add_argument("--override", nargs="*", default=[], help="SyncConfig overrides key=value, e.g. max_steps=1000")
     p.add_argument("--critic", choices=["state", "local"], default="state", help="state: MAPPO; local: IPPO")
@@ -213,7 +209,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--gamma", type=float, default=0.99)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--save", default=None, help="write the policy's state_dict here (must not exist)")
-    a = p.parse_args(argv)
+    a = cli.parse(p, argv)
     return train(
         scenario=a.scenario,
         overrides=a.override,
@@ -231,4 +227,4 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    cli.run(main)

@@ -18,14 +18,12 @@ processes can tune different scenarios at once).
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import fcntl
 import json
 import math
 import platform
 import subprocess
-import sys
 import time
 import warnings
 from datetime import UTC, datetime
@@ -37,7 +35,7 @@ import numpy as np
 from baselines import tuned
 from quatsync_env.scenarios import SCENARIOS, make_scenario
 
-from . import atomic
+from . import atomic, cli
 from . import evaluate as ev
 
 TUNE_SEED = 50_000_000
@@ -186,7 +184,7 @@ def record(path: Path, scenario: str, law: str, entry: dict[str, Any], command: 
 
 
 def main(argv: list[str] | None = None) -> Path:
-    p = argparse.ArgumentParser(prog="python -m train.tune_gains", description=__doc__.splitlines()[0])
+    p = cli.parser(__name__, __doc__.splitlines()[0])
     p.add_argument("--scenarios", nargs="+", default=list(SCENARIO_SET), help="named scenarios")
     p.add_argument("--laws", nargs="+", default=list(tuned.LAWS), help=f"laws, of {list(tuned.LAWS)}")
     p.add_argument("--trials", type=int, default=40, help="search trials per scenario and law")
@@ -195,7 +193,7 @@ def main(argv: list[str] | None = None) -> Path:
         "--seed", type=int, default=TUNE_SEED, help="generator seed of the search episodes (copy b: seed + b)"
     )
     p.add_argument("--out", default=str(tuned.TUNED_FILE), help="the tuned-gains file to update")
-    a = p.parse_args(argv)
+    a = cli.parse(p, argv)
     bad = [s for s in a.scenarios if s not in SCENARIOS]
     if bad:
         p.error(f"unknown scenario(s) {bad}; expected some of {sorted(SCENARIOS)}")
@@ -228,4 +226,4 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    cli.run(main)

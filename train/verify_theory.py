@@ -32,6 +32,7 @@ import json
 import time
 from typing import Any
 
+from train import cli
 from train.atomic import write_atomic
 from train.reproduce_paper import make_run_dir
 from train.theory import equilibria, leader_far, lyapunov, margin, report, rings, stability_map
@@ -47,10 +48,13 @@ RERUN_DT = 0.002
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__
+    p = cli.parser(__name__, __doc__.split("\n\n")[0], epilog=__doc__)
+    p.add_argument(
+        "--quick",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="small run (16 Monte Carlo initial conditions per mode, ...)",
     )
-    p.add_argument("--quick", action="store_true", help="small run (16 Monte Carlo initial conditions per mode, ...)")
     p.add_argument("--only", default=",".join(STUDIES), help="comma-separated subset of the checks a,b,c,d,e,f,g")
     p.add_argument("--mc-per-mode", type=int, default=None, help="Monte Carlo initial conditions per mode (200)")
     p.add_argument("--mc-horizon", type=float, default=300.0, help="Monte Carlo horizon [s] (300)")
@@ -58,8 +62,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs", help="parent folder of the run folder")
     p.add_argument("--name", default="verify_theory")
-    p.add_argument("--no-plots", action="store_true")
-    args = p.parse_args(argv)
+    p.add_argument("--plots", action=argparse.BooleanOptionalAction, default=True, help="write the PNG figures")
+    args = cli.parse(p, argv)
     only = {s.strip() for s in args.only.split(",") if s.strip()}
     if not only or not only <= set(STUDIES):
         raise ValueError(f"--only takes a subset of {','.join(STUDIES)}, got {args.only!r}")
@@ -109,11 +113,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         results["seconds_per_study"][s] = round(time.time() - t0, 1)
 
     write_atomic(run_dir / "results.json", lambda f: json.dump(results, f, indent=2))
-    if not args.no_plots:
+    if args.plots:
         report.plots(run_dir, results, private)
     print(f"results written to {run_dir}")
     return results
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -1,8 +1,9 @@
 """Side-by-side GIF of two policies on the same initial condition: ``python -m train.video --help``.
 
 Left: the paper's velocity-free controller (``baselines.VelocityFreeController``, ``eq:distributed_torque2`` / ``lt``).
-Right: a policy trained by :mod:`train.ppo` or :mod:`train.sac` (``--policy RUN_FOLDER``, loaded with
-``train.policy.LoadedPolicy``: frame stack, VecNormalize statistics) or, by default, zero torque.
+Right: a policy trained by :mod:`train.ppo` or :mod:`train.sac` (``--policy RUN`` or
+``RUN::best|final|pretrained``, loaded with ``train.policy.LoadedPolicy``: frame stack, VecNormalize
+statistics) or, by default, zero torque.
 
 Both run in their own ``Simulator`` reset with the same seed, so they start from the same attitudes,
 rates and ``Q_d``. Frames are drawn every ``frame_interval(dt, fps)`` control periods (4 at dt = 0.01 s
@@ -15,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import sys
 import time
 import warnings
 from collections.abc import Iterable, Iterator
@@ -29,24 +29,32 @@ from quatsync_env.config import SyncConfig
 from quatsync_env.core import Simulator
 from quatsync_env.render import VIDEO_FPS, Renderer, frame_interval
 
+from . import cli
+
 DEFAULT_SCENARIO = "paper_leader_follower"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m train.video",
-        description=__doc__.splitlines()[0],
-        epilog="\n".join(__doc__.splitlines()[2:]),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+    from .common import WHICH
+
+    p = cli.parser(__name__, __doc__.splitlines()[0], epilog="\n".join(__doc__.splitlines()[2:]))
+    p.add_argument(
+        "--policy",
+        help="the right panel's model, RUN or RUN::best|final|pretrained (a train.ppo/train.sac run folder; "
+        "default: zero torque)",
     )
-    p.add_argument("--policy", help="run folder of train.ppo/train.sac for the right panel (default: zero torque)")
-    p.add_argument("--which", default="best", choices=("best", "final"), help="model of the run folder (best)")
+    p.add_argument(
+        "--which",
+        default=None,
+        choices=WHICH,
+        help="model of a --policy RUN given alone (default: best, or final for a run without periodic evaluation)",
+    )
     p.add_argument("--scenario", help=f"scenario name (default: the run's, else {DEFAULT_SCENARIO})")
     p.add_argument("--override", nargs="*", default=[], help="SyncConfig overrides key=value (JSON values)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the initial condition (default 0)")
-    p.add_argument("--seconds", type=float, default=40.0, help="simulated seconds to record (default 40)")
-    p.add_argument("--fps", type=float, default=VIDEO_FPS, help=f"frames per second (default {VIDEO_FPS})")
-    p.add_argument("--size", type=int, default=320, help="height and width of each panel in pixels (default 320)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the initial condition")
+    p.add_argument("--seconds", type=float, default=40.0, help="simulated seconds to record")
+    p.add_argument("--fps", type=float, default=VIDEO_FPS, help="frames per second")
+    p.add_argument("--size", type=int, default=320, help="height and width of each panel in pixels")
     p.add_argument("--out", help="output .gif (must not exist; default videos/side_by_side-<UTC time>.gif)")
     return p
 
@@ -60,9 +68,12 @@ def _policies(args: argparse.Namespace) -> tuple[SyncConfig, list[tuple[str, Any
 
     loaded = None
     if args.policy is not None:
-        if not Path(args.policy, "config.json").is_file():
-            raise FileNotFoundError(f"--policy {args.policy!r} is not a run folder (no config.json in it)")
-        loaded = LoadedPolicy(args.policy, which=args.which, n_envs=1)
+        try:
+            run, which, model = common.resolve_model(args.policy, args.which)
+        except ValueError as e:
+            raise ValueError(f"--policy {args.policy!r}: {e}") from None
+        print(f"[video] model {args.policy}: {model}", flush=True)
+        loaded = LoadedPolicy(run, which=which, n_envs=1)
     if args.scenario is None and loaded is not None:
         from .compare import evaluation_config  # the run's scenario less its training-only keys (max_steps, ...)
 
@@ -72,7 +83,7 @@ def _policies(args: argparse.Namespace) -> tuple[SyncConfig, list[tuple[str, Any
         config = common.make_config(args.scenario or DEFAULT_SCENARIO, args.override)
     if loaded is not None:
         if loaded.n_agents != config.n_agents:
-            loaded = LoadedPolicy(args.policy, which=args.which, n_envs=1, n_agents=config.n_agents)
+            loaded = LoadedPolicy(loaded.run_dir, which=loaded.which, n_envs=1, n_agents=config.n_agents)
         sim_dim = Simulator(config, 1).obs_dim
         if loaded.obs_dim != sim_dim or loaded.config.include_angular_velocity != config.include_angular_velocity:
             raise ValueError(
@@ -80,7 +91,7 @@ def _policies(args: argparse.Namespace) -> tuple[SyncConfig, list[tuple[str, Any
                 f"(include_angular_velocity={loaded.config.include_angular_velocity}); the scenario gives {sim_dim} "
                 f"(include_angular_velocity={config.include_angular_velocity})"
             )
-        right = (f"{loaded.algo.upper()}: {Path(args.policy).name}", loaded)
+        right = (f"{loaded.algo.upper()}: {loaded.run_dir.name} [{loaded.which}]", loaded)
     else:
         right = ("zero torque", ZeroTorquePolicy(config))
     with warnings.catch_warnings():
@@ -152,7 +163,7 @@ def write_gif(frames: Iterable[NDArray], path: Path, frame_s: float) -> int:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    args = build_parser().parse_args(argv)
+    args = cli.parse(build_parser(), argv)
     if not args.seconds > 0:
         raise ValueError(f"--seconds must be positive, got {args.seconds}")
     if not args.fps > 0:
@@ -183,4 +194,4 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    cli.run(main)
