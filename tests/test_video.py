@@ -43,6 +43,6 @@ def test_video_refuses_to_overwrite_and_bad_arguments(tmp_path):
         video.main(["--out", str(tmp_path / "v.mp4")])
     with pytest.raises(ValueError, match="--seconds must be positive, got 0.0"):
         video.main(["--seconds", "0", "--out", str(tmp_path / "w.gif")])
-    with pytest.raises(FileNotFoundError, match="is not a run folder"):
+    with pytest.raises(ValueError, match="is not a run folder"):
         video.main(["--policy", str(tmp_path), "--out", str(tmp_path / "w.gif")])
     assert not (tmp_path / "w.gif").exists()

@@ -275,12 +275,10 @@ def model_files(run_dir: str | os.PathLike, which: str | None = None) -> tuple[P
             have.append(f"checkpoint {latest_checkpoint(d)[0]} (python -m train.ppo --resume {d})")
         except ValueError:
             pass
-        missing = " or ".join(repr(str(d / MODEL_FILES[k][0])) for k in order)
-        hint = ""
-        if which == "pretrained":
-            hint = " (trained without --pretrain)"
+        missing = " or ".join(MODEL_FILES[k][0] for k in order)
+        hint = " (trained without --pretrain)" if which == "pretrained" else ""
         raise ValueError(
-            f"model {str(d) + (SPEC_SEP + which if which else '')!r}: no {missing}{hint}; the run has "
+            f"model {str(d) + (SPEC_SEP + which if which else '')!r}: {str(d)!r} has no {missing}{hint}; the run has "
             + (", ".join(have) if have else "no model")
         )
     problem = checkpoint_problem(model)
@@ -291,14 +289,18 @@ def model_files(run_dir: str | os.PathLike, which: str | None = None) -> tuple[P
     return model, (vn if vn is not None and vn.is_file() else None)
 
 
-def resolve_model(spec: str | os.PathLike, default_which: str | None = None) -> tuple[str, str, Path]:
+def default_which(run_dir: str | os.PathLike) -> str:
+    """The model ``RUN`` alone names: ``best``, or ``final`` when the run has no ``best_model.zip``."""
+    return "best" if (Path(run_dir) / MODEL_FILES["best"][0]).is_file() else "final"
+
+
+def resolve_model(spec: str | os.PathLike, which: str | None = None) -> tuple[str, str, Path]:
     """A model spec (:func:`model_spec`) checked and resolved: ``(RUN, which, model zip)``, ``which`` the model
-    :func:`model_files` picked (``best`` or ``final`` for ``RUN`` alone)."""
-    run, which = model_spec(spec, default_which)
-    model, _ = model_files(run, which)
-    if which is None:
-        which = next(k for k, (name, _) in MODEL_FILES.items() if name == model.name)
-    return run, which, model
+    :func:`model_files` picked (``best`` or ``final`` for ``RUN`` alone); ``which``: the model of a ``RUN`` alone
+    (None: :func:`default_which`)."""
+    run, named = model_spec(spec, which)
+    model, _ = model_files(run, named)
+    return run, named if named is not None else default_which(run), model
 
 
 # ----------------------------------------------------------------------------------------------

@@ -300,17 +300,24 @@ def evaluate_scenario(
 
 
 def _check_layout(pol: Any, config: SyncConfig, path: str) -> None:
+    check_layout(pol.meta, config, path)
+
+
+def check_layout(meta: dict[str, Any], config: SyncConfig, path: str) -> None:
+    """``ValueError`` unless run ``path`` (its ``config.json`` ``meta``) takes the observations ``config`` gives."""
     from quatsync_env.core import ObsLayout
 
-    if pol.config.include_angular_velocity != config.include_angular_velocity:
+    trained = SyncConfig.from_dict(meta["sync_config"])
+    if trained.include_angular_velocity != config.include_angular_velocity:
         raise ValueError(
-            f"model {path!r} was trained with include_angular_velocity={pol.config.include_angular_velocity}, "
+            f"model {path!r} was trained with include_angular_velocity={trained.include_angular_velocity}, "
             f"the comparison scenario has {config.include_angular_velocity}"
         )
-    if pol.layout != ObsLayout.from_config(config):
+    layout = ObsLayout.from_config(trained)
+    if layout != ObsLayout.from_config(config):
         raise ValueError(
-            f"model {path!r} takes per-agent observations of layout {pol.layout} (training scenario "
-            f"{pol.meta['args'].get('scenario')!r} {pol.meta['args'].get('override', [])}); the comparison scenario "
+            f"model {path!r} takes per-agent observations of layout {layout} (training scenario "
+            f"{meta['args'].get('scenario')!r} {meta['args'].get('override', [])}); the comparison scenario "
             f"has {ObsLayout.from_config(config)}: compare it on its own scenario (omit --scenario)"
         )
 
@@ -325,7 +332,8 @@ model_spec = common.model_spec  # the one parser of RUN::best|final|pretrained (
 
 def plan(args: Args) -> tuple[dict[str, SyncConfig], dict[str, dict[str, list[str]]], dict[str, str]]:
     """Scenarios to run, the model groups on each, and the groups' labels (validates before any rollout)."""
-    specs = [common.resolve_model(m, args.which)[:2] for m in args.models]
+    specs = [model_spec(m, args.which) for m in args.models]
+    specs = [(p, which if which is not None else common.default_which(p)) for p, which in specs]
     metas = {p: common.read_config_json(p) for p, _ in specs}
     groups: dict[str, list[str]] = {}
     labels: dict[str, str] = {}
@@ -395,6 +403,10 @@ def prepare_out_dir(args: Args) -> Path:
 def run(args: Args) -> tuple[Path, dict[str, list[dict[str, Any]]]]:
     check_args(args)
     configs, per_scenario, labels = plan(args)
+    for title, cfg in configs.items():  # every model fits every scenario it is compared on, before any rollout
+        for paths in per_scenario[title].values():
+            for spec in paths:
+                check_layout(common.read_config_json(model_spec(spec)[0]), cfg, model_spec(spec)[0])
     for m in args.models:
         print(f"[compare] model {m}: {common.resolve_model(m, args.which)[2]}", flush=True)
     out = prepare_out_dir(args)

@@ -71,7 +71,7 @@ def summary(tables: dict[str, list[dict[str, Any]]]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> Path:
+def build_parser() -> argparse.ArgumentParser:
     p = cli.parser(__name__, __doc__.splitlines()[0])
     p.add_argument("--scenarios", nargs="+", default=["default", *HARD_SCENARIOS], help="scenario names")
     p.add_argument("--models", nargs="*", default=[], help="run folders (RUN or RUN::best|final|pretrained)")
@@ -83,6 +83,11 @@ def main(argv: list[str] | None = None) -> Path:
         default=True,
         help="evaluate the rate-feedback reference (it measures omega)",
     )
+    return p
+
+
+def main(argv: list[str] | None = None) -> Path:
+    p = build_parser()
     a = cli.parse(p, argv)
     known = set(HARD_SCENARIOS) | {"default"}
     bad = [s for s in a.scenarios if s not in known]

@@ -117,8 +117,8 @@ def main(argv: list[str] | None = None) -> tuple[Path, Path] | None:
     )
     t1 = time.time()
     print(f"[main] comparing on {a.episodes} held-out episodes of the {a.scenario} scenario ...", flush=True)
-    models = [f"{run}{compare.SPEC_SEP}best"]
-    out = compare.main(["--episodes", str(a.episodes), "--models", *models, "--out-root", a.results_root])
+    # RUN alone: its best model by the periodic evaluation, or its final one when the budget is below --eval-freq
+    out = compare.main(["--episodes", str(a.episodes), "--models", str(run), "--out-root", a.results_root])
     print(f"[main] training {t1 - t0:.0f} s, comparison {time.time() - t1:.0f} s")
     print(f"[main] run folder:     {run}/  (.venv/bin/tensorboard --logdir {run}/tb)")
     print(f"[main] results folder: {out}/  (results.md, trajectories.png, success.png, learning_curves.png)")
