@@ -139,7 +139,8 @@ def test_every_model_tool_takes_the_spec_and_says_which_file(tiny, tmp_path, cap
     run, _ = tiny
     video.main(["--policy", f"{run}::final", "--seconds", "0.04", "--size", "64", "--out", str(tmp_path / "v.gif")])
     assert f"model {run}::final: {run / 'final_model.zip'}" in capsys.readouterr().out
-    args = ["--episodes", "1", "--reps", "10", "--no-plots", "--no-include-tuned", "--no-include-differentiation"]
+    args = ["--episodes", "1", "--reps", "10", "--no-plots", "--no-include-differentiation"]
+    args += ["--scenario", "default", "--override", "n_agents=3", "max_steps=20"]  # 0.2 s episodes
     compare.main([*args, "--models", f"{run}::final", "--out-dir", str(tmp_path / "res")])
     assert f"[compare] model {run}::final: {run / 'final_model.zip'}" in capsys.readouterr().out
     resumed = ppo.main(["--resume", f"{run}::best", "--total-timesteps", "288", "--run-dir", str(tmp_path / "r")])
