@@ -351,6 +351,17 @@ def test_a_checkpoint_with_garbage_inside_falls_back_to_the_previous_one(tiny, t
     assert any("ckpt_998_steps" in m and "policy.pth" in m for m in msgs)
 
 
+def test_the_resume_command_warns_in_one_line_and_resumes_the_older_checkpoint(tiny, tmp_path, capsys):
+    run = _copy_run(tiny[0], tmp_path / "run")
+    with zipfile.ZipFile(run / "checkpoints" / "ckpt_999_steps.zip", "w") as zf:
+        zf.writestr("data", "garbage")
+        zf.writestr("policy.pth", "garbage")
+    resumed = cli.run(ppo.main, ["--resume", str(run), "--total-timesteps", "288", "--run-dir", str(tmp_path / "r")])
+    err = capsys.readouterr().err
+    assert "python -m train.ppo: UserWarning: skipping corrupt checkpoint" in err and "ckpt_999_steps" in err
+    assert common.read_config_json(resumed)["resumed_from"]["timesteps"] == 192
+
+
 # ----------------------------------------------------------------------------------------------
 # train.main --scenario
 

@@ -11,7 +11,8 @@ help layout.
 :func:`run` is every script's ``__main__``: it turns a user mistake (``ValueError``, a missing or
 unwritable file) into one usage-style line on stderr (``python -m train.NAME: error: ...``, exit status 2)
 instead of a traceback, and Ctrl-C into one line (exit status 130; a training run saves a checkpoint
-first and says how to resume, :class:`Interrupted`). ``QUATSYNC_TRACEBACK=1`` shows the traceback.
+first and says how to resume, :class:`Interrupted`); warnings print as one line each. ``QUATSYNC_TRACEBACK=1``
+shows the traceback (and the warnings' source lines).
 """
 
 from __future__ import annotations
@@ -190,7 +191,16 @@ def run(main: Callable[[list[str] | None], Any], argv: list[str] | None = None) 
     ``python -m train.NAME: error: MESSAGE`` (exit status 2), and Ctrl-C as one line (exit status 130);
     :class:`Interrupted` carries the training scripts' where-to-resume message. ``QUATSYNC_TRACEBACK=1``
     lets the exception through (with its traceback)."""
+    import warnings
+
     name = prog(main.__module__)
+    shown = warnings.showwarning
+    if not os.environ.get("QUATSYNC_TRACEBACK"):
+
+        def one_line(message, category, filename, lineno, file=None, line=None):  # no source line under it
+            print(f"{name}: {category.__name__}: {message}", file=sys.stderr if file is None else file, flush=True)
+
+        warnings.showwarning = one_line
     try:
         return main(sys.argv[1:] if argv is None else argv)
     except Interrupted as e:
@@ -209,9 +219,11 @@ def run(main: Callable[[list[str] | None], Any], argv: list[str] | None = None) 
         msg = str(e) if not isinstance(e, OSError) or not e.filename else _os_message(e)
         print(f"{name}: error: {msg}", file=sys.stderr, flush=True)
         raise SystemExit(2) from None
+    finally:
+        warnings.showwarning = shown
 
 
 def _os_message(e: OSError) -> str:
-    """``[Errno 13] Permission denied: 'x'`` -> ``cannot write 'x': permission denied``-like plain text."""
+    """``[Errno 13] Permission denied: 'x'`` -> ``'x': permission denied``."""
     what = (e.strerror or type(e).__name__).lower()
     return f"{e.filename!r}: {what}" + (f" ({e.filename2!r})" if e.filename2 else "")

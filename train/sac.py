@@ -53,7 +53,13 @@ class Args:
     checkpoint_freq: int = field(default=200_000, metadata={"help": "checkpoint every this many agent-steps"})
     run_dir: str | None = field(default=None, metadata={"help": "explicit run folder (must not exist)"})
     runs_root: str = field(default="runs", metadata={"help": "parent of auto-named run folders"})
-    resume: str | None = field(default=None, metadata={"help": "run folder to continue from its latest checkpoint"})
+    resume: str | None = field(
+        default=None,
+        metadata={
+            "help": "continue a run into a new folder: RUN (its newest checkpoint) or RUN::best|final|pretrained, "
+            "with RUN's settings, to --total-timesteps (default: RUN's budget)"
+        },
+    )
     max_minutes: float = field(default=0.0, metadata={"help": "stop training after this wall time (0 = no limit)"})
     torch_threads: int = field(default=1, metadata={"help": "torch.set_num_threads"})
     progress_bar: bool = field(default=True, metadata={"help": "a progress bar when the output is a terminal"})
