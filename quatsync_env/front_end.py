@@ -33,10 +33,16 @@ def state_space_for(config: SyncConfig, dtype: np.dtype) -> gymnasium.spaces.Box
 def global_state(sim: Simulator, dtype: np.dtype, b: int = 0) -> NDArray:
     """Copy ``b``'s state ``[quat (N*4), omega (N*3)]`` as a fresh ``dtype`` array, clipped to
     :func:`state_space_for` (rates to ``+-omega_obs_bound``; ``sim.state()`` is the unclipped float64 state)."""
+    return global_states(sim, dtype, slice(b, b + 1))[0]
+
+
+def global_states(sim: Simulator, dtype: np.dtype, copies: slice | NDArray = slice(None)) -> NDArray:
+    """:func:`global_state` of the selected copies (all by default) at once: shape (B', 7N)."""
+    quat, omega = sim.quat[copies], sim.omega[copies]
     n, bound = sim.n_agents, sim.config.omega_obs_bound
-    out = np.empty(7 * n, dtype=dtype)
-    out[: 4 * n] = np.clip(sim.quat[b].reshape(-1), -1.0, 1.0)  # a unit norm can round to 1 + eps
-    out[4 * n :] = np.clip(sim.omega[b].reshape(-1), -bound, bound)
+    out = np.empty((quat.shape[0], 7 * n), dtype=dtype)
+    np.clip(quat.reshape(-1, 4 * n), -1.0, 1.0, out=out[:, : 4 * n])  # a unit norm can round to 1 + eps
+    np.clip(omega.reshape(-1, 3 * n), -bound, bound, out=out[:, 4 * n :])
     return out
 
 

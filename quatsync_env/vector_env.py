@@ -38,7 +38,7 @@ from . import pipeline
 from .checks import check_action
 from .config import SyncConfig
 from .core import TERMINATION_REASON, ResetNeededError
-from .front_end import check_state_dtype, global_state
+from .front_end import check_state_dtype, global_states
 from .gym_env import QuatSyncEnv
 
 AUTORESET_MODES = tuple(m.value for m in AutoresetMode)
@@ -307,7 +307,7 @@ class QuatSyncVectorEnv(VectorEnv):
 
     def state(self) -> NDArray:
         """The global state of every copy, (num_envs, 7N), as ``QuatSyncEnv.state`` row by row."""
-        return np.stack([global_state(self.sim, self._state_dtype, b) for b in range(self.num_envs)])
+        return global_states(self.sim, self._state_dtype)
 
     def render(self) -> tuple[NDArray, ...] | None:
         if self.render_mode is None:

@@ -12,9 +12,18 @@ is a dict of :class:`quatsync_env.SyncConfig` overrides (``{}`` = the scenario a
     Experiment(task=task, algorithm_config=MappoConfig.get_from_yaml(), model_config=MlpConfig.get_from_yaml(),
                critic_model_config=MlpConfig.get_from_yaml(), seed=0, config=ExperimentConfig.get_from_yaml()).run()
 
-The environment is :func:`train.torchrl_env.make_torchrl_env`: continuous actions in [-1, 1], one group
-``"agents"``, and the global state (float32) for centralised critics (MAPPO, MASAC, ...). ``max_steps``
-(the evaluation rollout length) is the scenario's horizon, 40 s unless ``max_steps`` is overridden.
+The environment is the batched :class:`train.torchrl_env.QuatSyncTorchEnv`: BenchMARL's
+``n_envs_per_worker`` copies (and ``evaluation_episodes`` copies for evaluation) are one env of
+``batch_size = (num_envs,)`` stepped by one simulator, so BenchMARL uses it as it is (no ``SerialEnv``), as
+it does VMAS. Continuous actions in [-1, 1], one group ``"agents"``, the global state (float32) for
+centralised critics (MAPPO, MASAC, ...). ``max_steps`` (the evaluation rollout length) is the scenario's
+horizon, 40 s unless ``max_steps`` is overridden.
+
+Synchronisation metrics (:mod:`train.evaluate`'s definitions): :meth:`QuatSyncClass.log_info` adds
+``collection/sync/...`` to every collection log (``error_deg``, ``max_edge_angle_deg`` averaged over the
+collected steps; ``final_error_deg``, ``success_1deg``, ``time_to_1deg_s``, ``saturation`` over the episodes
+that ended in the batch), and the :class:`SyncEvalMetrics` callback (``Experiment(..., callbacks=
+[SyncEvalMetrics()])``) logs ``eval/sync/...`` of each evaluation's episodes.
 """
 
 from __future__ import annotations
@@ -23,23 +32,25 @@ from collections.abc import Callable
 from typing import Any
 
 from benchmarl.environments.common import Task, TaskClass
+from benchmarl.experiment.callback import Callback
 from torchrl.envs import EnvBase
 
 from quatsync_env.config import SyncConfig
 
 from .common import make_config
-from .torchrl_env import GROUP, make_torchrl_env
+from .torchrl_env import GROUP, make_torchrl_env, sync_episode_metrics
 
 
 def _only(spec: Any, key: str) -> Any:
-    """The group's ``key`` entry of a composite observation spec, without the state."""
+    """The group's ``key`` entry of a composite observation spec, without the root entries (state, sync)."""
     spec = spec.clone()
     group = spec[GROUP]
     for k in list(group.keys()):
         if k != key:
             del group[k]
-    if "state" in spec.keys():
-        del spec["state"]
+    for k in list(spec.keys()):
+        if k != GROUP:
+            del spec[k]
     return spec
 
 
@@ -55,7 +66,7 @@ class QuatSyncClass(TaskClass):
         if not continuous_actions:
             raise ValueError("quatsync has continuous actions only; use a continuous-action algorithm")
         config = self.sync_config()
-        return lambda: make_torchrl_env(config, seed=seed, device=device, return_state=True)
+        return lambda: make_torchrl_env(config, seed=seed, device=device, return_state=True, num_envs=num_envs)
 
     def supports_continuous_actions(self) -> bool:
         return True
@@ -72,8 +83,9 @@ class QuatSyncClass(TaskClass):
     def group_map(self, env: EnvBase) -> dict[str, list[str]]:
         return env.group_map
 
+    # BenchMARL reads the specs of one copy (as its VMAS tasks do): the unbatched ones
     def observation_spec(self, env: EnvBase):
-        return _only(env.observation_spec, "observation")
+        return _only(env.full_observation_spec_unbatched, "observation")
 
     def info_spec(self, env: EnvBase):
         return None
@@ -81,13 +93,18 @@ class QuatSyncClass(TaskClass):
     def state_spec(self, env: EnvBase):
         from torchrl.data import Composite
 
-        return Composite({"state": env.observation_spec["state"].clone()})
+        return Composite({"state": env.full_observation_spec_unbatched["state"].clone()})
 
     def action_spec(self, env: EnvBase):
-        return env.full_action_spec
+        return env.full_action_spec_unbatched
 
     def action_mask_spec(self, env: EnvBase):
         return None
+
+    def log_info(self, batch: Any) -> dict[str, float]:
+        """``collection/sync/...``: the synchronisation metrics of the collected batch
+        (:func:`train.torchrl_env.sync_episode_metrics`)."""
+        return sync_episode_metrics(batch, prefix="collection/sync/")
 
     @staticmethod
     def env_name() -> str:
@@ -109,3 +126,16 @@ class QuatSyncTask(Task):
         """The task with these SyncConfig overrides (``None`` = none: no yaml is shipped; a yaml of overrides
         can be loaded with ``get_from_yaml(path)``)."""
         return self.associated_class()(name=self.name, config=dict(config or {}))
+
+
+class SyncEvalMetrics(Callback):
+    """Logs ``eval/sync/...`` after each evaluation: the synchronisation metrics of its episodes (each
+    rollout cut at its first end, as BenchMARL's logger cuts them), at the evaluation's iteration."""
+
+    def on_evaluation_end(self, rollouts: list[Any]) -> None:
+        import torch
+
+        batch = torch.cat([r[-1:] for r in rollouts], dim=0)  # each episode's last step (its end or the cut)
+        metrics = sync_episode_metrics(batch, prefix="eval/sync/")
+        metrics.pop("eval/sync/error_deg"), metrics.pop("eval/sync/max_edge_angle_deg")
+        self.experiment.logger.log(metrics, step=self.experiment.n_iters_performed)

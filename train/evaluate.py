@@ -102,11 +102,17 @@ def check_training_seed(seed: Any, flag: str = "--seed") -> int:
 # per-episode metrics
 
 
+def max_edge_angle_deg(sim: Simulator) -> NDArray:
+    """The largest relative attitude angle over the graph's edges [deg] of every copy of ``sim`` in its
+    current state, shape (B,) (0 without edges)."""
+    g = sim.graph
+    return np.rad2deg(edge_angles(sim.quat, g.src, g.dst).max(axis=-1)) if g.n_edges else np.zeros(sim.n_envs)
+
+
 def sync_error_deg(sim: Simulator) -> NDArray:
     """The synchronisation error [deg] of every copy of ``sim`` in its current state, shape (B,)."""
     cfg = sim.config
-    g = sim.graph
-    err = np.rad2deg(edge_angles(sim.quat, g.src, g.dst).max(axis=-1)) if g.n_edges else np.zeros(sim.n_envs)
+    err = max_edge_angle_deg(sim)
     if cfg.leader_follower:
         err = np.maximum(err, np.rad2deg(angles_to_reference(sim.quat, sim.quat_d).max(axis=-1)))
     return err

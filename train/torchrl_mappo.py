@@ -1,8 +1,8 @@
 """TorchRL MAPPO (critic on the global state) or IPPO (critic on each agent's observation), shared weights.
 
 ``python -m train.torchrl_mappo --help``; needs the ``torchrl`` extra. An example of quatsync in TorchRL
-(``PettingZooWrapper`` over :func:`quatsync_env.parallel_env`, see :mod:`train.torchrl_env`), written after
-TorchRL's multi-agent PPO tutorial: one policy network shared by all agents (a ``MultiAgentMLP`` with
+(the batched :class:`train.torchrl_env.QuatSyncTorchEnv`: ``--n-envs`` copies stepped by one simulator),
+written after TorchRL's multi-agent PPO tutorial: one policy network shared by all agents (a ``MultiAgentMLP`` with
 ``share_params=True``, Tanh-Normal actions in [-1, 1]), a clipped PPO loss and GAE.
 
 - ``--critic state`` (MAPPO): one MLP reads the global state ``[quat, omega]`` (7N, float32) and outputs
@@ -10,7 +10,9 @@ TorchRL's multi-agent PPO tutorial: one policy network shared by all agents (a `
   own velocity-free observation).
 - ``--critic local`` (IPPO): a shared per-agent MLP on the agent's own observation.
 
-Prints one line per iteration (mean per-agent reward per control period, which is ``-dt * cost``) and
+Prints one line per iteration (mean per-agent reward per control period, which is ``-dt * cost``, and the
+synchronisation metrics of the collected batch: the mean edge angle and, over the episodes that ended in it,
+the final error and the success rate at 1 deg, :func:`train.torchrl_env.sync_episode_metrics`) and
 writes nothing unless ``--save PATH`` (a new file) is given. Frames count env-steps (one per control
 period of one environment copy, N agent-steps each), as TorchRL does.
 """
@@ -24,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from . import common
-from .torchrl_env import GROUP, make_torchrl_env
+from .torchrl_env import GROUP, make_torchrl_env, sync_episode_metrics
 
 
 def build_modules(env: Any, critic: str, hidden: int = 128, depth: int = 2):
@@ -111,14 +113,14 @@ def train(
     save: str | None = None,
     verbose: bool = True,
 ) -> dict[str, Any]:
-    """Train; returns ``{"mean_reward": [per iteration], "agent_steps": n, "wall_s": s, "policy": module}``."""
+    """Train; returns ``{"mean_reward": [per iteration], "sync": [per iteration: the batch's
+    :func:`~train.torchrl_env.sync_episode_metrics`], "agent_steps": n, "wall_s": s, "policy": module}``."""
     import torch
     from tensordict.nn import set_composite_lp_aggregate
     from torchrl.collectors import Collector
     from torchrl.data.replay_buffers import ReplayBuffer
     from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
     from torchrl.data.replay_buffers.storages import LazyTensorStorage
-    from torchrl.envs import SerialEnv
     from torchrl.objectives import ClipPPOLoss, ValueEstimators
 
     if save is not None and Path(save).exists():
@@ -130,17 +132,13 @@ def train(
     set_composite_lp_aggregate(False).set()
     torch.manual_seed(seed)
     config = common.make_config(scenario, overrides or [])
-    if n_envs == 1:
-        env = make_torchrl_env(config, seed=seed)
-    else:
-        env = SerialEnv(n_envs, lambda: make_torchrl_env(config))
-        env.set_seed(seed)
+    env = make_torchrl_env(config, seed=seed, num_envs=n_envs)
     policy, value = build_modules(env, critic)
     collector = Collector(
         env, policy, frames_per_batch=frames_per_batch, total_frames=frames_per_batch * iterations, device="cpu"
     )
     buffer = ReplayBuffer(
-        storage=LazyTensorStorage(frames_per_batch * n_envs),
+        storage=LazyTensorStorage(frames_per_batch),
         sampler=SamplerWithoutReplacement(),
         batch_size=minibatch_size,
     )
@@ -163,7 +161,7 @@ def train(
     optim = torch.optim.Adam(loss.parameters(), lr)
     n_agents = env.observation_spec[GROUP, "observation"].shape[-2]
     t0 = time.time()
-    history = []
+    history, sync_history = [], []
     frames = 0
     for it, data in enumerate(collector):
         with torch.no_grad():
@@ -185,16 +183,31 @@ def train(
         collector.update_policy_weights_()
         mean_reward = float(data["next", GROUP, "reward"].mean())
         history.append(mean_reward)
+        sync = sync_episode_metrics(data)
+        sync_history.append(sync)
         if verbose:
+            ended = ""
+            if sync["sync/episodes"]:
+                ended = (
+                    f", {sync['sync/episodes']:.0f} episodes ended: final error {sync['sync/final_error_deg']:.2f} deg,"
+                    f" success at 1 deg {sync['sync/success_1deg']:.2f}"
+                )
             print(
                 f"[torchrl {critic}] it {it + 1}: {frames * n_agents} agent-steps, mean reward {mean_reward:.5f}, "
-                f"{time.time() - t0:.0f} s",
+                f"mean edge angle {sync['sync/max_edge_angle_deg']:.2f} deg{ended}, {time.time() - t0:.0f} s",
                 flush=True,
             )
     collector.shutdown()
     if save is not None:
         torch.save(policy.state_dict(), save)
-    return {"mean_reward": history, "agent_steps": frames * n_agents, "wall_s": time.time() - t0, "policy": policy}
+    wall = time.time() - t0
+    return {
+        "mean_reward": history,
+        "sync": sync_history,
+        "agent_steps": frames * n_agents,
+        "wall_s": wall,
+        "policy": policy,
+    }
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -206,7 +219,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--critic", choices=["state", "local"], default="state", help="state: MAPPO; local: IPPO")
     p.add_argument("--iterations", type=int, default=10)
     p.add_argument("--frames-per-batch", type=int, default=1000, help="env-steps collected per iteration")
-    p.add_argument("--n-envs", type=int, default=1, help="environment copies stepped in series (SerialEnv)")
+    p.add_argument("--n-envs", type=int, default=1, help="environment copies, stepped together (one batched env)")
     p.add_argument("--num-epochs", type=int, default=5)
     p.add_argument("--minibatch-size", type=int, default=200, help="env-steps per minibatch")
     p.add_argument("--lr", type=float, default=3e-4)
