@@ -62,3 +62,28 @@ if "QuatSync-v0" not in gymnasium.registry:
         vector_entry_point="quatsync_env.vector_env:QuatSyncVectorEnv",
         max_episode_steps=DEFAULT_HORIZON,
     )
+
+
+def _register_scenarios() -> None:
+    """One id per named scenario (``QuatSync-<Scenario>-v0``, :func:`~quatsync_env.gym_env.scenario_env_id`),
+    with the scenario's horizon as ``max_episode_steps``."""
+    import warnings
+
+    from .gym_env import scenario_env_id
+
+    for name, make in scenarios.SCENARIOS.items():
+        env_id = scenario_env_id(name)
+        if name != "default" and env_id not in gymnasium.registry:
+            with warnings.catch_warnings():  # e.g. the ring's NotATreeWarning: it is shown when the env is made
+                warnings.simplefilter("ignore")
+                horizon = make().horizon
+            gymnasium.register(
+                id=env_id,
+                entry_point="quatsync_env.gym_env:QuatSyncEnv",
+                vector_entry_point="quatsync_env.vector_env:QuatSyncVectorEnv",
+                max_episode_steps=horizon,
+                kwargs={"scenario": name},
+            )
+
+
+_register_scenarios()

@@ -3,6 +3,8 @@ state, rendering (``human`` and ``rgb_array``) and closing."""
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium
@@ -14,6 +16,40 @@ from .core import Simulator
 
 RENDER_MODES = ["human", "rgb_array"]
 STATE_DTYPES = ("float32", "float64")
+
+
+def resolve_config(config: SyncConfig | Mapping[str, Any] | None, scenario: str | None) -> SyncConfig | None:
+    """The base config of a Gymnasium env: ``config`` (a :class:`SyncConfig` or its :meth:`~SyncConfig.to_dict`,
+    as a JSON env spec stores it), or the named ``scenario`` (:data:`quatsync_env.scenarios.SCENARIOS`), or None
+    (the defaults)."""
+    if isinstance(config, Mapping):
+        config = SyncConfig.from_dict(config)
+    if scenario is not None:
+        from .scenarios import make_scenario
+
+        if config is not None:
+            raise ValueError(f"pass either config or scenario (got scenario={scenario!r} and a config), not both")
+        config = make_scenario(scenario)
+    return config
+
+
+def refuse_frameskip(cls: type, overrides: Mapping[str, Any]) -> None:
+    """A ``frameskip`` keyword (TorchRL's ``GymEnv`` passes one to every env it makes) is refused with Python's
+    own "unexpected keyword argument" message, which TorchRL reads as: skip frames in the wrapper instead."""
+    if "frameskip" in overrides:
+        raise TypeError(
+            f"{cls.__name__}.__init__() got an unexpected keyword argument 'frameskip' (a quatsync env has one "
+            "control period per step; repeat actions in a wrapper, e.g. TorchRL's frame_skip)"
+        )
+
+
+def json_spec(spec: Any) -> Any:
+    """``spec`` with a :class:`SyncConfig` in its kwargs replaced by its :meth:`~SyncConfig.to_dict`, so that
+    ``env.spec.to_json()`` works for an env made with ``config=`` and ``gymnasium.make(env.spec)`` rebuilds it."""
+    config = None if spec is None else spec.kwargs.get("config")
+    if isinstance(config, SyncConfig):
+        spec = dataclasses.replace(spec, kwargs={**spec.kwargs, "config": config.to_dict()})
+    return spec
 
 
 def check_state_dtype(state_dtype: Any) -> np.dtype:

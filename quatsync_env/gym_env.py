@@ -20,6 +20,11 @@ as well.
 
 ## Arguments
 ``gymnasium.make("QuatSync-v0", config=None, render_mode=None, state_dtype="float32", **SyncConfig fields)``;
+``config`` is a ``SyncConfig`` or its ``to_dict()`` (``env.spec.to_json()`` stores that); each named scenario
+has its own id, ``QuatSync-<Scenario>-v0`` (:func:`scenario_env_id`, e.g. ``QuatSync-Ring-v0``; the same as
+``scenario="ring"``), registered with the scenario's horizon as ``max_episode_steps``. A ``frameskip``
+keyword is refused with Python's "unexpected keyword argument" (TorchRL's ``GymEnv`` then skips frames
+itself);
 ``render_mode`` ``"rgb_array"`` or ``"human"`` (a matplotlib window, every ``render_frame_interval``-th
 state at real time); ``metadata["render_fps"] = 1 / dt``. ``gymnasium.make_vec("QuatSync-v0", num_envs)``
 builds the batched :class:`~quatsync_env.vector_env.QuatSyncVectorEnv`. See
@@ -36,7 +41,7 @@ import numpy as np
 from .checks import check_action
 from .config import SyncConfig
 from .core import TERMINATION_REASON, ResetNeededError, check_seed
-from .front_end import RENDER_MODES, SimFrontEnd
+from .front_end import RENDER_MODES, SimFrontEnd, json_spec, refuse_frameskip, resolve_config
 from .parallel_env import observation_space_for
 
 
@@ -44,20 +49,32 @@ class QuatSyncEnv(SimFrontEnd, gymnasium.Env):
     __doc__ = __doc__
 
     metadata = {"render_modes": RENDER_MODES, "render_fps": 100}
+    _spec = None
 
     def __init__(
         self,
-        config: SyncConfig | None = None,
+        config: SyncConfig | dict[str, Any] | None = None,
         render_mode: str | None = None,
         state_dtype: str = "float32",
+        scenario: str | None = None,
         **overrides: Any,
     ):
-        self._setup(config, render_mode, state_dtype, overrides)
+        refuse_frameskip(type(self), overrides)
+        self._setup(resolve_config(config, scenario), render_mode, state_dtype, overrides)
         n = self.config.n_agents
         per = observation_space_for(self.sim)
         self.observation_space = gymnasium.spaces.Box(np.tile(per.low, n), np.tile(per.high, n), dtype=np.float32)
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (3 * n,), dtype=np.float32)
         self._done = False
+
+    @property
+    def spec(self):
+        """The ``EnvSpec`` ``gymnasium.make`` set, a ``config`` in its kwargs as its JSON-able ``to_dict()``."""
+        return self._spec
+
+    @spec.setter
+    def spec(self, value) -> None:
+        self._spec = json_spec(value)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=check_seed(seed))  # a ValueError naming the seed, as the other front ends
@@ -87,3 +104,11 @@ class QuatSyncEnv(SimFrontEnd, gymnasium.Env):
         self._done = terminated or trunc
         self._human_frame()
         return obs[0].reshape(-1).astype(np.float32), float(reward[0].sum()), terminated, trunc, out_info
+
+
+def scenario_env_id(name: str) -> str:
+    """The Gymnasium id of a named scenario: ``QuatSync-v0`` for ``default``, else ``QuatSync-<CamelCase>-v0``
+    (``paper_leaderless`` -> ``QuatSync-PaperLeaderless-v0``)."""
+    if name == "default":
+        return "QuatSync-v0"
+    return "QuatSync-" + "".join(part.capitalize() for part in name.split("_")) + "-v0"

@@ -38,7 +38,7 @@ from . import pipeline
 from .checks import check_action
 from .config import SyncConfig
 from .core import TERMINATION_REASON, ResetNeededError
-from .front_end import check_state_dtype, global_states
+from .front_end import check_state_dtype, global_states, json_spec
 from .gym_env import QuatSyncEnv
 
 AUTORESET_MODES = tuple(m.value for m in AutoresetMode)
@@ -118,7 +118,7 @@ class QuatSyncVectorEnv(VectorEnv):
 
     Args:
         num_envs: number of copies.
-        config, **overrides: the scenario, as for ``QuatSyncEnv``.
+        config, scenario, **overrides: the scenario, as for ``QuatSyncEnv``.
         render_mode: None or ``"rgb_array"`` (``render()`` returns one frame per copy).
         autoreset_mode: an ``AutoresetMode`` or its value (``"NextStep"``, ``"SameStep"``, ``"Disabled"``).
         max_episode_steps: truncate a copy after this many steps if that comes before ``max_steps``
@@ -127,15 +127,17 @@ class QuatSyncVectorEnv(VectorEnv):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 100, "autoreset_mode": AutoresetMode.NEXT_STEP}
+    _spec = None
 
     def __init__(
         self,
         num_envs: int = 1,
-        config: SyncConfig | None = None,
+        config: SyncConfig | dict[str, Any] | None = None,
         render_mode: str | None = None,
         autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
         max_episode_steps: int | None = None,
         state_dtype: str = "float32",
+        scenario: str | None = None,
         **overrides: Any,
     ):
         from .core import Simulator
@@ -155,7 +157,7 @@ class QuatSyncVectorEnv(VectorEnv):
         ):
             raise ValueError(f"max_episode_steps must be a positive integer, -1 or None, got {max_episode_steps!r}")
         # the single env validates the config and builds the spaces; its simulator is not used
-        single = QuatSyncEnv(config=config, state_dtype=state_dtype, **overrides)
+        single = QuatSyncEnv(config=config, state_dtype=state_dtype, scenario=scenario, **overrides)
         self.config = single.config
         self._state_dtype = check_state_dtype(state_dtype)
         self.num_envs = int(num_envs)
@@ -177,6 +179,15 @@ class QuatSyncVectorEnv(VectorEnv):
         self._batch_infos = InfoBatcher()
         self._renderer = None
         self._has_reset = False
+
+    @property
+    def spec(self):
+        """The ``EnvSpec`` ``gymnasium.make_vec`` set, a ``config`` in its kwargs as its JSON-able ``to_dict()``."""
+        return self._spec
+
+    @spec.setter
+    def spec(self, value) -> None:
+        self._spec = json_spec(value)
 
     # ------------------------------------------------------------------------------------
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):

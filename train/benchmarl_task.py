@@ -38,7 +38,7 @@ from torchrl.envs import EnvBase
 from quatsync_env.config import SyncConfig
 
 from .common import make_config
-from .torchrl_env import GROUP, make_torchrl_env, sync_episode_metrics
+from .torchrl_env import GROUP, make_pettingzoo_torchrl_env, make_torchrl_env, sync_episode_metrics
 
 
 def _only(spec: Any, key: str) -> Any:
@@ -109,6 +109,23 @@ class QuatSyncClass(TaskClass):
     @staticmethod
     def env_name() -> str:
         return "quatsync"
+
+
+class PettingZooWrapperClass(QuatSyncClass):
+    """The same task on the former env, TorchRL's ``PettingZooWrapper`` over one parallel env (one copy, so
+    BenchMARL steps ``n_envs_per_worker`` of them in a ``SerialEnv``), without the ``"sync"`` metrics: the
+    reference of ``benchmarks/libraries.py``. ``PettingZooWrapperClass(name="DEFAULT", config={...})``."""
+
+    def get_env_fun(
+        self, num_envs: int, continuous_actions: bool, seed: int | None, device: Any
+    ) -> Callable[[], EnvBase]:
+        if not continuous_actions:
+            raise ValueError("quatsync has continuous actions only; use a continuous-action algorithm")
+        config = self.sync_config()
+        return lambda: make_pettingzoo_torchrl_env(config, seed=seed, device=device, return_state=True)
+
+    def log_info(self, batch: Any) -> dict[str, float]:
+        return {}
 
 
 class QuatSyncTask(Task):

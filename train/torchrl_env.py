@@ -256,8 +256,11 @@ def make_torchrl_env(
 def sync_episode_metrics(batch: Any, prefix: str = "sync/") -> dict[str, float]:
     """Means of the ``"sync"`` metrics over a collected batch (any batch shape, ``("next", "sync")`` and
     ``("next", "done")``): ``error_deg`` and ``max_edge_angle_deg`` over every step, the episode metrics over
-    the episodes that ended in it (``time_to_1deg_s`` over the successful ones), and ``episodes``."""
-    sync = batch.get(("next", "sync"))
+    the episodes that ended in it (``time_to_1deg_s`` over the successful ones), and ``episodes``; ``{}``
+    for a batch without them."""
+    sync = batch.get(("next", "sync"), None)
+    if sync is None:  # an env without the "sync" entries (the PettingZooWrapper path)
+        return {}
     done = batch.get(("next", "done")).reshape(sync.batch_size)
     out = {prefix + k: float(sync.get(k).float().mean()) for k in STEP_METRICS}
     n = int(done.sum())

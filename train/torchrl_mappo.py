@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -112,6 +113,7 @@ def train(
     seed: int = 1,
     save: str | None = None,
     verbose: bool = True,
+    on_iteration: Callable[[], None] | None = None,
 ) -> dict[str, Any]:
     """Train; returns ``{"mean_reward": [per iteration], "sync": [per iteration: the batch's
     :func:`~train.torchrl_env.sync_episode_metrics`], "agent_steps": n, "wall_s": s, "policy": module}``."""
@@ -181,20 +183,24 @@ def train(
                 torch.nn.utils.clip_grad_norm_(loss.parameters(), 1.0)
                 optim.step()
         collector.update_policy_weights_()
+        if on_iteration is not None:  # e.g. a clock (benchmarks/libraries.py)
+            on_iteration()
         mean_reward = float(data["next", GROUP, "reward"].mean())
         history.append(mean_reward)
         sync = sync_episode_metrics(data)
         sync_history.append(sync)
         if verbose:
-            ended = ""
-            if sync["sync/episodes"]:
-                ended = (
+            metrics = ""
+            if sync:
+                metrics = f", mean edge angle {sync['sync/max_edge_angle_deg']:.2f} deg"
+            if sync.get("sync/episodes"):
+                metrics += (
                     f", {sync['sync/episodes']:.0f} episodes ended: final error {sync['sync/final_error_deg']:.2f} deg,"
                     f" success at 1 deg {sync['sync/success_1deg']:.2f}"
                 )
             print(
-                f"[torchrl {critic}] it {it + 1}: {frames * n_agents} agent-steps, mean reward {mean_reward:.5f}, "
-                f"mean edge angle {sync['sync/max_edge_angle_deg']:.2f} deg{ended}, {time.time() - t0:.0f} s",
+                f"[torchrl {critic}] it {it + 1}: {frames * n_agents} agent-steps, mean reward {mean_reward:.5f}"
+                f"{metrics}, {time.time() - t0:.0f} s",
                 flush=True,
             )
     collector.shutdown()
