@@ -90,25 +90,35 @@ def torchrl_mappo_train(batched: bool, copies: int, frames: int, batches: int, m
     return {"agent_steps": frames * batches * N_AGENTS, "wall_s": times[-1] - times[0]}
 
 
+def _benchmarl_clock() -> type:
+    """A BenchMARL callback recording when each batch is collected and trained on (module-level: BenchMARL
+    pickles its callbacks)."""
+    if "_BenchmarlClock" not in globals():
+        from benchmarl.experiment.callback import Callback
+
+        class _BenchmarlClock(Callback):
+            def __init__(self):
+                super().__init__()
+                self.collected: list[float] = []
+                self.trained: list[float] = []
+
+            def on_batch_collected(self, batch):
+                self.collected.append(time.perf_counter())
+
+            def on_train_end(self, training_td, group):
+                self.trained.append(time.perf_counter())
+
+        _BenchmarlClock.__module__ = __name__
+        globals()["_BenchmarlClock"] = _BenchmarlClock
+    return globals()["_BenchmarlClock"]
+
+
 def benchmarl_mappo(batched: bool, copies: int, frames: int, batches: int, max_steps: int) -> dict[str, Any]:
     from benchmarl.algorithms import MappoConfig
     from benchmarl.experiment import Experiment, ExperimentConfig
-    from benchmarl.experiment.callback import Callback
     from benchmarl.models.mlp import MlpConfig
 
     from train.benchmarl_task import PettingZooWrapperClass, QuatSyncTask
-
-    class Clock(Callback):
-        def __init__(self):
-            super().__init__()
-            self.collected: list[float] = []
-            self.trained: list[float] = []
-
-        def on_batch_collected(self, batch):
-            self.collected.append(time.perf_counter())
-
-        def on_train_end(self, training_td, group):
-            self.trained.append(time.perf_counter())
 
     cfg = ExperimentConfig.get_from_yaml()
     cfg.max_n_frames = frames * (batches + 1)
@@ -122,7 +132,7 @@ def benchmarl_mappo(batched: bool, copies: int, frames: int, batches: int, max_s
     cfg.checkpoint_interval = 0
     cfg.checkpoint_at_end = False
     cfg.render = False
-    clock = Clock()
+    clock = _benchmarl_clock()()
     with tempfile.TemporaryDirectory() as tmp:
         cfg.save_folder = tmp
         base = QuatSyncTask.DEFAULT.get_task({"max_steps": max_steps})

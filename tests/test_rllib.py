@@ -114,8 +114,9 @@ def test_train_checkpoint_resume_and_policy(tmp_path):
     assert by[compare.BASELINE]["score"] == pytest.approx(1.0) and by[compare.ZERO]["score"] == pytest.approx(0.0)
     assert [r["rank"] for r in rows] == ["-", 1, 2, 3, 4, 5, 6]
     assert (run2 / "eval_final_2x_seed5.md").is_file()
-    with pytest.raises(FileExistsError):
-        rllib.main(["--evaluate", str(run2), "--eval-episodes", "2", "--eval-seed", "5"])
+    first = (run2 / "eval_final_2x_seed5.json").read_text()
+    rllib.main(["--evaluate", str(run2), "--eval-episodes", "2", "--eval-seed", "5"])  # same settings again
+    assert (run2 / "eval_final_2x_seed5_2.md").is_file() and (run2 / "eval_final_2x_seed5.json").read_text() == first
 
 
 def test_resume_rejects_another_algo(tmp_path):
@@ -132,3 +133,24 @@ def test_rllib_commands_have_help(module):
     out = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "usage" in out.stdout.lower()
+
+
+def test_eval_seed_is_compare_held_out_stream():
+    from train import compare
+    from train.evaluate import EVAL_SEED
+
+    assert rllib.Args().eval_seed == EVAL_SEED == compare.Args().seed
+
+
+def test_evaluation_stem_never_clobbers(tmp_path, capsys):
+    """A second evaluation with the same settings gets a new name (said on stdout), chosen before any rollout;
+    a missing or unwritable folder is refused up front."""
+    assert rllib_policy.evaluation_stem(tmp_path, "final", 20, 5) == tmp_path / "eval_final_20x_seed5"
+    (tmp_path / "eval_final_20x_seed5.md").write_text("kept")
+    stem = rllib_policy.evaluation_stem(tmp_path, "final", 20, 5)
+    assert stem == tmp_path / "eval_final_20x_seed5_2" and "eval_final_20x_seed5_2.md" in capsys.readouterr().out
+    (tmp_path / "eval_final_20x_seed5_2.json").write_text("kept")
+    assert rllib_policy.evaluation_stem(tmp_path, "final", 20, 5).name == "eval_final_20x_seed5_3"
+    assert (tmp_path / "eval_final_20x_seed5.md").read_text() == "kept"
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        rllib_policy.evaluation_stem(tmp_path / "nope", "final", 20, 5)

@@ -48,6 +48,7 @@ from quatsync_env.core import Simulator, agent_name
 from quatsync_env.parallel_env import observation_space_for
 
 from . import cli, common, features
+from .evaluate import EVAL_SEED
 
 ALGO = "rllib_ppo"
 POLICY_ID = "shared"
@@ -90,7 +91,8 @@ class Args:
         default=0, metadata={"help": "at the end, evaluate the final policy on this many full-length episodes"}
     )
     eval_seed: int = field(
-        default=12345, metadata={"help": "seed of the evaluation's initial conditions (train.compare's default)"}
+        default=EVAL_SEED,
+        metadata={"help": "seed of the evaluation's initial conditions (train.compare's held-out stream)"},
     )
     evaluate: str | None = field(
         default=None, metadata={"help": "only evaluate this run folder (--eval-episodes, default 20), no training"}

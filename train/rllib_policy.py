@@ -19,6 +19,7 @@ from quatsync_env.config import SyncConfig
 from quatsync_env.core import Simulator
 
 from . import common, features
+from .atomic import write_atomic
 from .rllib import ALGO, POLICY_ID, latest_rllib_checkpoint
 
 
@@ -93,9 +94,12 @@ def evaluate(run_dir: str | os.PathLike, episodes: int, seed: int, which: str = 
     laws, the slew law, zero torque, and the plant-limit row first) on the same ``episodes`` full-length
     episodes (the run's ``max_steps`` override and precision term are dropped), ranked by
     :mod:`train.evaluate`. Prints its table; writes ``eval_<which>_<episodes>x_seed<seed>.md`` and ``.json``
-    into the run folder (never overwritten)."""
+    into the run folder, or, when an evaluation of that name is there already, ``..._2``, ``..._3``, ... (never
+    overwritten; the names are chosen, and the folder checked writable, before any rollout)."""
     from . import compare
     from . import evaluate as ev
+
+    stem = evaluation_stem(run_dir, which, episodes, seed)
 
     common.set_torch_threads(1)  # one thread is several times faster at these batch sizes
     pol = RLlibPolicy(run_dir, which=which, n_envs=episodes)
@@ -112,11 +116,30 @@ def evaluate(run_dir: str | os.PathLike, episodes: int, seed: int, which: str = 
     row.update(seeds=1, note=f"RLlib PPO, {pol.model_path}")
     bounds = [r for r in rows if r.get("kind") == "bound"]  # the plant limit: first, unranked
     rows = [*bounds, *ev.rank([*(r for r in rows if r.get("kind") != "bound"), row])]
-    stem = Path(run_dir) / f"eval_{which}_{episodes}x_seed{seed}"
     table = compare.markdown_table(rows)
-    with open(stem.with_suffix(".md"), "x") as fh:
-        fh.write(f"{episodes} episodes of {config.horizon * config.dt:g} s, seed {seed}, {pol.model_path}\n\n{table}\n")
-    with open(stem.with_suffix(".json"), "x") as fh:
-        json.dump({"checkpoint": str(pol.model_path), "episodes": episodes, "seed": seed, "rows": rows}, fh, indent=2)
+    head = f"{episodes} episodes of {config.horizon * config.dt:g} s, seed {seed}, {pol.model_path}"
+    data = {"checkpoint": str(pol.model_path), "episodes": episodes, "seed": seed, "rows": rows}
+    write_atomic(stem.with_name(stem.name + ".json"), lambda fh: json.dump(data, fh, indent=2), overwrite=False)
+    write_atomic(stem.with_name(stem.name + ".md"), lambda fh: fh.write(f"{head}\n\n{table}\n"), overwrite=False)
     print(table)
+    print(f"[rllib] evaluation written to {stem}.md and .json")
     return rows
+
+
+def evaluation_stem(run_dir: str | os.PathLike, which: str, episodes: int, seed: int) -> Path:
+    """The path (without suffix) of a new evaluation of ``run_dir``: ``eval_<which>_<episodes>x_seed<seed>``, or
+    with ``_2``, ``_3``, ... when that one exists (said on stdout). ``PermissionError`` if the folder is not
+    writable, ``FileNotFoundError`` if it does not exist: both before any rollout."""
+    folder = Path(run_dir)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"run folder {str(folder)!r} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise PermissionError(f"run folder {str(folder)!r} is not writable: the evaluation could not be saved")
+    base = f"eval_{which}_{episodes}x_seed{seed}"
+    stem, k = folder / base, 1
+    while any((folder / f"{stem.name}{ext}").exists() for ext in (".md", ".json")):
+        k += 1
+        stem = folder / f"{base}_{k}"
+    if k > 1:
+        print(f"[rllib] {base}.md exists: this evaluation goes to {stem.name}.md (nothing is overwritten)")
+    return stem
