@@ -109,6 +109,7 @@ def _benchmarl_clock() -> type:
                 self.trained.append(time.perf_counter())
 
         _BenchmarlClock.__module__ = __name__
+        _BenchmarlClock.__qualname__ = "_BenchmarlClock"
         globals()["_BenchmarlClock"] = _BenchmarlClock
     return globals()["_BenchmarlClock"]
 

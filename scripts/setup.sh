@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Create .venv (when missing) and install quatsync with its training, development, MARL-library and JAX extras.
+# Create .venv (when missing) and install quatsync with its training, development, MARL-library, JAX and video extras.
 # `bash scripts/setup.sh rllib` creates .venv-rllib instead: Ray RLlib pins gymnasium 1.2.x, so it gets a
 # virtual environment of its own (quatsync with the rllib, train and dev extras).
 # torch is pinned by constraints.txt to the CPU build that lies on this machine's disk.
@@ -8,7 +8,7 @@ cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3.11}
 command -v "$PY" >/dev/null 2>&1 || PY=python3
 case "${1:-main}" in
-    main) venv=.venv; extras="train,dev,torchrl,benchmarl,tianshou,jax" ;;
+    main) venv=.venv; extras="train,dev,torchrl,benchmarl,tianshou,jax,video" ;;
     rllib) venv=.venv-rllib; extras="rllib,train,dev" ;;
     *) echo "usage: $0 [main|rllib]" >&2; exit 2 ;;
 esac

@@ -61,3 +61,22 @@ def test_frameskip_refused_as_python_does():
         assert td.shape == (6,) and bool(td["next", "truncated"][-1])
         skipped = GymEnv("QuatSync-v0", frame_skip=2, n_agents=3, max_steps=6)
         assert skipped.rollout(10).shape == (3,)  # 2 control periods per step: 6 in 3 steps
+
+
+def test_record_video_writes_an_mp4(tmp_path):
+    """Gymnasium's RecordVideo on QuatSync-v0 (it needs moviepy: the ``video`` extra, which scripts/setup.sh
+    installs)."""
+    pytest.importorskip("moviepy", reason="the video extra (moviepy) is not installed")
+    from gymnasium.wrappers import RecordVideo
+
+    env = RecordVideo(
+        gymnasium.make("QuatSync-v0", render_mode="rgb_array", n_agents=3, max_steps=20),
+        str(tmp_path),
+        episode_trigger=lambda e: True,
+    )
+    env.reset(seed=0)
+    for _ in range(20):
+        env.step(np.zeros(9, np.float32))
+    env.close()
+    videos = list(tmp_path.glob("*.mp4"))
+    assert len(videos) == 1 and videos[0].stat().st_size > 1000
