@@ -3,6 +3,8 @@ state, rendering (``human`` and ``rgb_array``) and closing."""
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium
@@ -14,6 +16,40 @@ from .core import Simulator
 
 RENDER_MODES = ["human", "rgb_array"]
 STATE_DTYPES = ("float32", "float64")
+
+
+def resolve_config(config: SyncConfig | Mapping[str, Any] | None, scenario: str | None) -> SyncConfig | None:
+    """The base config of a Gymnasium env: ``config`` (a :class:`SyncConfig` or its :meth:`~SyncConfig.to_dict`,
+    as a JSON env spec stores it), or the named ``scenario`` (:data:`quatsync_env.scenarios.SCENARIOS`), or None
+    (the defaults)."""
+    if isinstance(config, Mapping):
+        config = SyncConfig.from_dict(config)
+    if scenario is not None:
+        from .scenarios import make_scenario
+
+        if config is not None:
+            raise ValueError(f"pass either config or scenario (got scenario={scenario!r} and a config), not both")
+        config = make_scenario(scenario)
+    return config
+
+
+def refuse_frameskip(cls: type, overrides: Mapping[str, Any]) -> None:
+    """A ``frameskip`` keyword (TorchRL's ``GymEnv`` passes one to every env it makes) is refused with Python's
+    own "unexpected keyword argument" message, which TorchRL reads as: skip frames in the wrapper instead."""
+    if "frameskip" in overrides:
+        raise TypeError(
+            f"{cls.__name__}.__init__() got an unexpected keyword argument 'frameskip' (a quatsync env has one "
+            "control period per step; repeat actions in a wrapper, e.g. TorchRL's frame_skip)"
+        )
+
+
+def json_spec(spec: Any) -> Any:
+    """``spec`` with a :class:`SyncConfig` in its kwargs replaced by its :meth:`~SyncConfig.to_dict`, so that
+    ``env.spec.to_json()`` works for an env made with ``config=`` and ``gymnasium.make(env.spec)`` rebuilds it."""
+    config = None if spec is None else spec.kwargs.get("config")
+    if isinstance(config, SyncConfig):
+        spec = dataclasses.replace(spec, kwargs={**spec.kwargs, "config": config.to_dict()})
+    return spec
 
 
 def check_state_dtype(state_dtype: Any) -> np.dtype:
@@ -33,10 +69,16 @@ def state_space_for(config: SyncConfig, dtype: np.dtype) -> gymnasium.spaces.Box
 def global_state(sim: Simulator, dtype: np.dtype, b: int = 0) -> NDArray:
     """Copy ``b``'s state ``[quat (N*4), omega (N*3)]`` as a fresh ``dtype`` array, clipped to
     :func:`state_space_for` (rates to ``+-omega_obs_bound``; ``sim.state()`` is the unclipped float64 state)."""
+    return global_states(sim, dtype, slice(b, b + 1))[0]
+
+
+def global_states(sim: Simulator, dtype: np.dtype, copies: slice | NDArray = slice(None)) -> NDArray:
+    """:func:`global_state` of the selected copies (all by default) at once: shape (B', 7N)."""
+    quat, omega = sim.quat[copies], sim.omega[copies]
     n, bound = sim.n_agents, sim.config.omega_obs_bound
-    out = np.empty(7 * n, dtype=dtype)
-    out[: 4 * n] = np.clip(sim.quat[b].reshape(-1), -1.0, 1.0)  # a unit norm can round to 1 + eps
-    out[4 * n :] = np.clip(sim.omega[b].reshape(-1), -bound, bound)
+    out = np.empty((quat.shape[0], 7 * n), dtype=dtype)
+    np.clip(quat.reshape(-1, 4 * n), -1.0, 1.0, out=out[:, : 4 * n])  # a unit norm can round to 1 + eps
+    np.clip(omega.reshape(-1, 3 * n), -bound, bound, out=out[:, 4 * n :])
     return out
 
 
