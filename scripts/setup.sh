@@ -1,24 +1,35 @@
 #!/usr/bin/env bash
-# Create .venv (when missing) and install quatsync with its training, development, MARL-library and JAX extras.
-# `bash scripts/setup.sh rllib` creates .venv-rllib instead: Ray RLlib pins gymnasium 1.2.x, so it gets a
-# virtual environment of its own (quatsync with the rllib, train and dev extras).
-# torch is pinned by constraints.txt to the CPU build that lies on this machine's disk.
+# Create a virtual environment (when missing), install quatsync with the extras a command needs, and compile
+# the simulator's numba kernels once (they are cached on disk, so the first run does not pay for it).
+#
+#   bash scripts/setup.sh          # .venv: the train extra only, what `python -m train.main` uses (scripts/main.sh)
+#   bash scripts/setup.sh test     # .venv: train, dev, torchrl, benchmarl, tianshou and jax (scripts/test.sh)
+#   bash scripts/setup.sh rllib    # .venv-rllib: rllib, train and dev (Ray RLlib pins gymnasium 1.2.x)
+#
+# A later `setup.sh test` on a main .venv adds the missing extras; nothing is reinstalled while pyproject.toml
+# and constraints.txt are unchanged. torch is pinned by constraints.txt to the CPU build.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3.11}
 command -v "$PY" >/dev/null 2>&1 || PY=python3
 case "${1:-main}" in
-    main) venv=.venv; extras="train,dev,torchrl,benchmarl,tianshou,jax" ;;
+    main) venv=.venv; extras="train" ;;
+    test) venv=.venv; extras="train,dev,torchrl,benchmarl,tianshou,jax" ;;
     rllib) venv=.venv-rllib; extras="rllib,train,dev" ;;
-    *) echo "usage: $0 [main|rllib]" >&2; exit 2 ;;
+    *) echo "usage: bash scripts/setup.sh [main|test|rllib]" >&2; exit 2 ;;
 esac
 if [ ! -x "$venv/bin/python" ]; then
     "$PY" -m venv "$venv"
 fi
-stamp=$venv/.quatsync-installed
+# one stamp per set of extras: a test set-up after a main one installs what is missing
+stamp=$venv/.quatsync-installed-${extras//,/-}
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ constraints.txt -nt "$stamp" ]; then
+    echo "[setup] installing quatsync[$extras] into $venv ..." >&2
     "$venv/bin/python" -m pip install -q --upgrade pip
     "$venv/bin/python" -m pip install -q -c constraints.txt torch==2.13.0
     "$venv/bin/python" -m pip install -q -c constraints.txt -e ".[$extras]"
+    echo "[setup] compiling the simulator's numba kernels (cached on disk) ..." >&2
+    "$venv/bin/python" -c "import numpy as np; from quatsync_env import SyncConfig; from quatsync_env.core import Simulator
+sim = Simulator(SyncConfig(), n_envs=1); sim.reset(seed=0); sim.step(np.zeros((1, sim.config.n_agents, 3)))"
     touch "$stamp"
 fi
