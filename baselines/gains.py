@@ -35,8 +35,9 @@ from quatsync_env.so3 import weight_matrix
 class RepeatedEigenvalueWarning(UserWarning):
     """A weighting matrix ``W_kappa`` has a repeated eigenvalue, against the paper's design condition.
 
-    Issued once per process for each matrix and spectrum (the paper's own gains trigger it; see
-    docs/baselines.md)."""
+    Issued once per process for each matrix and spectrum. Not issued for the paper's own weights
+    (``c_rho``, ``c_gamma``, ``c_d`` of Section VII, whatever ``k_Q``, ``k_P``, ``k_1``): their repeated
+    eigenvalues are a known property of the paper's simulation (docs/baselines.md), not a user's choice."""
 
 
 _WARNED: set[tuple[str, tuple[float, ...]]] = set()
@@ -142,6 +143,18 @@ class Gains:
             out["c_d"] = list(self.c_d or ())
         return out
 
+    def has_paper_weights(self, mode: str) -> bool:
+        """True when ``c_rho``, ``c_gamma`` (and ``c_d`` in leader-follower mode) are Section VII's for
+        ``mode`` (:data:`quatsync_env.scenarios.PAPER_GAINS`); the scalar gains may differ (tuned)."""
+        paper = PAPER_GAINS.get(mode)
+        if paper is None:
+            return False
+        names = ("c_rho", "c_gamma", "c_d") if mode == "leader_follower" else ("c_rho", "c_gamma")
+        return all(
+            getattr(self, n) is not None and tuple(getattr(self, n)) == tuple(float(x) for x in paper[n])
+            for n in names
+        )
+
     # ------------------------------------------------------------------------------------------
     def weight_matrices(self, ref_vectors: NDArray) -> dict[str, NDArray]:
         """``{"rho": W_rho, "gamma": W_gamma[, "d": W_d]}``, each (3, 3) (Section IV)."""
@@ -157,7 +170,8 @@ class Gains:
         Raises ``ValueError`` when a weight vector's length is not m, when Assumption 1 fails (no two
         non-collinear ``a_l``), when a leader-follower gain is missing in ``leader_follower`` mode, or
         when some ``W_kappa`` is not positive definite. Warns :class:`RepeatedEigenvalueWarning` when
-        some ``W_kappa`` has a repeated eigenvalue (gap below ``rtol`` times the largest).
+        some ``W_kappa`` has a repeated eigenvalue (gap below ``rtol`` times the largest), except for the
+        paper's own weights (:meth:`has_paper_weights`).
         """
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -180,7 +194,7 @@ class Gains:
                 raise ValueError(f"W_{key} is not positive definite (eigenvalues {ev.tolist()})")
             gaps = np.diff(ev)
             key_ev = (key, tuple(np.round(ev, 12).tolist()))
-            if gaps.min() <= rtol * ev[-1] and key_ev not in _WARNED:
+            if gaps.min() <= rtol * ev[-1] and key_ev not in _WARNED and not self.has_paper_weights(mode):
                 _WARNED.add(key_ev)  # once per process: the user cannot act on it beyond choosing other gains
                 warnings.warn(
                     f"W_{key} has repeated eigenvalues {np.round(ev, 12).tolist()}: the paper asks for distinct "

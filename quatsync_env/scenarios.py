@@ -79,6 +79,15 @@ def paper_initial_quat() -> np.ndarray:
 
 def _paper(mode: str, /, **overrides: Any) -> SyncConfig:
     # positional-only, so that an override named ``mode`` reaches apply_overrides
+    n = overrides.get("n_agents", len(PAPER_THETA_DEG))
+    missing = [k for k in ("init_quat", "init_omega") if k not in overrides]
+    if not isinstance(n, bool) and isinstance(n, (int, np.integer)) and n != len(PAPER_THETA_DEG) and missing:
+        # apply_overrides would drop the paper's ten initial attitudes and rates (and its tree) without a word
+        raise ValueError(
+            f"n_agents={n}: Section VII has {len(PAPER_THETA_DEG)} agents, and its initial attitudes and rates "
+            f"do not carry over to {n}. Pass {' and '.join(f'{k}=...' for k in missing)} explicitly (None draws "
+            f"them at random; the tree is then derived from `graph`), or use default_training(n_agents={n})"
+        )
     base = SyncConfig(
         n_agents=10,
         mode=mode,
@@ -95,14 +104,18 @@ def _paper(mode: str, /, **overrides: Any) -> SyncConfig:
 
 def paper_leaderless(**overrides: Any) -> SyncConfig:
     """Section VII, leaderless: the plant of the paper's simulation of ``eq:distributed_torque2`` (its gains k_Q = 0.04,
-    k_P = 0.1, c_rho = c_gamma = 2 in :func:`reference_controller`)."""
+    k_P = 0.1, c_rho = c_gamma = 2 in :func:`reference_controller`).
+
+    The paper's initial state is for its ten agents: an ``n_agents`` other than 10 raises ``ValueError``
+    unless ``init_quat`` and ``init_omega`` are given too (``None`` draws them at random each episode)."""
     return _paper("leaderless", **overrides)
 
 
 def paper_leader_follower(**overrides: Any) -> SyncConfig:
     """Section VII, leader-follower: the plant of the paper's simulation of ``lt``, with our choice
     ``Q_d = identity`` (its gains k_Q = 0.08, k_P = 0.1, k_1 = 0.16, c_rho = c_d = 1, c_gamma = 2 in
-    :func:`reference_controller`)."""
+    :func:`reference_controller`). Another ``n_agents`` needs ``init_quat`` and ``init_omega``, as in
+    :func:`paper_leaderless`."""
     return _paper("leader_follower", **overrides)
 
 

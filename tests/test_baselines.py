@@ -299,17 +299,27 @@ def test_repeated_eigenvalue_warning(monkeypatch):
 
     monkeypatch.setattr(gains_mod, "_WARNED", set())
     a = paper_leaderless().ref_vectors
-    with warnings.catch_warnings(record=True) as rec:
-        warnings.simplefilter("always")
+    # the paper's own weights (Section VII, at its scalar gains or tuned ones) pass silently
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
         Gains.paper("leaderless").validate(a, "leaderless")
         Gains.paper("leader_follower").validate(a, "leader_follower")
-        Gains.paper("leaderless").validate(a, "leaderless")  # shown once per process: nothing new
+        Gains.from_dict({**Gains.paper("leaderless").to_dict(), "k_q": 0.3}).validate(a, "leaderless")
+        VelocityFreeController(paper_leader_follower())
+    # other repeated weights warn, once per process and spectrum
+    own_ll = Gains(k_q=0.04, k_p=0.1, c_rho=(3.0, 3.0), c_gamma=(3.0, 3.0))
+    own_lf = Gains(k_q=0.04, k_p=0.1, k_1=0.1, c_rho=(3.0, 3.0), c_gamma=(3.0, 3.0), c_d=(5.0, 5.0))
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        own_ll.validate(a, "leaderless")
+        own_lf.validate(a, "leader_follower")
+        own_ll.validate(a, "leaderless")  # shown once per process: nothing new
     msgs = [str(w.message) for w in rec if issubclass(w.category, RepeatedEigenvalueWarning)]
-    # leaderless: W_rho and W_gamma (2, 2, 4); leader-follower adds W_rho (1, 1, 2) and W_d (1, 1, 2), its
-    # W_gamma (2, 2, 4) having been shown already
-    assert len(msgs) == 4, msgs
-    assert msgs[0].startswith("W_rho has repeated eigenvalues [2.0, 2.0, 4.0]")
-    assert msgs[3].startswith("W_d has repeated eigenvalues [1.0, 1.0, 2.0]")
+    # leaderless: W_rho and W_gamma share the spectrum (3, 3, 6) but are two matrices; leader-follower adds
+    # only W_d (5, 5, 10)
+    assert len(msgs) == 3, msgs
+    assert msgs[0].startswith("W_rho has repeated eigenvalues [3.0, 3.0, 6.0]")
+    assert msgs[2].startswith("W_d has repeated eigenvalues [5.0, 5.0, 10.0]")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         DISTINCT_LF.validate(a, "leader_follower")  # eigenvalues (1, 2, 3): no warning

@@ -98,6 +98,18 @@ def test_paper_env_starts_at_the_paper_initial_conditions(name):
         np.testing.assert_allclose(env.sim.quat_d[0], so3.IDENTITY, atol=0)
 
 
+@pytest.mark.parametrize("name", ["paper_leaderless", "paper_leader_follower"])
+def test_paper_scenario_with_other_agent_count_refuses_to_drop_the_initial_state(name):
+    # the paper's ten initial attitudes and rates cannot carry over to six agents: an error, not a silent drop
+    with pytest.raises(ValueError, match=r"n_agents=6: Section VII has 10 agents.*init_quat=\.\.\. and init_omega"):
+        scenarios.make_scenario(name, n_agents=6)
+    with pytest.raises(ValueError, match=r"Pass init_omega=\.\.\. explicitly"):
+        scenarios.make_scenario(name, n_agents=6, init_quat=None)
+    cfg = scenarios.make_scenario(name, n_agents=6, init_quat=None, init_omega=None)  # random, as asked
+    assert cfg.n_agents == 6 and cfg.init_quat is None and cfg.init_omega is None
+    assert scenarios.make_scenario(name, n_agents=10).init_quat is not None  # the paper's own count: unchanged
+
+
 def test_default_training_and_make_scenario():
     d = scenarios.default_training()
     assert d.init_quat is None and d.init_omega is None and d.init_attitude == "uniform"
