@@ -1,12 +1,18 @@
-"""Compact Markdown tables of ``train.compare`` results folders, as the README shows them.
+"""The results tables of README.md and docs/*.md, generated from the results files in docs/results/.
 
-    python scripts/results_tables.py RESULTS_DIR [RESULTS_DIR ...]            # one ranked table per scenario
-    python scripts/results_tables.py --summary RESULTS_DIR [RESULTS_DIR ...]  # the cross-scenario summary
+    python scripts/results_tables.py --write                       # regenerate every marked table in place
+    python scripts/results_tables.py --check                       # exit 1 naming each table that differs
+    python scripts/results_tables.py RESULTS_DIR [RESULTS_DIR ...]  # one ranked table per scenario of a folder
+    python scripts/results_tables.py --summary RESULTS_DIR [...]   # the cross-scenario summary of folders
 
-Reads each folder's ``results.json`` (written by ``python -m train.compare``); prints, for each scenario,
-the rows in their ranked order with success at 1 and 0.1 deg (95% intervals), the median times to 1 and
-0.1 deg, the median steady error, the return and the saturation; with ``--summary`` one table with a row
-per scenario (:func:`train.hard_scenarios.summary`).
+A table in the Markdown sits between ``<!-- results:NAME -->`` and ``<!-- /results -->``; NAME is a key of
+:data:`TABLES`, which says which results files (``results.json`` as ``python -m train.compare``,
+``python -m train.hard_scenarios`` and ``python -m train.main`` write it, copied into docs/results/) and
+which form it takes: ``compact`` (the ranked rows with success at 1 and 0.1 deg and their 95% intervals,
+the median times to 1 and 0.1 deg, the median steady error, the return and the saturation) or ``summary``
+(one row per scenario, :func:`train.hard_scenarios.summary`). Under each table a line names its source: the
+file, the command, the commit, the machine and the date the command recorded. ``tests/test_results_tables.py``
+fails when a table in the Markdown differs from what this script generates.
 """
 
 from __future__ import annotations
@@ -14,11 +20,66 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import re
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+RESULTS = ROOT / "docs" / "results"
+PAGES = (ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")))
+BLOCK = re.compile(r"(<!-- results:([\w-]+) -->\n)(.*?)(<!-- /results -->)", re.S)
+
+# the summary's columns as the README shows them: (the comparison's column, the header)
+SHORT = {
+    "plant limit (lower bound on the time, not a policy)": "plant limit",
+    "velocity-free slew law (saturation-aware), tuned": "slew, tuned",
+    "velocity-free by differentiation (raw), tuned": "diff. raw, tuned",
+    "velocity-free by differentiation (low-pass), tuned": "diff. low-pass, tuned",
+    "rate feedback (REFERENCE: measures omega), tuned": "rate ref., tuned",
+    "velocity-free, paper (eqs. 16/40), tuned": "paper, tuned",
+    "velocity-free, paper (eqs. 16/40)": "paper",
+    "velocity-free by differentiation (raw)": "diff. raw",
+    "rate feedback (REFERENCE: measures omega)": "rate ref.",
+}
+
+
+@dataclass(frozen=True)
+class Table:
+    """One generated table: its results files (in docs/results/; a later file's scenario replaces an
+    earlier one's), its form, and for ``summary`` the columns (comparison column -> header)."""
+
+    files: tuple[str, ...]
+    form: str = "compact"
+    columns: dict[str, str] = field(default_factory=dict)
+    policies: tuple[str, ...] = ()
+    """``compact`` only: keep the rows whose label starts with one of these (all rows when empty)."""
+    labels: dict[str, str] = field(default_factory=dict)
+    """``compact`` only: a row whose label starts with a key is shown under the value."""
+    roles: tuple[str, ...] = ()
+    """What each file gives the table, one per file (named in the source line)."""
+
+
+TABLES: dict[str, Table] = {
+    "default": Table(("default.json",)),
+    "default_leader_follower": Table(("default_leader_follower.json",)),
+    # the default row from default.json: it was measured after the slew law's 120-trial tuning
+    "hard_scenarios": Table(
+        ("hard_scenarios.json", "default.json"),
+        form="summary",
+        columns=SHORT,
+        roles=("every scenario but default", "the default row"),
+    ),
+    "main_job": Table(
+        ("main_job.json",),
+        policies=("plant limit", "velocity-free slew law (saturation-aware), tuned", "ppo"),
+        labels={"ppo": "the main job's policy: PPO residual of the tuned slew law, best model"},
+    ),
+}
+"""Every generated table, by the NAME of its markers."""
 
 
 def _pct(r: dict[str, Any], key: str) -> str:
@@ -57,11 +118,116 @@ def compact(rows: list[dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
+def _summary(tables: dict[str, list[dict[str, Any]]], columns: dict[str, str]) -> str:
+    from train.hard_scenarios import summary
+
+    text = summary(tables).splitlines()
+    if not columns:
+        return "\n".join(text)
+    cells = [[c.strip() for c in line.strip("|").split("|")] for line in (text[0], *text[2:])]
+    head = cells[0]
+    missing = [c for c in columns if c not in head]
+    if missing:
+        raise ValueError(f"summary columns {missing} are not in the results (columns: {head[1:]})")
+    keep = [0, *(head.index(c) for c in columns)]
+    out = ["| scenario | " + " | ".join(columns.values()) + " |", "|" + "---|" * len(keep)]
+    out += ["| " + " | ".join(row[k] for k in keep) + " |" for row in cells[1:]]
+    return "\n".join(out)
+
+
+def load(name: str) -> dict[str, Any]:
+    """A results file of docs/results/, with its ``provenance`` (commit, machine, date, command) checked."""
+    path = RESULTS / name
+    if not path.is_file():
+        raise FileNotFoundError(f"{str(path)!r} does not exist (a results file the tables need)")
+    data = json.loads(path.read_text())
+    prov = data.get("provenance")
+    missing = [k for k in ("commit", "machine", "date", "command") if not (prov or {}).get(k)]
+    if missing:
+        raise ValueError(f"{path.name}: its provenance lacks {missing} (the commit, machine, date and command)")
+    return data
+
+
+def _source_line(spec: Table, page: Path) -> str:
+    parts = []
+    for k, name in enumerate(spec.files):
+        prov = load(name)["provenance"]
+        link = os.path.relpath(RESULTS / name, page.parent)
+        role = f" ({spec.roles[k]})" if spec.roles else ""
+        parts.append(
+            f"[{name}]({link}){role}: `{prov['command']}`, commit {prov['commit']}, {prov['date']}, {prov['machine']}"
+        )
+    return "Generated by `python scripts/results_tables.py --write` from " + "; ".join(parts) + "."
+
+
+def render(key: str, page: Path) -> str:
+    """The generated block of table ``key`` for Markdown page ``page`` (links relative to it)."""
+    if key not in TABLES:
+        raise KeyError(f"{page.name}: unknown results table {key!r}; known: {sorted(TABLES)}")
+    spec = TABLES[key]
+    tables: dict[str, list[dict[str, Any]]] = {}
+    for name in spec.files:
+        tables.update(load(name)["tables"])
+    if spec.form == "summary":
+        body = _summary(tables, spec.columns)
+    else:
+        if len(tables) != 1:
+            raise ValueError(f"table {key!r}: a compact table takes one scenario, got {sorted(tables)}")
+        (rows,) = tables.values()
+        if spec.policies:
+            rows = [r for r in rows if r["policy"].startswith(spec.policies)]
+        if spec.labels:
+            rows = [
+                {**r, "policy": next((v for k, v in spec.labels.items() if r["policy"].startswith(k)), r["policy"])}
+                for r in rows
+            ]
+        body = compact(rows)
+    return f"{body}\n\n{_source_line(spec, page)}\n"
+
+
+def blocks(page: Path, text: str | None = None) -> list[tuple[str, str, str]]:
+    """``(name, in the page, generated)`` for every marked table of ``page`` (its text: ``text`` if given)."""
+    text = page.read_text() if text is None else text
+    return [(m.group(2), m.group(3), render(m.group(2), page)) for m in BLOCK.finditer(text)]
+
+
+def write(page: Path) -> bool:
+    """Regenerate the marked tables of ``page``; True when it changed."""
+    text = page.read_text()
+    new = BLOCK.sub(lambda m: m.group(1) + render(m.group(2), page) + m.group(4), text)
+    if new != text:
+        tmp = page.with_name(page.name + ".tmp")
+        tmp.write_text(new)
+        os.replace(tmp, page)  # the page is replaced whole or not at all
+    return new != text
+
+
+def stale() -> list[str]:
+    """``page: name`` of every marked table that differs from its generated source."""
+    return [f"{p.relative_to(ROOT)}: {n}" for p in PAGES for n, old, new in blocks(p) if old != new]
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="python scripts/results_tables.py", description=__doc__.splitlines()[0])
-    p.add_argument("folders", nargs="+", help="results folders of python -m train.compare")
-    p.add_argument("--summary", action="store_true", help="one cross-scenario summary table")
+    p.add_argument("folders", nargs="*", help="results folders of python -m train.compare (print their tables)")
+    p.add_argument("--summary", action="store_true", help="with folders: one cross-scenario summary table")
+    p.add_argument("--write", action="store_true", help="regenerate every marked table of README.md and docs/")
+    p.add_argument("--check", action="store_true", help="exit 1 when a marked table differs from its source")
     a = p.parse_args(argv)
+    if a.write or a.check:
+        if a.folders or a.summary:
+            p.error("--write and --check take no folders (they read docs/results/)")
+        if a.write:
+            changed = [str(page.relative_to(ROOT)) for page in PAGES if write(page)]
+            print("rewrote " + ", ".join(changed) if changed else "every table is up to date")
+            return
+        bad = stale()
+        if bad:
+            sys.exit("stale results tables (run python scripts/results_tables.py --write): " + "; ".join(bad))
+        print("every table is up to date")
+        return
+    if not a.folders:
+        p.error("give results folders, or --write / --check")
     tables: dict[str, list[dict[str, Any]]] = {}
     for f in a.folders:
         path = Path(f) / "results.json"
@@ -69,9 +235,7 @@ def main(argv: list[str] | None = None) -> None:
             p.error(f"{str(path)!r} does not exist: give results folders of python -m train.compare")
         tables.update(json.loads(path.read_text())["tables"])
     if a.summary:
-        from train.hard_scenarios import summary
-
-        print(summary(tables))
+        print(_summary(tables, {}))
         return
     for title, rows in tables.items():
         print(f"### {title}\n\n{compact(rows)}\n")

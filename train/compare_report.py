@@ -9,9 +9,14 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import platform
+import subprocess
+import sys
 import textwrap
 import warnings
 import zipfile
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +25,8 @@ from numpy.typing import NDArray
 
 from . import evaluate as ev
 from .atomic import save_atomic, write_atomic
+
+_REPO = Path(__file__).resolve().parents[1]
 
 
 def _ci(row: dict[str, Any], key: str, fmt: str) -> str:
@@ -180,6 +187,32 @@ def plot_learning_curves(curves: list[dict[str, Any]], path: Path) -> None:
     plt.close(fig)
 
 
+def _git(*cmd: str) -> str | None:
+    try:
+        done = subprocess.run(["git", *cmd], cwd=_REPO, capture_output=True, text=True, timeout=10, check=True)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return done.stdout.strip()
+
+
+def provenance() -> dict[str, str]:
+    """Where a results file came from: the commit of this checkout (``-dirty`` with uncommitted changes to
+    tracked files; ``unknown`` outside a git checkout), the machine, the UTC date and time, the command."""
+    commit = _git("rev-parse", "--short", "HEAD") or "unknown"
+    if commit != "unknown" and _git("status", "--porcelain", "--untracked-files=no"):
+        commit += "-dirty"
+    argv0 = Path(sys.argv[0]) if sys.argv and sys.argv[0] else Path("python")
+    # `python -m train.X` puts train/X.py in argv[0]: name the module as the user typed it
+    head = f"python -m train.{argv0.stem}" if argv0.parent.name == "train" else argv0.name
+    machine = f"{platform.machine()}, {os.cpu_count()} cores, {platform.system()}, Python {platform.python_version()}"
+    return {
+        "commit": commit,
+        "machine": machine,
+        "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        "command": " ".join([head, *sys.argv[1:]]),
+    }
+
+
 def write_outputs(out: Path, args: Any, tables: dict[str, list[dict[str, Any]]], configs, curves) -> None:
     def md(fh) -> None:
         fh.write("# Comparison on held-out initial conditions\n\n")
@@ -208,6 +241,7 @@ def write_outputs(out: Path, args: Any, tables: dict[str, list[dict[str, Any]]],
     def json_(fh) -> None:
         json.dump(
             {
+                "provenance": provenance(),
                 "args": {k: getattr(args, k) for k in args.__dataclass_fields__},
                 "convention": CONVENTION,
                 "sync_configs": {s: c.to_dict() for s, c in configs.items()},
