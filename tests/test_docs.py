@@ -95,7 +95,19 @@ def test_api_reference_builds(tmp_path):
         cwd=ROOT,
     )
     assert out.returncode == 0, out.stderr[-2000:]
+    assert "Warning" not in out.stderr, out.stderr[-2000:]  # pdoc without warnings (api_docs.py makes them errors)
+    hard = (tmp_path / "quatsync_env" / "hard_scenarios.html").read_text()
+    docs_only = re.sub(r'<div class="pdoc-code codehilite">.*?</div>', "", hard, flags=re.S)  # not the source
+    assert ":func:`" not in docs_only and 'href="scenarios.html#default_training"' in hard  # a role, rendered
     page = (tmp_path / "quatsync_env" / "config.html").read_text()
     assert "SyncConfig" in page and "w_precision" in page
     for mod in ("train/evaluate.html", "baselines/differentiated.html", "quatsync_env/core.html"):
         assert (tmp_path / mod).is_file(), mod
+
+
+def test_list_scenarios_prints_plain_text():
+    from train.cli import scenario_lines
+
+    text = scenario_lines()
+    assert "paper_leaderless:" in text and "reference_controller" in text
+    assert not re.search(r":(func|class|mod|data|meth):`|``", text), text

@@ -14,6 +14,8 @@ from typing import Any
 
 from quatsync_env.scenarios import SCENARIOS
 
+from . import common
+
 
 def _parse_bool(s: str) -> bool:
     v = s.strip().lower()
@@ -47,7 +49,7 @@ def scenario_lines() -> str:
     """``name: first line of its docstring`` for every named scenario."""
     out = []
     for name, fn in SCENARIOS.items():
-        doc = " ".join((fn.__doc__ or "").split("\n\n")[0].split())
+        doc = common.plain_text((fn.__doc__ or "").split("\n\n")[0])  # plain text: no Sphinx roles
         out.append(f"  {name}: {doc}")
     return "\n".join(out)
 

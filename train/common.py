@@ -38,6 +38,16 @@ from .atomic import write_atomic
 # scenario overrides
 
 
+_ROLE = re.compile(r":(?:py:)?(?:func|class|meth|mod|data|attr|obj|exc|const):`(~?)([^`]+)`")
+
+
+def plain_text(doc: str) -> str:
+    """A docstring's text for a terminal: Sphinx roles as their target's name (``:func:`~a.b.c``` -> ``c``,
+    ``:class:`SyncConfig``` -> ``SyncConfig``), double backticks dropped, whitespace collapsed."""
+    text = _ROLE.sub(lambda m: m.group(2).rsplit(".", 1)[-1] if m.group(1) else m.group(2), doc)
+    return " ".join(text.replace("``", "").split())
+
+
 def parse_overrides(items: list[str]) -> dict[str, Any]:
     """``["max_steps=50", "mode=leader_follower"]`` -> dict; values parsed as JSON when possible."""
     out: dict[str, Any] = {}

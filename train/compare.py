@@ -137,7 +137,8 @@ def recipe_label(meta: dict[str, Any], which: str = "best") -> str:
     if defaults is not None:
         d = defaults()
         for k, v in meta["args"].items():
-            if k in BOOKKEEPING_ARGS or k in ("scenario",) or not hasattr(d, k) or getattr(d, k) == v:
+            # max_minutes: a wall-time safety cap, not part of the recipe (it stays in recipe_key)
+            if k in BOOKKEEPING_ARGS or k in ("scenario", "max_minutes") or not hasattr(d, k) or getattr(d, k) == v:
                 continue
             if k == "override":
                 parts += [o for o in v if o.split("=", 1)[0] not in ("max_steps",)]
@@ -386,7 +387,7 @@ def run(args: Args) -> tuple[Path, dict[str, list[dict[str, Any]]]]:
     if args.plots:
         plot_trajectories(all_series, out / "trajectories.png")
         plot_success(tables, out / "success.png")
-        plot_learning_curves(curves, out / "learning_curves.png")
+        plot_learning_curves(curves, out / "learning_curves.png", tables)
     for title, rows in tables.items():
         print(f"\n## {title}\n" + markdown_table(rows))
     print(f"\nresults written to {out}/ (results.md, results.csv, results.json, trajectories.png, success.png, ...)")

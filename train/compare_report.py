@@ -11,6 +11,7 @@ import csv
 import json
 import os
 import platform
+import re
 import subprocess
 import sys
 import textwrap
@@ -84,6 +85,44 @@ CONVENTION = (
 )
 
 
+SHORT: dict[str, str] = {
+    "plant limit (lower bound on the time, not a policy)": "plant limit",
+    "velocity-free slew law (saturation-aware), tuned": "slew, tuned",
+    "velocity-free slew law (saturation-aware) (untuned)": "slew",
+    "velocity-free by differentiation (raw), tuned": "diff. raw, tuned",
+    "velocity-free by differentiation (raw)": "diff. raw",
+    "velocity-free by differentiation (low-pass), tuned": "diff. low-pass, tuned",
+    "velocity-free by differentiation (low-pass)": "diff. low-pass",
+    "rate feedback (REFERENCE: measures omega), tuned": "rate ref., tuned",
+    "rate feedback (REFERENCE: measures omega)": "rate ref.",
+    "velocity-free, paper (eqs. 16/40), tuned": "paper, tuned",
+    "velocity-free, paper (eqs. 16/40)": "paper",
+    "zero torque (floor)": "zero torque",
+}
+"""The short name of each analytic row (plots and the README's summary table)."""
+
+
+def short_labels(policies: list[str]) -> dict[str, str]:
+    """A short, distinct name for each row label: :data:`SHORT` for the analytic rows, ``learned 1``,
+    ``learned 2``, ... (in the order given) for the rest, whose recipes the figures list in a legend."""
+    out: dict[str, str] = {}
+    for name in policies:
+        if name not in out:
+            out[name] = SHORT.get(name) or f"learned {sum(1 for v in out.values() if v.startswith('learned ')) + 1}"
+    return out
+
+
+def _recipe_legend(fig: Any, labels: dict[str, str]) -> float:
+    """Write ``learned k: <its table label>`` under the axes of ``fig``; returns the height it takes [in]."""
+    learned = [(short, name) for name, short in labels.items() if short.startswith("learned ")]
+    if not learned:
+        return 0.0
+    lines = [textwrap.fill(f"{short}: {name}", 150, subsequent_indent="    ") for short, name in learned]
+    text = "\n".join(lines)
+    fig.text(0.01, 0.01, text, fontsize=7, family="monospace", va="bottom", ha="left")
+    return 0.16 * text.count("\n") + 0.35
+
+
 def plot_trajectories(all_series: dict[str, dict[str, dict[str, NDArray]]], path: Path) -> None:
     import matplotlib
 
@@ -91,20 +130,27 @@ def plot_trajectories(all_series: dict[str, dict[str, dict[str, NDArray]]], path
     import matplotlib.pyplot as plt
 
     n = len(all_series)
+    labels = short_labels([name for series in all_series.values() for name in series])
+    colours = {name: f"C{k % 10}" for k, name in enumerate(labels)}
+    styles = {name: ("-", "--", ":")[k // 10 % 3] for k, name in enumerate(labels)}
     fig, axes = plt.subplots(1, n, figsize=(7 * n, 4.5), squeeze=False)
     for ax, (scen, series) in zip(axes[0], all_series.items(), strict=True):
-        for k, (name, res) in enumerate((n, r) for n, r in series.items() if "error_deg" in r):
+        for name, res in series.items():
+            if "error_deg" not in res:
+                continue
             e = np.maximum(res["error_deg"], 1e-6)
             lo, med, hi = np.percentile(e, [25, 50, 75], axis=0)
-            ax.semilogy(res["t"], med, color=f"C{k}", label=textwrap.shorten(name, 60))
-            ax.fill_between(res["t"], lo, hi, color=f"C{k}", alpha=0.15)
+            ax.semilogy(res["t"], med, color=colours[name], ls=styles[name], label=labels[name])
+            ax.fill_between(res["t"], lo, hi, color=colours[name], alpha=0.12)
         for thr in ev.THRESHOLDS_DEG:
             ax.axhline(thr, color="0.5", ls=":", lw=1)
         ax.set_xlabel("time [s]")
         ax.set_ylabel("synchronisation error [deg] (floored at 1e-6)")
         ax.set_title(f"{scen}: median and quartiles over held-out episodes")
-        ax.legend(fontsize=7)
-    fig.tight_layout()
+        ax.legend(fontsize=7, ncol=2)
+    extra = _recipe_legend(fig, labels)
+    fig.set_figheight(4.5 + extra)
+    fig.tight_layout(rect=(0, extra / (4.5 + extra), 1, 1))
     save_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110), overwrite=False)
     plt.close(fig)
 
@@ -116,7 +162,9 @@ def plot_success(tables: dict[str, list[dict[str, Any]]], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     n = len(tables)
-    fig, axes = plt.subplots(1, n, figsize=(9 * n, 0.5 * max(len(r) for r in tables.values()) + 2), squeeze=False)
+    labels = short_labels([r["policy"] for rows in tables.values() for r in rows if r.get("kind") != "bound"])
+    height = 0.4 * max(len(r) for r in tables.values()) + 1.5
+    fig, axes = plt.subplots(1, n, figsize=(6 * n, height), squeeze=False)
     for ax, (scen, rows) in zip(axes[0], tables.items(), strict=True):
         rows = [r for r in rows if r.get("kind") != "bound"]
         y = np.arange(len(rows))
@@ -126,15 +174,29 @@ def plot_success(tables: dict[str, list[dict[str, Any]]], path: Path) -> None:
                 [[100 * r[key] - 100 * r[key + "_ci"][0], 100 * r[key + "_ci"][1] - 100 * r[key]] for r in rows]
             )
             ax.barh(y + 0.2 * (1 - 2 * j), v, height=0.38, xerr=ci.T, label=f"success at {lab}", color=f"C{j}")
-        ax.set_yticks(y, [textwrap.fill(r["policy"], 36) for r in rows], fontsize=7)
+        ax.set_yticks(y, [labels[r["policy"]] for r in rows], fontsize=8)
         ax.invert_yaxis()
         ax.set_xlabel("held-out episodes that synchronise [%] (95% CI)")
         ax.set_xlim(0, 105)
         ax.set_title(f"{scen}: ranked best first")
         ax.legend(fontsize=7)
-    fig.tight_layout()
+    extra = _recipe_legend(fig, labels)
+    fig.set_figheight(height + extra)
+    fig.tight_layout(rect=(0, extra / (height + extra), 1, 1))
     save_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110), overwrite=False)
     plt.close(fig)
+
+
+def _reward_name(run_dir: Path) -> str:
+    """What a run's periodic evaluation sums: its training reward, named from its ``config.json``."""
+    try:
+        meta = json.loads((run_dir / "config.json").read_text())
+        cfg = meta.get("eval_sync_config") or meta["sync_config"]
+        w, dt, steps = float(cfg.get("w_precision") or 0.0), float(cfg["dt"]), int(cfg["max_steps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return "the training reward"
+    term = f" + precision term (w_precision={w:g})" if w else ""
+    return f"the paper's quadratic reward{term}, {steps * dt:g} s episodes"
 
 
 def learning_curves(run_dirs: list[str]) -> list[dict[str, Any]]:
@@ -154,6 +216,7 @@ def learning_curves(run_dirs: list[str]) -> list[dict[str, Any]]:
         curves.append(
             {
                 "run": Path(d).name,
+                "reward": _reward_name(Path(d)),
                 "timesteps": data["timesteps"].tolist(),
                 "mean": data["results"].mean(axis=1).tolist(),
                 "min": data["results"].min(axis=1).tolist(),
@@ -163,26 +226,44 @@ def learning_curves(run_dirs: list[str]) -> list[dict[str, Any]]:
     return curves
 
 
-def plot_learning_curves(curves: list[dict[str, Any]], path: Path) -> None:
+def plot_learning_curves(
+    curves: list[dict[str, Any]], path: Path, tables: dict[str, list[dict[str, Any]]] | None = None
+) -> None:
+    """One line per run: the mean return of its periodic deterministic evaluation (band: min-max over the
+    evaluation episodes) on a linear axis. A run is labelled as its row in ``tables`` is in the other
+    figures (``learned k``, its seed; the recipes under the axes), else by its folder name."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    rows = [r for rs in (tables or {}).values() for r in rs if r.get("kind") != "bound"]
+    labels = short_labels([r["policy"] for r in rows])
+    of_run: dict[str, str] = {}
+    for r in rows:  # a learned row's note lists its run folders ("1 seed(s): NAME, ...")
+        for run in str(r.get("note", "")).split(": ", 1)[-1].split(", "):
+            of_run.setdefault(run.strip(), r["policy"])
+    fig, ax = plt.subplots(figsize=(8, 4.8))
     for k, c in enumerate(curves):
-        ts, m = np.array(c["timesteps"]), np.array(c["mean"])
-        ax.plot(ts, m, "o-", color=f"C{k}", label=f"{c['run']} (mean; band: min-max)")
-        ax.fill_between(ts, c["min"], c["max"], color=f"C{k}", alpha=0.2)
+        ts, m = np.array(c["timesteps"]) / 1e6, np.array(c["mean"])
+        row = of_run.get(c["run"])
+        seed = re.search(r"__(\d+)__\d{8}-\d{6}", c["run"])
+        name = f"{labels[row]}, seed {seed.group(1)}" if row and seed else labels[row] if row else c["run"]
+        ax.plot(ts, m, "o-", ms=3, color=f"C{k % 10}", label=name)
+        ax.fill_between(ts, c["min"], c["max"], color=f"C{k % 10}", alpha=0.2)
     if not curves:
         ax.text(0.5, 0.5, "no evaluations in the given run folders", ha="center", transform=ax.transAxes)
-    ax.set_xlabel("agent-steps")
-    ax.set_ylabel("per-agent episode return of the training reward (eval)")
-    ax.set_yscale("symlog", linthresh=1.0)
-    ax.set_title("Learning curves (periodic deterministic evaluation during training)")
+    rewards = sorted({c.get("reward", "the training reward") for c in curves})
+    ax.set_xlabel("agent-steps of training [millions]")
+    ax.set_ylabel("evaluation return per agent\n(mean over episodes; band: min-max)")
+    ax.grid(True, alpha=0.3)
+    ax.set_title("Learning curves: " + ("; ".join(rewards) if rewards else "no runs"), fontsize=9)
     if curves:
         ax.legend(fontsize=7)
-    fig.tight_layout()
+    shown = {labels[r]: r for r in of_run.values()}
+    extra = _recipe_legend(fig, {r: s for s, r in shown.items()})
+    fig.set_figheight(4.8 + extra)
+    fig.tight_layout(rect=(0, extra / (4.8 + extra), 1, 1))
     save_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110), overwrite=False)
     plt.close(fig)
 
@@ -218,6 +299,11 @@ def write_outputs(out: Path, args: Any, tables: dict[str, list[dict[str, Any]]],
         fh.write("# Comparison on held-out initial conditions\n\n")
         fh.write(f"{args.episodes} episodes per policy and training seed, initial conditions seeded {args.seed} + b, ")
         fh.write("identical for every policy.\n\n" + CONVENTION + "\n\n")
+        labels = short_labels([r["policy"] for rows in tables.values() for r in rows if r.get("kind") != "bound"])
+        learned = [(v, k) for k, v in labels.items() if v.startswith("learned ")]
+        if learned:
+            fh.write("The figures name the learned rows:\n\n| in the figures | row of the table |\n|---|---|\n")
+            fh.write("".join(f"| {v} | {k} |\n" for v, k in learned) + "\n")
         for scen, rows in tables.items():
             cfg = configs[scen]
             fh.write(f"## `{scen}` ({cfg.horizon} control periods of {cfg.dt:g} s, {cfg.mode})\n\n")
