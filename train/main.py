@@ -9,8 +9,9 @@ correction of the slew law (:mod:`baselines.saturated`) with the default scenari
 RL), scaled by the error scale so that it fades as the formation settles; 1 M agent-steps. The table shows
 the run's best model (by its evaluation return) beside the slew law it corrects, its start (the final
 model: ``python -m train.compare --models RUN::final``).
-The step cap, not the wall-time cap ``--minutes``, ends the training, so the result is the same on any
-machine. The comparison runs the scenario's full 40 s episodes with the paper's quadratic reward.
+The step cap, not the wall-time cap ``--minutes``, ends the training, so a slow machine trains as long as a
+fast one; the result repeats bit for bit on one machine, but PPO's path can differ with another CPU's rounding
+(README). The comparison runs the scenario's full 40 s episodes with the paper's quadratic reward.
 
 The earlier recipe (behaviour cloning + DAgger from the untuned differentiated law, then PPO:
 ``--pretrain diff``) reached 0.1 deg but took 11.7 s to 1 deg, and its PPO stage was seed-fragile
