@@ -117,7 +117,8 @@ def _recipe_legend(fig: Any, labels: dict[str, str]) -> float:
     learned = [(short, name) for name, short in labels.items() if short.startswith("learned ")]
     if not learned:
         return 0.0
-    lines = [textwrap.fill(f"{short}: {name}", 150, subsequent_indent="    ") for short, name in learned]
+    width = max(40, int(16 * fig.get_figwidth()) - 4)  # monospace 7 pt: about 17 characters per inch
+    lines = [textwrap.fill(f"{short}: {name}", width, subsequent_indent="    ") for short, name in learned]
     text = "\n".join(lines)
     fig.text(0.01, 0.01, text, fontsize=7, family="monospace", va="bottom", ha="left")
     return 0.16 * text.count("\n") + 0.35
@@ -239,16 +240,18 @@ def plot_learning_curves(
 
     rows = [r for rs in (tables or {}).values() for r in rs if r.get("kind") != "bound"]
     labels = short_labels([r["policy"] for r in rows])
-    of_run: dict[str, str] = {}
-    for r in rows:  # a learned row's note lists its run folders ("1 seed(s): NAME, ...")
-        for run in str(r.get("note", "")).split(": ", 1)[-1].split(", "):
-            of_run.setdefault(run.strip(), r["policy"])
+    of_run: dict[str, list[str]] = {}
+    for r in rows:  # a learned row's note lists its run folders ("1 seed(s): NAME, ..."): best and final share one
+        if labels[r["policy"]].startswith("learned "):
+            for run in str(r.get("note", "")).split(": ", 1)[-1].split(", "):
+                of_run.setdefault(run.strip(), []).append(r["policy"])
     fig, ax = plt.subplots(figsize=(8, 4.8))
     for k, c in enumerate(curves):
         ts, m = np.array(c["timesteps"]) / 1e6, np.array(c["mean"])
-        row = of_run.get(c["run"])
+        mine = of_run.get(c["run"], [])
         seed = re.search(r"__(\d+)__\d{8}-\d{6}", c["run"])
-        name = f"{labels[row]}, seed {seed.group(1)}" if row and seed else labels[row] if row else c["run"]
+        name = " / ".join(labels[p] for p in mine) or c["run"]
+        name += f", seed {seed.group(1)}" if mine and seed else ""
         ax.plot(ts, m, "o-", ms=3, color=f"C{k % 10}", label=name)
         ax.fill_between(ts, c["min"], c["max"], color=f"C{k % 10}", alpha=0.2)
     if not curves:
@@ -260,8 +263,7 @@ def plot_learning_curves(
     ax.set_title("Learning curves: " + ("; ".join(rewards) if rewards else "no runs"), fontsize=9)
     if curves:
         ax.legend(fontsize=7)
-    shown = {labels[r]: r for r in of_run.values()}
-    extra = _recipe_legend(fig, {r: s for s, r in shown.items()})
+    extra = _recipe_legend(fig, {p: labels[p] for ps in of_run.values() for p in ps})
     fig.set_figheight(4.8 + extra)
     fig.tight_layout(rect=(0, extra / (4.8 + extra), 1, 1))
     save_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110), overwrite=False)
