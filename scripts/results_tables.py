@@ -33,17 +33,22 @@ RESULTS = ROOT / "docs" / "results"
 PAGES = (ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")))
 BLOCK = re.compile(r"(<!-- results:([\w-]+) -->\n)(.*?)(<!-- /results -->)", re.S)
 
-# the summary's columns as the README shows them: (the comparison's column, the header)
-SHORT = {
-    "plant limit (lower bound on the time, not a policy)": "plant limit",
-    "velocity-free slew law (saturation-aware), tuned": "slew, tuned",
-    "velocity-free by differentiation (raw), tuned": "diff. raw, tuned",
-    "velocity-free by differentiation (low-pass), tuned": "diff. low-pass, tuned",
-    "rate feedback (REFERENCE: measures omega), tuned": "rate ref., tuned",
-    "velocity-free, paper (eqs. 16/40), tuned": "paper, tuned",
-    "velocity-free, paper (eqs. 16/40)": "paper",
-    "velocity-free by differentiation (raw)": "diff. raw",
-    "rate feedback (REFERENCE: measures omega)": "rate ref.",
+from train.compare_report import SHORT  # noqa: E402 - after the sys.path line: this checkout's train
+
+# the summary's columns as the README shows them (the comparison's column -> its short name)
+SUMMARY_COLUMNS = {
+    name: SHORT[name]
+    for name in (
+        "plant limit (lower bound on the time, not a policy)",
+        "velocity-free slew law (saturation-aware), tuned",
+        "velocity-free by differentiation (raw), tuned",
+        "velocity-free by differentiation (low-pass), tuned",
+        "rate feedback (REFERENCE: measures omega), tuned",
+        "velocity-free, paper (eqs. 16/40), tuned",
+        "velocity-free, paper (eqs. 16/40)",
+        "velocity-free by differentiation (raw)",
+        "rate feedback (REFERENCE: measures omega)",
+    )
 }
 
 
@@ -82,7 +87,7 @@ TABLES: dict[str, Table] = {
     "hard_scenarios": Table(
         ("hard_scenarios.json", "default.json"),
         form="summary",
-        columns=SHORT,
+        columns=SUMMARY_COLUMNS,
         roles=("every scenario but default", "the default row"),
     ),
     "main_job": Table(
