@@ -28,8 +28,7 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ constraints.txt -nt
     "$venv/bin/python" -m pip install -q --upgrade pip
     "$venv/bin/python" -m pip install -q -c constraints.txt torch==2.13.0
     "$venv/bin/python" -m pip install -q -c constraints.txt -e ".[$extras]"
-    echo "[setup] compiling the simulator's numba kernels (cached on disk) ..." >&2
-    "$venv/bin/python" -c "import numpy as np; from quatsync_env import SyncConfig; from quatsync_env.core import Simulator
-sim = Simulator(SyncConfig(), n_envs=1); sim.reset(seed=0); sim.step(np.zeros((1, sim.config.n_agents, 3)))"
+    echo "[setup] compiling the numba kernels (cached on disk) ..." >&2
+    "$venv/bin/python" scripts/warm_kernels.py
     touch "$stamp"
 fi
