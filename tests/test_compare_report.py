@@ -66,3 +66,12 @@ def test_learning_curves_are_linear_and_name_the_reward(tmp_path, monkeypatch):
     assert any(t.startswith("learned 1: ppo (w_precision=1") for t in seen["recipes"])
     with pytest.raises(FileExistsError):  # never overwritten
         cr.plot_learning_curves(curves, tmp_path / "learning_curves.png", tables)
+
+
+def test_row_labels_carry_the_recipe_not_the_wall_time_cap():
+    from train.compare import recipe_key, recipe_label
+
+    meta = {"algo": "ppo", "args": {"max_minutes": 10.0, "error_scaling": True, "override": ["w_precision=1"]}}
+    assert recipe_label(meta) == "ppo (error_scaling, w_precision=1)"
+    other = {"algo": "ppo", "args": {**meta["args"], "max_minutes": 3.0}}
+    assert recipe_key(meta) != recipe_key(other)  # a cap that may have cut the run still keeps two rows apart
