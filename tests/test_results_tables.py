@@ -61,3 +61,18 @@ def test_compare_records_commit_machine_date_and_command():
         assert prov["commit"].split("-")[0] == head.stdout.strip()
     assert set(prov) == {"commit", "machine", "date", "command"}
     assert "cores" in prov["machine"] and prov["date"].endswith("UTC")
+
+
+def test_every_results_json_the_comparison_writes_holds_its_provenance(tmp_path):
+    import dataclasses
+
+    from train.compare_report import write_outputs
+
+    @dataclasses.dataclass
+    class Args:
+        episodes: int = 1
+        seed: int = 10**9
+
+    write_outputs(tmp_path, Args(), {}, {}, [])
+    prov = json.loads((tmp_path / "results.json").read_text())["provenance"]
+    assert set(prov) == {"commit", "machine", "date", "command"}
