@@ -68,7 +68,9 @@ def build_parser(args_cls: type, description: str) -> argparse.ArgumentParser:
     the docstring attribute comments are not available at runtime, so help text comes from
     ``field(metadata={"help": ...})``."""
     p = argparse.ArgumentParser(
-        description=description, formatter_class=_HelpFormatter, epilog="scenarios:\n" + scenario_lines()
+        description=common.plain_roles(description),  # the module docstring, its Sphinx roles as plain text
+        formatter_class=_HelpFormatter,
+        epilog="scenarios:\n" + scenario_lines(),
     )
     p.add_argument("--list-scenarios", action=_ListScenarios, help="print the scenario names and descriptions")
     for f in dataclasses.fields(args_cls):

@@ -41,11 +41,15 @@ from .atomic import write_atomic
 _ROLE = re.compile(r":(?:py:)?(?:func|class|meth|mod|data|attr|obj|exc|const):`(~?)([^`]+)`")
 
 
+def plain_roles(doc: str) -> str:
+    """A docstring for a terminal, its lines kept: Sphinx roles as their target's name (``:func:`~a.b.c```
+    -> ``c``, ``:mod:`train.common``` -> ``train.common``), double backticks dropped."""
+    return _ROLE.sub(lambda m: m.group(2).rsplit(".", 1)[-1] if m.group(1) else m.group(2), doc).replace("``", "")
+
+
 def plain_text(doc: str) -> str:
-    """A docstring's text for a terminal: Sphinx roles as their target's name (``:func:`~a.b.c``` -> ``c``,
-    ``:class:`SyncConfig``` -> ``SyncConfig``), double backticks dropped, whitespace collapsed."""
-    text = _ROLE.sub(lambda m: m.group(2).rsplit(".", 1)[-1] if m.group(1) else m.group(2), doc)
-    return " ".join(text.replace("``", "").split())
+    """:func:`plain_roles` on one line (whitespace collapsed), as ``--list-scenarios`` prints a description."""
+    return " ".join(plain_roles(doc).split())
 
 
 def parse_overrides(items: list[str]) -> dict[str, Any]:
