@@ -26,6 +26,8 @@ from typing import Any
 
 from quatsync_env.scenarios import SCENARIOS
 
+from . import common
+
 _TRUE = ("1", "true", "yes", "y", "on")
 _FALSE = ("0", "false", "no", "n", "off")
 
@@ -67,7 +69,7 @@ def scenario_lines() -> str:
     """``name: first line of its docstring`` for every named scenario."""
     out = []
     for name, fn in SCENARIOS.items():
-        doc = " ".join((fn.__doc__ or "").split("\n\n")[0].split())
+        doc = common.plain_text((fn.__doc__ or "").split("\n\n")[0])  # plain text: no Sphinx roles
         out.append(f"  {name}: {doc}")
     return "\n".join(out)
 
@@ -100,7 +102,11 @@ def parser(module: str, description: str | None, epilog: str | None = None, **kw
     description's paragraphs kept. Boolean flags: ``add_argument("--x", action=argparse.BooleanOptionalAction)``
     (and :func:`parse_known_bools` for the older ``--x false`` spelling)."""
     return argparse.ArgumentParser(
-        prog=prog(module), description=description, epilog=epilog, formatter_class=_HelpFormatter, **kw
+        prog=prog(module),
+        description=None if description is None else common.plain_roles(description),  # Sphinx roles as plain text
+        epilog=epilog,
+        formatter_class=_HelpFormatter,
+        **kw,
     )
 
 

@@ -38,6 +38,20 @@ from .atomic import write_atomic
 # scenario overrides
 
 
+_ROLE = re.compile(r":(?:py:)?(?:func|class|meth|mod|data|attr|obj|exc|const):`(~?)([^`]+)`")
+
+
+def plain_roles(doc: str) -> str:
+    """A docstring for a terminal, its lines kept: Sphinx roles as their target's name (``:func:`~a.b.c```
+    -> ``c``, ``:mod:`train.common``` -> ``train.common``), double backticks dropped."""
+    return _ROLE.sub(lambda m: m.group(2).rsplit(".", 1)[-1] if m.group(1) else m.group(2), doc).replace("``", "")
+
+
+def plain_text(doc: str) -> str:
+    """:func:`plain_roles` on one line (whitespace collapsed), as ``--list-scenarios`` prints a description."""
+    return " ".join(plain_roles(doc).split())
+
+
 def parse_overrides(items: list[str]) -> dict[str, Any]:
     """``["max_steps=50", "mode=leader_follower"]`` -> dict; values parsed as JSON when possible."""
     out: dict[str, Any] = {}
