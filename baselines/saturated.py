@@ -25,6 +25,51 @@ decentralised and from measurements only:
 It uses the agent's own inertia ``J_i`` (from the config, as a spacecraft's designer knows it), the
 reference vectors ``a_l`` only through the observation, and no angular-velocity measurement. Near the
 desired set it is a linear consensus law ``omega_i = k_e sum_j phi_ij`` closed through a rate loop.
+
+Two options use what the agent can know beyond the paper's setting, both from measurements only:
+
+5. **Disturbance observer** (``observer=True``, law ``slew_dob``) against a constant disturbance torque
+   ``d_i`` (``eq:followersb`` (3) with ``J_i dw_i/dt = -w_i x J_i w_i + tau_i + d_i``), an integral action on the
+   model's residual. A common torque turns a formation held only by relative attitudes as a whole, and the
+   desired set asks relative attitudes *and* absolute rates small: each agent must cancel its own ``d_i``.
+   Agent ``i`` knows its inertia and the torque ``tau_i`` it applied over the last period (never above the
+   box, so applied exactly); its measurement is step 2's ``omega_bar_i(t)``, the *mean* rate over
+   ``[t - dt, t]`` (exact for a torque held over the period, to first order in the rotation). Its observer
+   of the rate at the sample time, ``w_i``, and of ``d_i``, ``d_hat_i``, per period:
+
+       a = J_i^-1 (tau_i(t - dt) + d_hat_i - w_i x J_i w_i)             (the model's acceleration)
+       r = omega_bar_i(t) - (w_i + a dt / 2)                             (measured minus predicted mean rate)
+       w_i <- w_i + a dt + l_w r,      d_hat_i <- d_hat_i + (2 / t_d) J_i r
+
+   The rate error obeys ``e <- (1 - l_w) e + (1 - l_w / 2) dt (d~ / J + nu)`` (``nu`` the unknown
+   acceleration of the period): ``l_w = 1`` leaves the half period ``nu dt / 2`` of a mean-rate estimate,
+   ``l_w -> 2`` recovers the rate at the sample time exactly (``w(t) = 2 omega_bar(t) - w(t - dt)``) with an
+   undamped error; ``1 < l_w < 2`` lies between (default 1.9: the error halves in about 7 periods). ``d_hat``
+   integrates the residual with time constant about ``t_d`` [s]; at rest ``r = 0`` on average, so
+   ``d_hat_i = d_i``. The rate loop uses ``w_i`` for ``omega_hat_i`` and subtracts ``d_hat_i``:
+   ``tau_i = J_i k_w (omega_cmd_i - w_i) + w_i x J_i w_i - d_hat_i`` (``k_w = 1 / dt``: dead-beat). The
+   observer starts on the second period at ``w_i = omega_bar_i + a dt / 2``, ``d_hat_i = 0``.
+6. **Rate feed-forward** (``ff_max > 0``, law ``slew_ff``, leader-follower mode) for a reference
+   that turns, ``dQ_d/dt = 1/2 Q_d (x) [omega_d, 0]`` (``eq:followersa`` (2) for ``Q_d``). At ``Q_i = Q_d``
+   every body turns with the reference, so a rate loop commanding only attitude errors lags it. The leader
+   estimates ``omega_d`` (in the reference frame) from its successive ``b_d^l = R_d^T a_l`` exactly as its
+   own rate in step 2 (``omega_hat_d = -log(C_d) / dt``, ``C_d = R_d(t)^T R_d(t - dt)``) and expresses it in
+   its body frame with the relative attitude of step 1, ``omega_ff_1 = C_1d omega_hat_d``
+   (``C_1d = R_1^T R_d = exp(phi_1d^x)``). A follower sees no reference, but it sees each neighbour's
+   measurements ``b_j^l = R_j^T a_l``: their successive values give the neighbour's rate ``omega_hat_j``
+   (in body ``j``) the same way, and ``omega_ff_i = (1/|N_i|) sum_j C_ij omega_hat_j`` is the rate body
+   ``i`` would have if it were rigidly attached to its neighbours (``omega_i = C_ij omega_j`` when ``C_ij``
+   is constant). The command is ``omega_cmd_i = omega_ff_i + sum_j s(phi_ij) (+ k_d s(phi_id), leader)``,
+   with ``omega_ff_i`` scaled down to the norm ``ff_max`` [rad/s] where it is longer: a bound on the
+   reference's rate that the designer knows. Far from synchronisation the neighbours' rates are the
+   transient's, not the reference's; fed forward unbounded they kept the random initial spins going (rates
+   of 10 rad/s after 1 s in a probe on ``rotating_reference``, 1 deg reached in 11 s instead of about 3).
+   In steady rotation the followers' feed-forwards are a harmonic average on the graph anchored at the
+   leader's ``omega_d``, whose only fixed point is every body at ``omega_d`` (any connected graph with the
+   leader in it): the attitude errors then go to zero instead of carrying the lag ``omega_d / k_e``. In
+   leaderless mode the same averaging keeps any common rotation going (rates must go to zero there), so
+   the option is refused. The feed-forward is low-passed with ``filter_time`` like the rate estimate;
+   a neighbour slot (or the reference) without a previous value counts 0.
 """
 
 from __future__ import annotations
@@ -40,10 +85,14 @@ from quatsync_env.config import SyncConfig
 
 from .controllers import ObservationPolicy
 
-__all__ = ["SLEW_DEFAULTS", "SaturatedSlewController", "relative_rotvec"]
+__all__ = ["OBSERVER_DEFAULTS", "SLEW_DEFAULTS", "SaturatedSlewController", "relative_rotvec", "rotate_by_rotvec"]
 
 SLEW_DEFAULTS = {"k_e": 2.0, "a_c": 10.0, "k_w": 15.0, "k_d": 1.0, "filter_time": 0.0}
 """Default parameters (untuned starting values; the tuned ones are in :mod:`baselines.tuned`)."""
+
+OBSERVER_DEFAULTS = {"l_w": 1.9, "t_d": 0.5}
+"""Default observer gains of the disturbance observer (item 5): ``l_w`` (no unit) and ``t_d`` [s]; its rate loop
+defaults to ``k_w = 1 / dt`` (dead-beat), :func:`baselines.tuned.default_params`."""
 
 
 @njit
@@ -99,6 +148,19 @@ def relative_rotvec_kernel(x, y, out):
         _rotvec_of(_triad(x, k) @ _triad(y, k).T, out, k)
 
 
+def rotate_by_rotvec(phi: NDArray, v: NDArray) -> NDArray:
+    """``exp(phi^x) v`` (Rodrigues' formula): the vectors ``v`` (..., 3) rotated by the rotation vectors ``phi``
+    (..., 3) [rad]; with ``phi = log(C_ij)`` of :func:`relative_rotvec` it maps a vector from frame ``j`` to
+    frame ``i``."""
+    phi, v = np.broadcast_arrays(np.asarray(phi, dtype=np.float64), np.asarray(v, dtype=np.float64))
+    th = np.sqrt((phi * phi).sum(axis=-1, keepdims=True))
+    small = th < 1e-8
+    safe = np.where(small, 1.0, th)
+    sin_c = np.where(small, 1.0 - th * th / 6.0, np.sin(safe) / safe)  # sin(th) / th
+    cos_c = np.where(small, 0.5 - th * th / 24.0, (1.0 - np.cos(safe)) / (safe * safe))  # (1 - cos th) / th^2
+    return v + sin_c * np.cross(phi, v) + cos_c * np.cross(phi, np.cross(phi, v))
+
+
 def relative_rotvec(x: NDArray, y: NDArray) -> NDArray:
     """``log(C)`` [rad] of the rotation ``C`` with ``x_l = C y_l`` (the TRIAD solution from the first two
     vectors, exact for noise-free measurements; Assumption 1 asks them non-collinear).
@@ -125,10 +187,13 @@ class SaturatedSlewController(ObservationPolicy):
         k_w: rate-loop gain [1/s].
         k_d: the leader's weight of its reference error (leader-follower mode).
         filter_time: low-pass time constant [s] of the rate estimate (0: none).
+        observer: estimate the rate and a constant disturbance with the observer of item 5 of the module
+            docstring, and cancel the disturbance.
+        l_w: the observer's rate gain, in (0, 2) (used with ``observer``).
+        t_d: the observer's disturbance time constant [s] (used with ``observer``).
+        ff_max: bound [rad/s] on the rate feed-forward of item 6 (0: none; > 0 needs leader-follower mode).
         n_envs: number of environment copies B.
     """
-
-    label = "velocity-free slew law for saturated actuators"
 
     def __init__(
         self,
@@ -139,6 +204,10 @@ class SaturatedSlewController(ObservationPolicy):
         k_d: float = SLEW_DEFAULTS["k_d"],
         filter_time: float = SLEW_DEFAULTS["filter_time"],
         n_envs: int = 1,
+        observer: bool = False,
+        l_w: float = OBSERVER_DEFAULTS["l_w"],
+        t_d: float = OBSERVER_DEFAULTS["t_d"],
+        ff_max: float = 0.0,
     ) -> None:
         super().__init__(config, n_envs)
         for name, v, lo in (("k_e", k_e, 0.0), ("a_c", a_c, 0.0), ("k_w", k_w, 0.0), ("k_d", k_d, 0.0)):
@@ -154,20 +223,67 @@ class SaturatedSlewController(ObservationPolicy):
             or not (np.isfinite(filter_time) and filter_time >= 0)
         ):
             raise ValueError(f"filter_time must be a finite number >= 0 [s], got {filter_time!r}")
+        for name, v, lo, hi in (("l_w", l_w, 0.0, 2.0), ("t_d", t_d, 0.0, math.inf)):
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (lo < v < hi):
+                raise ValueError(f"{name} must be a number in ({lo:g}, {hi:g}), got {v!r}")
+        if not isinstance(observer, (bool, np.bool_)):
+            raise ValueError(f"observer must be True or False, got {observer!r}")
+        if (
+            isinstance(ff_max, bool)
+            or not isinstance(ff_max, (int, float, np.integer, np.floating))
+            or not (np.isfinite(ff_max) and ff_max >= 0)
+        ):
+            raise ValueError(f"ff_max must be a finite number >= 0 [rad/s], got {ff_max!r}")
+        if ff_max > 0 and not config.leader_follower:
+            raise ValueError(
+                f"ff_max = {ff_max!r} > 0 (rate feed-forward) needs mode='leader_follower' (a reference whose rate "
+                "the leader can estimate); "
+                f"got mode={config.mode!r}, where averaging the neighbours' rates would keep a common rotation going"
+            )
         self.k_e, self.a_c, self.k_w, self.k_d = float(k_e), float(a_c), float(k_w), float(k_d)
         self.filter_time = float(filter_time)
+        if observer and filter_time > 0:
+            raise ValueError(f"filter_time must be 0 with observer=True (the observer filters), got {filter_time!r}")
+        self.observer, self.l_w, self.t_d = bool(observer), float(l_w), float(t_d)
+        self.ff_max = float(ff_max)
+        self.feedforward = self.ff_max > 0
         self._alpha = config.dt / (self.filter_time + config.dt)
         inertia = np.asarray(config.inertia, dtype=float)
         self.inertia = np.broadcast_to(inertia, (self.n_agents, 3, 3)).copy()
+        self._inertia_inv = np.linalg.inv(self.inertia)
         m = config.n_vectors
-        self._prev = np.zeros((self.n_envs, self.n_agents, m, 3))
-        self._has_prev = np.zeros((self.n_envs, self.n_agents), dtype=bool)
-        self.omega_hat = np.zeros((self.n_envs, self.n_agents, 3))
-        """The (filtered) rate estimate [rad/s] of the last call, (B, N, 3)."""
+        B, N, D = self.n_envs, self.n_agents, self.layout.max_degree
+        self._prev = np.zeros((B, N, m, 3))
+        self._has_prev = np.zeros((B, N), dtype=bool)
+        self.omega_hat = np.zeros((B, N, 3))
+        """The rate estimate [rad/s] the rate loop used in the last call (step 2, filtered, or the observer's
+        ``w_i``), (B, N, 3)."""
+        self.disturbance_hat = np.zeros((B, N, 3))
+        """The observer's ``d_hat_i`` [N m] (zeros without ``observer``), (B, N, 3)."""
+        self._observing = np.zeros((B, N), dtype=bool)
+        self._tau_prev = np.zeros((B, N, 3))
+        self._prev_nbrs = np.zeros((B, N, D, m, 3) if self.feedforward else (0,))
+        self._has_prev_nbrs = np.zeros((B, N, D) if self.feedforward else (0,), dtype=bool)
+        self._prev_ref = np.zeros((B, N, m, 3) if self.feedforward else (0,))
+        self._has_prev_ref = np.zeros((B, N) if self.feedforward else (0,), dtype=bool)
+        self.omega_ff = np.zeros((B, N, 3))
+        """The (filtered) rate feed-forward ``omega_ff_i`` [rad/s] in body ``i``'s frame, (B, N, 3)."""
+
+    @property
+    def label(self) -> str:  # type: ignore[override]
+        extra = [
+            s for s, on in (("disturbance observer", self.observer), ("rate feed-forward", self.feedforward)) if on
+        ]
+        return "velocity-free slew law for saturated actuators" + (f" ({', '.join(extra)})" if extra else "")
 
     @property
     def params(self) -> dict[str, float]:
-        return {"k_e": self.k_e, "a_c": self.a_c, "k_w": self.k_w, "k_d": self.k_d, "filter_time": self.filter_time}
+        out = {"k_e": self.k_e, "a_c": self.a_c, "k_w": self.k_w, "k_d": self.k_d, "filter_time": self.filter_time}
+        if self.observer:
+            out.update(l_w=self.l_w, t_d=self.t_d)
+        if self.feedforward:
+            out["ff_max"] = self.ff_max
+        return out
 
     def _shape(self, phi: NDArray) -> NDArray:
         """The shaped rate command of rotation vectors ``phi`` (..., 3) [rad]: ``phi / |phi| min(k_e |phi|,
@@ -180,20 +296,36 @@ class SaturatedSlewController(ObservationPolicy):
         self._prev[idx] = 0.0
         self._has_prev[idx] = False
         self.omega_hat[idx] = 0.0
+        self.disturbance_hat[idx] = 0.0
+        self._observing[idx] = False
+        self._tau_prev[idx] = 0.0
+        self.omega_ff[idx] = 0.0
+        if self.feedforward:
+            self._prev_nbrs[idx] = 0.0
+            self._has_prev_nbrs[idx] = False
+            self._prev_ref[idx] = 0.0
+            self._has_prev_ref[idx] = False
+
+    def _rate_of(self, now: NDArray, prev: NDArray, had: NDArray) -> NDArray:
+        """Step 2's rate estimate ``-log(R(t)^T R(t - dt)) / dt`` [rad/s] (..., 3) of a frame seen through the
+        vectors ``now`` and ``prev`` (..., m, 3); 0 where ``had`` (...) is False (no previous value)."""
+        rel = relative_rotvec(now, np.where(had[..., None, None], prev, now))
+        return np.where(had[..., None], -rel / self.config.dt, 0.0)
 
     def _torque(self, parts: dict[str, NDArray], agents: NDArray | slice) -> NDArray:
         own = parts["own"]  # (B, K, m, 3)
-        dt = self.config.dt
         # rate estimate from the rotation between this period's and the last period's own vectors
         had = self._has_prev[:, agents]
-        raw = np.where(
-            had[..., None], -relative_rotvec(own, np.where(had[..., None, None], self._prev[:, agents], own)) / dt, 0.0
-        )
+        raw = self._rate_of(own, self._prev[:, agents], had)
         est = self.omega_hat[:, agents]
         est = est + self._alpha * (raw - est) if self.filter_time > 0 else raw
-        self.omega_hat[:, agents] = est
         self._prev[:, agents] = own
         self._has_prev[:, agents] = True
+        j = self.inertia[agents] if not isinstance(agents, slice) else self.inertia  # (K, 3, 3)
+        d_hat = self.disturbance_hat[:, agents]
+        if self.observer:
+            est, d_hat = self._observe(est, had, j, agents)
+        self.omega_hat[:, agents] = est
         # relative rotation vectors to the neighbours (and the reference), summed
         nbrs = parts["neighbors"]  # (B, K, D, m, 3)
         mask = parts["mask"] > 0.5
@@ -204,12 +336,64 @@ class SaturatedSlewController(ObservationPolicy):
         if lead.any():
             ref = np.where(lead[..., None, None], parts["reference"], own)
             w_cmd = w_cmd + np.where(lead[..., None], self.k_d * self._shape(relative_rotvec(own, ref)), 0.0)
-        j = self.inertia[agents] if not isinstance(agents, slice) else self.inertia  # (K, 3, 3)
+        if self.feedforward:
+            w_cmd = w_cmd + self._feedforward(parts, agents, phi, mask, lead)
         jw = np.einsum("kij,bkj->bki", j, est)
-        torque = self.k_w * np.einsum("kij,bkj->bki", j, w_cmd - est) + np.cross(est, jw)
+        torque = self.k_w * np.einsum("kij,bkj->bki", j, w_cmd - est) + np.cross(est, jw) - d_hat
         peak = np.abs(torque).max(axis=-1, keepdims=True)
         scale = np.minimum(1.0, self.config.max_torque / np.where(peak > 0, peak, 1.0))
-        return torque * scale
+        torque = torque * scale
+        self._tau_prev[:, agents] = torque
+        return torque
+
+    def _observe(
+        self, mean_rate: NDArray, had: NDArray, j: NDArray, agents: NDArray | slice
+    ) -> tuple[NDArray, NDArray]:
+        """Item 5's observer: ``(w_i, d_hat_i)`` (B, K, 3) at this sample from the mean rate of the last period
+        ``mean_rate`` (B, K, 3), the torque applied over it and the previous ``(w_i, d_hat_i)``."""
+        dt = self.config.dt
+        j_inv = self._inertia_inv[agents] if not isinstance(agents, slice) else self._inertia_inv
+        w, d = self.omega_hat[:, agents], self.disturbance_hat[:, agents]
+        on = self._observing[:, agents]
+        w = np.where(on[..., None], w, mean_rate)  # the start: the mean rate stands for the previous sample's
+        jw = np.einsum("kij,bkj->bki", j, w)
+        acc = np.einsum("kij,bkj->bki", j_inv, self._tau_prev[:, agents] + d - np.cross(w, jw))
+        r = mean_rate - (w + 0.5 * dt * acc)
+        start = had & ~on
+        w_next = np.where(
+            on[..., None], w + dt * acc + self.l_w * r, np.where(start[..., None], mean_rate + 0.5 * dt * acc, 0.0)
+        )
+        d_next = np.where(on[..., None], d + (2.0 / self.t_d) * np.einsum("kij,bkj->bki", j, r), d)
+        self._observing[:, agents] = had
+        self.disturbance_hat[:, agents] = d_next
+        return w_next, d_next
+
+    def _feedforward(
+        self, parts: dict[str, NDArray], agents: NDArray | slice, phi: NDArray, mask: NDArray, lead: NDArray
+    ) -> NDArray:
+        """``omega_ff_i`` (B, K, 3) [rad/s] of item 6: the leader's ``C_1d omega_hat_d``, a follower's mean of
+        ``C_ij omega_hat_j`` over its used neighbour slots (``phi`` (B, K, D, 3) the ``log(C_ij)``)."""
+        nbrs = parts["neighbors"]
+        nbrs = np.where(mask[..., None, None], nbrs, np.broadcast_to(parts["own"][:, :, None], nbrs.shape))
+        had = self._has_prev_nbrs[:, agents] & mask
+        w_j = self._rate_of(nbrs, self._prev_nbrs[:, agents], had)  # (B, K, D, 3), each in its body j
+        n_used = np.maximum(mask.sum(axis=-1, keepdims=True), 1)
+        ff = (mask[..., None] * rotate_by_rotvec(phi, w_j)).sum(axis=2) / n_used
+        self._prev_nbrs[:, agents] = nbrs
+        self._has_prev_nbrs[:, agents] = mask
+        if lead.any():
+            ref = np.where(lead[..., None, None], parts["reference"], parts["own"])
+            w_d = self._rate_of(ref, self._prev_ref[:, agents], lead & self._has_prev_ref[:, agents])
+            ff_lead = rotate_by_rotvec(relative_rotvec(parts["own"], ref), w_d)  # C_1d omega_hat_d
+            ff = np.where(lead[..., None], ff_lead, ff)
+            self._prev_ref[:, agents] = ref
+            self._has_prev_ref[:, agents] = lead
+        norm = np.sqrt((ff * ff).sum(axis=-1, keepdims=True))
+        ff = ff * np.minimum(1.0, self.ff_max / np.where(norm > 0, norm, 1.0))
+        est = self.omega_ff[:, agents]
+        est = est + self._alpha * (ff - est) if self.filter_time > 0 else ff
+        self.omega_ff[:, agents] = est
+        return est
 
 
 def slew_from_params(config: SyncConfig, params: dict[str, Any], n_envs: int = 1) -> SaturatedSlewController:

@@ -7,9 +7,13 @@ search (``python -m train.tune_gains``) and every comparison make them the same 
 - ``diff_raw``: :class:`~baselines.DifferentiatedRateController`, raw difference: ``k_q``, ``k_w``;
 - ``diff_lp``: the same, low-pass filtered: ``k_q``, ``k_w``, ``filter_time``;
 - ``rate_ref``: :class:`~baselines.RateFeedbackController` (measures omega: a reference): ``k_q``, ``k_w``;
-- ``slew``: :class:`~baselines.saturated.SaturatedSlewController`: ``k_e``, ``a_c``, ``k_w``, ``filter_time``.
+- ``slew``: :class:`~baselines.saturated.SaturatedSlewController`: ``k_e``, ``a_c``, ``k_w``, ``filter_time``;
+- ``slew_dob``: the slew law with its disturbance observer (a constant torque cancelled; item 5 of
+  :mod:`baselines.saturated`): ``k_e``, ``a_c``, ``k_w``, ``l_w``, ``t_d``;
+- ``slew_ff``: the slew law with the rate feed-forward of a turning reference (leader-follower mode only;
+  item 6): ``k_e``, ``a_c``, ``k_w``, ``filter_time``, ``ff_max`` (a bound the designer knows, not tuned).
 
-The leader's gain ``k_1`` (``k_d`` for the slew law) is added in leader-follower mode; the per-vector
+The leader's gain ``k_1`` (``k_d`` for the slew laws) is added in leader-follower mode; the per-vector
 weights stay the paper's. The tuned values are data, in ``tuned_gains.json`` beside this module, with the
 command, search budget and initial-condition seeds that produced them (:func:`tuned_params`).
 """
@@ -38,6 +42,10 @@ class Law:
     keys: tuple[str, ...]
     """Parameter names (``k_1`` / ``k_d`` are added in leader-follower mode)."""
     measures_omega: bool = False
+    observer: bool = False
+    """Built with the slew law's disturbance observer."""
+    leader_follower_only: bool = False
+    """Defined in leader-follower mode only (:func:`applies`)."""
 
 
 LAWS: dict[str, Law] = {
@@ -46,7 +54,20 @@ LAWS: dict[str, Law] = {
     "diff_lp": Law("diff_lp", "velocity-free by differentiation (low-pass)", ("k_q", "k_w", "filter_time")),
     "rate_ref": Law("rate_ref", "rate feedback (REFERENCE: measures omega)", ("k_q", "k_w"), measures_omega=True),
     "slew": Law("slew", "velocity-free slew law (saturation-aware)", ("k_e", "a_c", "k_w", "filter_time")),
+    "slew_dob": Law(
+        "slew_dob", "velocity-free slew law + disturbance observer", ("k_e", "a_c", "k_w", "l_w", "t_d"), observer=True
+    ),
+    "slew_ff": Law(
+        "slew_ff",
+        "velocity-free slew law + rate feed-forward",
+        ("k_e", "a_c", "k_w", "filter_time", "ff_max"),
+        leader_follower_only=True,
+    ),
 }
+SLEW_LAWS = ("slew", "slew_dob", "slew_ff")
+"""The laws built on :class:`~baselines.saturated.SaturatedSlewController` (leader weight ``k_d``)."""
+FF_MAX = 0.1
+"""The slew law's default feed-forward bound ``ff_max`` [rad/s] (twice the ``rotating_reference`` scenario's 0.05)."""
 
 
 def _law(name: str) -> Law:
@@ -55,25 +76,39 @@ def _law(name: str) -> Law:
     return LAWS[name]
 
 
+def applies(name: str, config: SyncConfig) -> bool:
+    """Whether law ``name`` is defined on ``config`` (``slew_ff`` needs leader-follower mode)."""
+    return config.leader_follower or not _law(name).leader_follower_only
+
+
 def law_keys(name: str, config: SyncConfig) -> tuple[str, ...]:
     """The parameters of law ``name`` on ``config`` (with the leader's gain in leader-follower mode)."""
     law = _law(name)
-    lead = ("k_d",) if name == "slew" else ("k_1",)
+    lead = ("k_d",) if name in SLEW_LAWS else ("k_1",)
     return law.keys + (lead if config.leader_follower else ())
 
 
 def default_params(name: str, config: SyncConfig) -> dict[str, float]:
     """The untuned parameters: the paper's Section VII gains for ``paper``, the paper's ``k_Q`` (and ``k_1``)
-    with ``k_w = 0.03`` for the rate laws (low-pass ``T = 0.05`` s), :data:`~baselines.saturated.SLEW_DEFAULTS`."""
+    with ``k_w = 0.03`` for the rate laws (low-pass ``T = 0.05`` s), :data:`~baselines.saturated.SLEW_DEFAULTS`
+    for the slew laws (``slew_dob``: no filter, :data:`~baselines.saturated.OBSERVER_DEFAULTS` and the dead-beat
+    rate loop ``k_w = 1 / dt``; ``slew_ff``: ``ff_max`` :data:`FF_MAX`)."""
     from .differentiated import DEFAULT_FILTER_TIME
-    from .saturated import SLEW_DEFAULTS
+    from .saturated import OBSERVER_DEFAULTS, SLEW_DEFAULTS
 
     _law(name)
+    if not applies(name, config):
+        raise ValueError(f"law {name!r} needs a leader-follower config, got mode={config.mode!r}")
     g = Gains.paper(config.mode)
-    if name == "slew":
+    if name in SLEW_LAWS:
         out = dict(SLEW_DEFAULTS)
         if not config.leader_follower:
             out.pop("k_d")
+        if name == "slew_dob":
+            out.pop("filter_time")
+            out.update(OBSERVER_DEFAULTS, k_w=1.0 / config.dt)
+        if name == "slew_ff":
+            out["ff_max"] = FF_MAX
         return out
     out = {"k_q": g.k_q}
     if name == "paper":
@@ -117,7 +152,7 @@ def make_law(name: str, config: SyncConfig, params: dict[str, Any] | None = None
         return RateFeedbackController(
             config_for(name, config), k_q=p["k_q"], k_w=p["k_w"], k_1=p.get("k_1"), n_envs=n_envs
         )
-    return SaturatedSlewController(config, n_envs=n_envs, **p)
+    return SaturatedSlewController(config, n_envs=n_envs, observer=_law(name).observer, **p)
 
 
 @cache

@@ -65,13 +65,19 @@ RANGES: dict[str, tuple[float, float]] = {
     "a_c": (0.1, 300.0),
     "slew_k_w": (1.0, 95.0),
     "k_d": (0.1, 10.0),
+    "dob_k_w": (5.0, 150.0),
+    "l_w": (0.5, 1.99),
+    "t_d": (0.05, 5.0),
 }
-"""Log-uniform search ranges (the slew law's ``k_w`` is a rate-loop gain in 1/s: ``slew_k_w``)."""
+"""Log-uniform search ranges (the slew laws' ``k_w`` is a rate-loop gain in 1/s: ``slew_k_w``; with the
+disturbance observer up to past the dead-beat ``1 / dt``: ``dob_k_w``)."""
 
 EXTRA_STARTS: dict[str, list[dict[str, float]]] = {
     "diff_raw": [{"k_q": 4.0, "k_w": 0.5}, {"k_q": 1.2, "k_w": 0.274}],
     "rate_ref": [{"k_q": 4.0, "k_w": 0.5}],
     "slew": [{"k_e": 15.0, "a_c": 5.0, "k_w": 40.0}],
+    "slew_dob": [{"k_e": 3.0, "a_c": 1.5}],
+    "slew_ff": [{"k_e": 22.0, "a_c": 56.0, "k_w": 15.5, "k_d": 2.57}],
 }
 """Further starting trials besides the untuned parameters (a plain grid's best points)."""
 
@@ -84,14 +90,20 @@ def objective_value(res: dict[str, np.ndarray], horizon_s: float) -> float:
 
 
 def search_space(law: str, config: Any) -> list[str]:
-    keys = list(tuned.law_keys(law, config))
-    if law == "slew" and config.measurement_noise_std == 0.0:
+    keys = [k for k in tuned.law_keys(law, config) if k != "ff_max"]  # a bound the designer knows, not tuned
+    if law in tuned.SLEW_LAWS and "filter_time" in keys and config.measurement_noise_std == 0.0:
         keys.remove("filter_time")  # no noise: nothing to filter
     return keys
 
 
+def _range(law: str, key: str) -> tuple[float, float]:
+    if key == "k_w" and law in tuned.SLEW_LAWS:
+        return RANGES["dob_k_w" if law == "slew_dob" else "slew_k_w"]
+    return RANGES[key]
+
+
 def _suggest(trial: Any, law: str, key: str) -> float:
-    lo, hi = RANGES["slew_k_w" if (law == "slew" and key == "k_w") else key]
+    lo, hi = _range(law, key)
     return trial.suggest_float(key, lo, hi, log=True)
 
 
@@ -125,7 +137,7 @@ def tune(scenario: str, law: str, trials: int, episodes: int, seed: int, sampler
     study = optuna.create_study(sampler=optuna.samplers.TPESampler(seed=sampler_seed, n_startup_trials=8))
 
     def in_range(k: str, v: float) -> float:  # a start outside the search range (filter_time 0) at its edge
-        lo, hi = RANGES["slew_k_w" if (law == "slew" and k == "k_w") else k]
+        lo, hi = _range(law, k)
         return min(max(v, lo), hi)
 
     first = {k: in_range(k, base[k]) for k in keys}
@@ -212,6 +224,9 @@ def main(argv: list[str] | None = None) -> Path:
     out = Path(a.out)
     for scenario in a.scenarios:
         for law in a.laws:
+            if not tuned.applies(law, make_scenario(scenario)):
+                print(f"[tune] {scenario} {law}: skipped (the law needs a leader-follower scenario)", flush=True)
+                continue
             command = f"python -m train.tune_gains --scenarios {scenario} --laws {law} --trials {a.trials} "
             command += f"--episodes {a.episodes} --seed {a.seed}"
             entry = tune(scenario, law, a.trials, a.episodes, a.seed)
