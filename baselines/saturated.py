@@ -62,8 +62,9 @@ Two options use what the agent can know beyond the paper's setting, both from me
    is constant). The command is ``omega_cmd_i = omega_ff_i + sum_j s(phi_ij) (+ k_d s(phi_id), leader)``,
    with ``omega_ff_i`` scaled down to the norm ``ff_max`` [rad/s] where it is longer: a bound on the
    reference's rate that the designer knows. Far from synchronisation the neighbours' rates are the
-   transient's, not the reference's; fed forward unbounded they kept the random initial spins going (rates
-   of 10 rad/s after 1 s in a probe on ``rotating_reference``, 1 deg reached in 11 s instead of about 3).
+   transient's, not the reference's; fed forward unbounded they kept the random initial spins going (a probe
+   on 8 ``rotating_reference`` episodes: rates of 10 rad/s after 1 s, 1 deg reached in a median 11.3 s,
+   against 4.9 s with ``ff_max = 0.1``).
    In steady rotation the followers' feed-forwards are a harmonic average on the graph anchored at the
    leader's ``omega_d``, whose only fixed point is every body at ``omega_d`` (any connected graph with the
    leader in it): the attitude errors then go to zero instead of carrying the lag ``omega_d / k_e``. In
@@ -315,7 +316,7 @@ class SaturatedSlewController(ObservationPolicy):
     def _torque(self, parts: dict[str, NDArray], agents: NDArray | slice) -> NDArray:
         own = parts["own"]  # (B, K, m, 3)
         # rate estimate from the rotation between this period's and the last period's own vectors
-        had = self._has_prev[:, agents]
+        had = self._has_prev[:, agents].copy()  # a copy: the flag is set below, before the observer reads it
         raw = self._rate_of(own, self._prev[:, agents], had)
         est = self.omega_hat[:, agents]
         est = est + self._alpha * (raw - est) if self.filter_time > 0 else raw
@@ -354,7 +355,7 @@ class SaturatedSlewController(ObservationPolicy):
         dt = self.config.dt
         j_inv = self._inertia_inv[agents] if not isinstance(agents, slice) else self._inertia_inv
         w, d = self.omega_hat[:, agents], self.disturbance_hat[:, agents]
-        on = self._observing[:, agents]
+        on = self._observing[:, agents].copy()
         w = np.where(on[..., None], w, mean_rate)  # the start: the mean rate stands for the previous sample's
         jw = np.einsum("kij,bkj->bki", j, w)
         acc = np.einsum("kij,bkj->bki", j_inv, self._tau_prev[:, agents] + d - np.cross(w, jw))

@@ -166,6 +166,8 @@ TUNED = ", tuned"
 """Suffix of the label of a law's row with the gains tuned for the scenario (:mod:`train.tune_gains`)."""
 LIMIT = "plant limit (lower bound on the time, not a policy)"
 SLEW = "velocity-free slew law (saturation-aware)"
+SLEW_DOB = "velocity-free slew law + disturbance observer"
+SLEW_FF = "velocity-free slew law + rate feed-forward"
 
 
 def _params_note(params: dict[str, float]) -> str:
@@ -176,10 +178,11 @@ def _analytic_policies(
     config: SyncConfig, episodes: int, args: Args, scenario: str | None = None
 ) -> dict[str, tuple[Any, SyncConfig, str]]:
     """The analytic rows: each law at its untuned (paper's) gains and, where ``scenario`` names a scenario with
-    tuned gains (``baselines/tuned_gains.json``), at those; the slew law only tuned (untuned where it was not
-    tuned), zero torque."""
+    tuned gains (``baselines/tuned_gains.json``), at those; the slew laws only tuned (untuned where they were not
+    tuned), zero torque. The slew law's options come where they act or were tuned: the disturbance observer
+    on a disturbed plant, the rate feed-forward on a turning reference."""
     from baselines import ZeroTorquePolicy
-    from baselines.tuned import LAWS, default_params, make_law, tuned_entry
+    from baselines.tuned import LAWS, SLEW_LAWS, default_params, make_law, tuned_entry
 
     laws = ["paper"]
     if args.include_differentiation:
@@ -187,6 +190,11 @@ def _analytic_policies(
     if args.include_rate_reference:
         laws += ["rate_ref"]
     laws += ["slew"]
+    if config.disturbed or (scenario and tuned_entry("slew_dob", scenario)):
+        laws += ["slew_dob"]
+    moving = bool((config.quat_d_rate != 0.0).any())
+    if config.leader_follower and (moving or (scenario and tuned_entry("slew_ff", scenario))):
+        laws += ["slew_ff"]
     out: dict[str, tuple[Any, SyncConfig, str]] = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the paper's repeated-eigenvalue warning, documented in docs/baselines.md
@@ -194,9 +202,9 @@ def _analytic_policies(
             label = LAWS[law].label
             cfg = config.replace(include_angular_velocity=True) if LAWS[law].measures_omega else config
             entry = tuned_entry(law, scenario) if (scenario and args.include_tuned) else None
-            if law != "slew" or entry is None:
+            if law not in SLEW_LAWS or entry is None:
                 base = default_params(law, config)
-                name = label + (" (untuned)" if law == "slew" else "")
+                name = label + (" (untuned)" if law in SLEW_LAWS else "")
                 out[name] = (make_law(law, config, base, n_envs=episodes), cfg, "untuned: " + _params_note(base))
             if entry is not None:
                 p = entry["params"]

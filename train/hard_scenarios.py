@@ -3,7 +3,8 @@
 Runs :mod:`train.compare` on every scenario of :data:`quatsync_env.hard_scenarios.HARD_SCENARIOS`
 (plus ``default`` as the reference point) with the same held-out initial conditions, the same
 evaluation convention and the same rivals (the paper's law, eqs. (12), (16), (17), (40), the
-differentiated laws, zero torque and the rate-feedback reference that observes omega). With
+differentiated laws, the slew law with, where they act, its disturbance observer and its rate
+feed-forward, zero torque and the rate-feedback reference that observes omega). With
 ``--models RUN ...`` each trained run is compared on its own training scenario beside them (those
 scenarios are not run a second time without it). Writes the compare results folder(s) and
 ``summary.md`` (in the first): one row per scenario, success at 1 deg and at 0.1 deg and the
@@ -27,12 +28,15 @@ from . import atomic, common, compare
 
 ANALYTIC = (compare.BASELINE, compare.DIFF_RAW, compare.DIFF_LP, compare.RATE, compare.ZERO)
 """The analytic rows of a comparison, in the summary's column order."""
+SLEWS = (compare.SLEW, compare.SLEW_DOB, compare.SLEW_FF)
+"""The slew law's rows (its disturbance observer on the disturbed scenario, its rate feed-forward on the turning
+reference), after the analytic rows."""
 
 
 def column(policy: str) -> str:
     """The summary's column of a comparison row: analytic rows by name; a learned run's row (labelled by
     its recipe, ``#n`` when recipes repeat across scenarios) as ``learned: ALGO`` or ``learned: clone``."""
-    if policy.startswith(ANALYTIC) or policy.startswith(compare.SLEW) or policy == compare.LIMIT:
+    if policy.startswith((*ANALYTIC, *SLEWS)) or policy == compare.LIMIT:
         return policy
     name = re.sub(r" #\d+$", "", policy)
     return "learned: clone (pretrained)" if "[pretrained]" in name else "learned: " + name.split(" (")[0]
@@ -56,7 +60,7 @@ def summary(tables: dict[str, list[dict[str, Any]]]) -> str:
             name = column(r["policy"])
             if name not in policies:
                 policies.append(name)
-    order = (compare.LIMIT, *ANALYTIC, compare.SLEW, "learned: clone")
+    order = (compare.LIMIT, *ANALYTIC, *SLEWS, "learned: clone")
     policies.sort(key=lambda p: next((k for k, o in enumerate(order) if p.startswith(o)), len(order)))
     head = "| scenario | " + " | ".join(policies) + " |"
     lines = [head, "|" + "---|" * (len(policies) + 1)]
