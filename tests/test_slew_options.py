@@ -128,3 +128,19 @@ def test_decentralised_and_batched_equals_single(name):
     batched.reset([1])
     assert np.all(batched.omega_ff[1] == 0) and np.all(batched.disturbance_hat[1] == 0)
     assert not batched._has_prev[1].any() and batched._has_prev[0].all()
+
+
+def test_comparison_rows_show_each_option_where_it_acts():
+    from train import compare
+
+    args = compare.Args(episodes=2, reps=10, plots=False)
+    rows = {
+        scen: set(compare._analytic_policies(make_scenario(scen, max_steps=20), 2, args, scen))
+        for scen in ("default", "disturbed_weak_actuators", "rotating_reference")
+    }
+    tuned_label = compare.TUNED
+    assert not any(r.startswith((compare.SLEW_DOB, compare.SLEW_FF)) for r in rows["default"])
+    assert compare.SLEW_DOB + tuned_label in rows["disturbed_weak_actuators"]
+    assert compare.SLEW_FF + tuned_label in rows["rotating_reference"]
+    assert not any(r.startswith(compare.SLEW_FF) for r in rows["disturbed_weak_actuators"])
+    assert tuned.LAWS["slew_dob"].label == compare.SLEW_DOB and tuned.LAWS["slew_ff"].label == compare.SLEW_FF
