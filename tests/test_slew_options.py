@@ -144,3 +144,19 @@ def test_comparison_rows_show_each_option_where_it_acts():
     assert compare.SLEW_FF + tuned_label in rows["rotating_reference"]
     assert not any(r.startswith(compare.SLEW_FF) for r in rows["disturbed_weak_actuators"])
     assert tuned.LAWS["slew_dob"].label == compare.SLEW_DOB and tuned.LAWS["slew_ff"].label == compare.SLEW_FF
+
+
+def test_the_torque_noise_floor_the_docs_quote():
+    """disturbed_weak_actuators' white torque kicks each body's rate by sigma dt J^-1 per period (0.046 deg/s
+    rms), after the period's torque was chosen: no controller removes it before the sample. The largest of the
+    ten bodies' kicks passes the 0.1 deg/s of the 0.1 deg desired set on a few percent of the samples, about
+    the 5% of the final window the success rule allows (a Monte Carlo of the kicks alone)."""
+    cfg = make_scenario("disturbed_weak_actuators")
+    inertia = np.diagonal(np.asarray(cfg.inertia), axis1=-2, axis2=-1)  # (N, 3), diagonal here
+    kick = cfg.disturbance_std * cfg.dt / inertia  # rad/s per axis
+    rms = np.rad2deg(np.sqrt((kick**2).sum(axis=-1)))
+    np.testing.assert_allclose(rms, 0.0456, atol=5e-4)
+    z = np.random.default_rng(0).standard_normal((200, 500, cfg.n_agents, 3)) * kick
+    largest = np.rad2deg(np.linalg.norm(z, axis=-1).max(axis=-1))  # (episodes, samples) [deg/s]
+    outside = (largest >= 0.1).mean()
+    assert 0.03 < outside < 0.07, outside
