@@ -35,12 +35,14 @@ BLOCK = re.compile(r"(<!-- results:([\w-]+) -->\n)(.*?)(<!-- /results -->)", re.
 
 from train.compare_report import SHORT  # noqa: E402 - after the sys.path line: this checkout's train
 
-# the summary's columns as the README shows them (the comparison's column -> its short name)
-SUMMARY_COLUMNS = {
-    name: SHORT[name]
+# the summary's columns as the README shows them (the comparison's column -> its short name); a tuple of
+# columns is one column of the table: per scenario, the first of them that has a cell there
+SUMMARY_COLUMNS: dict[str | tuple[str, ...], str] = {
+    name: SHORT[name] if isinstance(name, str) else "slew + observer / feed-forward, tuned"
     for name in (
         "plant limit (lower bound on the time, not a policy)",
         "velocity-free slew law (saturation-aware), tuned",
+        ("velocity-free slew law + disturbance observer, tuned", "velocity-free slew law + rate feed-forward, tuned"),
         "velocity-free by differentiation (raw), tuned",
         "velocity-free by differentiation (low-pass), tuned",
         "rate feedback (REFERENCE: measures omega), tuned",
@@ -59,7 +61,7 @@ class Table:
 
     files: tuple[str, ...]
     form: str = "compact"
-    columns: dict[str, str] = field(default_factory=dict)
+    columns: dict[str | tuple[str, ...], str] = field(default_factory=dict)
     policies: tuple[str, ...] = ()
     """``compact`` only: keep the rows whose label starts with one of these (all rows when empty)."""
     labels: dict[str, str] = field(default_factory=dict)
@@ -85,10 +87,15 @@ TABLES: dict[str, Table] = {
     "default_leader_follower": Table(("default_leader_follower.json",)),
     # the default row from default.json: it was measured after the slew law's 120-trial tuning
     "hard_scenarios": Table(
-        ("hard_scenarios.json", "default.json"),
+        ("hard_scenarios.json", "default.json", "rotating_reference.json", "disturbed_weak_actuators.json"),
         form="summary",
         columns=SUMMARY_COLUMNS,
-        roles=("every scenario but default", "the default row"),
+        roles=(
+            "every scenario but default",
+            "the default row",
+            "rotating_reference, with the feed-forward law",
+            "disturbed_weak_actuators, with the observer law",
+        ),
     ),
     "main_job": Table(
         ("main_job.json",),
@@ -199,12 +206,17 @@ def _summary(tables: dict[str, list[dict[str, Any]]], columns: dict[str, str]) -
         return "\n".join(text)
     cells = [[c.strip() for c in line.strip("|").split("|")] for line in (text[0], *text[2:])]
     head = cells[0]
-    missing = [c for c in columns if c not in head]
+    groups = [(c,) if isinstance(c, str) else c for c in columns]
+    missing = [c for g in groups if not any(c in head for c in g) for c in g]
     if missing:
         raise ValueError(f"summary columns {missing} are not in the results (columns: {head[1:]})")
-    keep = [0, *(head.index(c) for c in columns)]
-    out = ["| scenario | " + " | ".join(columns.values()) + " |", "|" + "---|" * len(keep)]
-    out += ["| " + " | ".join(row[k] for k in keep) + " |" for row in cells[1:]]
+
+    def pick(row: list[str], group: tuple[str, ...]) -> str:
+        found = [row[head.index(c)] for c in group if c in head and row[head.index(c)] != "-"]
+        return found[0] if found else "-"
+
+    out = ["| scenario | " + " | ".join(columns.values()) + " |", "|" + "---|" * (len(groups) + 1)]
+    out += ["| " + " | ".join([row[0], *(pick(row, g) for g in groups)]) + " |" for row in cells[1:]]
     return "\n".join(out)
 
 
