@@ -17,7 +17,9 @@ pytestmark = pytest.mark.filterwarnings("ignore::UserWarning", "ignore::Deprecat
 
 
 def test_task_specs_and_overrides():
-    task = QuatSyncTask.PAPER_LEADER_FOLLOWER.get_task({"max_steps": 30, "n_agents": 4, "graph": "path"})
+    task = QuatSyncTask.PAPER_LEADER_FOLLOWER.get_task(
+        {"max_steps": 30, "n_agents": 4, "graph": "path", "init_quat": None, "init_omega": None}
+    )
     assert isinstance(task, QuatSyncClass)
     assert task.sync_config().mode == "leader_follower"
     env = task.get_env_fun(num_envs=3, continuous_actions=True, seed=0, device="cpu")()
