@@ -66,6 +66,9 @@ def main(out: str = "api") -> Path:
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # zero warnings: each one fails the build
         warnings.filterwarnings("ignore", category=DeprecationWarning)  # third-party imports
+        # the batched TorchRL env inherits EnvBase's members, whose annotations name torchrl's own optional
+        # collector classes (imported only for its type checker): those two warnings are torchrl's, not ours
+        warnings.filterwarnings("ignore", message=r"Error parsing type annotation .* Import of \w*Collector failed")
         specs = modules()
         _namedtuple_annotations(specs)
         pdoc.pdoc(*specs, output_directory=path)
