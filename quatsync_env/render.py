@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from typing import TYPE_CHECKING, Any
 
 import gymnasium
 import numpy as np
@@ -26,6 +27,9 @@ from numpy.typing import NDArray
 from .config import SyncConfig
 from .rewards import angles_to_reference, edge_angles
 from .so3 import rotation_matrix
+
+if TYPE_CHECKING:  # matplotlib is imported lazily
+    from matplotlib.typing import LineStyleType
 
 AXIS_COLOURS = ((0.84, 0.15, 0.16, 1.0), (0.17, 0.63, 0.17, 1.0), (0.12, 0.47, 0.71, 1.0))
 VIDEO_FPS = 25
@@ -152,7 +156,9 @@ class Renderer:
 
             self.fig = Figure(figsize=figsize, dpi=dpi)
             FigureCanvasAgg(self.fig)
-        self.canvas = self.fig.canvas
+        # the backend's canvas: Agg-based ones (FigureCanvasAgg, TkAgg, QtAgg, ...) have buffer_rgba and, for
+        # blitting, copy_from_bbox / restore_region, which matplotlib's FigureCanvasBase does not declare
+        self.canvas: Any = self.fig.canvas
         self._blit = hasattr(self.canvas, "copy_from_bbox") and hasattr(self.canvas, "restore_region")
         self._proj, self._towards = _camera()
         graph = config.graph_obj
@@ -166,7 +172,7 @@ class Renderer:
         ax.set_axis_off()
         lo, hi = self.pos.min(axis=0), self.pos.max(axis=0)
         pad = 0.55
-        self._ref_at = np.array([lo[0] - 1.0, 0.0]) if leader else None
+        ref_at = np.array([lo[0] - 1.0, 0.0])  # where the reference triad Q_d sits (leader-follower)
         lo = lo - pad - np.array([1.0 if leader else 0.0, 0.0])
         hi = hi + pad
         # equal scale on both axes, the scene centred and filling the frame's longer side
@@ -184,14 +190,19 @@ class Renderer:
             r = 1.25 * self.scale
             ax.add_patch(Circle(self.pos[0], r, fc=(1.0, 0.84, 0.0, 0.3), ec=(0.8, 0.6, 0.0), lw=1.5))
             ax.text(self.pos[0, 0], self.pos[0, 1] + r, "leader", fontsize=9, ha="center", va="bottom")
-            ax.add_patch(Rectangle(self._ref_at - r, 2 * r, 2 * r, fc="none", ec="0.5", lw=1.0, ls=":"))
-            ax.text(self._ref_at[0], self._ref_at[1] + r, "$Q_d$", fontsize=10, ha="center", va="bottom")
+            corner = (float(ref_at[0] - r), float(ref_at[1] - r))
+            ax.add_patch(Rectangle(corner, 2 * r, 2 * r, fc="none", ec="0.5", lw=1.0, ls=":"))
+            ax.text(ref_at[0], ref_at[1] + r, "$Q_d$", fontsize=10, ha="center", va="bottom")
         n_triads = config.n_agents + (1 if leader else 0)
-        self._centres = np.concatenate((self.pos, self._ref_at[None])) if leader else self.pos
+        self._centres = np.concatenate((self.pos, ref_at[None])) if leader else self.pos
         colours = np.tile(np.array(AXIS_COLOURS), (n_triads, 1))
-        self._triads = LineCollection(np.zeros((3 * n_triads, 2, 2)), colors=colours, capstyle="round")
-        self._styles = ["solid"] * (3 * config.n_agents) + (["--"] * 3 if leader else [])
-        self._triads.set_linestyles(self._styles)
+        self._triads = LineCollection(
+            np.zeros((3 * n_triads, 2, 2)),  # type: ignore[arg-type]  # (M, 2, 2) arrays are accepted; the stub says Sequence
+            colors=colours,
+            capstyle="round",
+        )
+        self._styles: list[LineStyleType] = ["solid" if k < 3 * config.n_agents else "--" for k in range(3 * n_triads)]
+        self._triads.set_linestyle(self._styles)
         fontsize = min(10.0, size_px[0] / 48)
         self._title = self.fig.text(
             0.5, 0.5 * (1 + top), "", ha="center", va="center", fontsize=fontsize, family="monospace"
@@ -200,12 +211,12 @@ class Renderer:
             self.fig.text(0.5, 0.965, label, ha="center", va="center", fontsize=1.2 * fontsize, weight="bold")
         self._dynamic = (self._triads, self._title)
         ax.add_collection(self._triads)
-        self._background = None
+        self._background: object | None = None  # the static part, saved by the canvas (blitting)
         if self._blit:
             for a in self._dynamic:
                 a.set_animated(True)
             self.canvas.mpl_connect("draw_event", self._on_draw)
-        self._last_shown = None
+        self._last_shown: float | None = None
 
     def _on_draw(self, event) -> None:
         """A full draw (first frame, window resized or exposed): save the static background."""
@@ -222,8 +233,8 @@ class Renderer:
         axes = np.swapaxes(rots, -1, -2)  # (K, 3 axes, 3 inertial components)
         tips = self._centres[:, None, :] + self.scale * axes @ self._proj.T  # (K, 3, 2)
         segs = np.stack((np.broadcast_to(self._centres[:, None, :], tips.shape), tips), axis=2).reshape(-1, 2, 2)
-        self._triads.set_segments(segs)
-        self._triads.set_linewidths((2.6 + 1.4 * (axes @ self._towards)).reshape(-1))
+        self._triads.set_segments(segs)  # type: ignore[arg-type]  # an (M, 2, 2) array, as above
+        self._triads.set_linewidth((2.6 + 1.4 * (axes @ self._towards)).reshape(-1))
         text = f"t = {t:6.2f} s"
         if len(self._src):
             text += f"   max edge angle {np.rad2deg(edge_angles(quat, self._src, self._dst).max()):6.2f} deg"
