@@ -34,6 +34,8 @@ class QuatSyncFuncEnv(FuncEnv):
         substep_bound: None (exact adaptive substeps) or a fixed bound (differentiable).
     """
 
+    default_params: twin.TwinParams  # set by FuncEnv.__init__ from get_default_params
+
     def __init__(
         self, config: SyncConfig | None = None, dtype: Any = None, substep_bound: int | None = None, **overrides: Any
     ) -> None:

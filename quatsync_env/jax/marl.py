@@ -34,7 +34,7 @@ try:  # pragma: no cover - depends on the optional package
 except ImportError:
     HAVE_JAXMARL = False
 
-    class _Base:  # the part of JaxMARL's base class the wrapper relies on
+    class _Base:  # type: ignore[no-redef]  # the part of JaxMARL's base class the wrapper relies on
         def __init__(self, num_agents: int) -> None:
             self.num_agents = num_agents
             self.agents = [agent_name(i) for i in range(num_agents)]
@@ -51,7 +51,7 @@ except ImportError:
         def name(self) -> str:
             return type(self).__name__
 
-    class Box:
+    class Box:  # type: ignore[no-redef]  # stands in for the optional import above
         """JaxMARL's (gymnax's) jittable ``Box``: ``low``, ``high``, ``shape``, ``dtype``, ``sample``, ``contains``."""
 
         def __init__(self, low: Any, high: Any, shape: tuple[int, ...], dtype: Any = jnp.float32) -> None:

@@ -180,7 +180,7 @@ class TwinParams:
         if not isinstance(config, SyncConfig):
             raise TypeError(f"config must be a SyncConfig, got {type(config).__name__}")
         _check_covered(config)
-        x64 = bool(jax.config.jax_enable_x64)
+        x64 = bool(jax.config.jax_enable_x64)  # type: ignore[attr-defined]  # jax declares its flags at runtime only
         if dtype is None:
             dtype = jnp.float64 if x64 else jnp.float32
         dtype = jnp.dtype(dtype)
@@ -210,7 +210,7 @@ class TwinParams:
 
         masks = config.switching_masks
         switching = masks is not None
-        if not switching:
+        if masks is None:
             masks = np.asarray(g.neighbor_mask, dtype=np.float64)[None]
         channel = config.channel_active
         leader_flag = np.zeros(N)
@@ -719,12 +719,16 @@ def _random_quat_within(u_theta, u_accept, g_axis, max_angle):
     return jnp.concatenate([_unit(g_axis) * jnp.sin(0.5 * theta), jnp.cos(0.5 * theta)], axis=-1)
 
 
-def draw_reset(key, params: TwinParams):
+def draw_reset(key, params: TwinParams) -> tuple[Any, Any, Any, Any, Any, Any]:
     """A reset's random inputs: ``(quat, omega, quat_d, bias, noise, graph)`` for :func:`reset_core`."""
     p = params
     dtype = p.dtype
     N, m = p.n_agents, p.n_vectors
-    specs = {"quat": ((N, 4), "normal"), "direction": ((N, 3), "normal"), "radius": ((N, 1), "uniform")}
+    specs: dict[str, tuple[tuple[int, ...], str]] = {
+        "quat": ((N, 4), "normal"),
+        "direction": ((N, 3), "normal"),
+        "radius": ((N, 1), "uniform"),
+    }
     if p.init_mode == "near":
         specs.update(common=((4,), "normal"), u_theta=((N, TRIES), "uniform"), u_accept=((N, TRIES), "uniform"))
         specs.update(axis=((N, 3), "normal"))
@@ -767,7 +771,7 @@ def draw_step(key, params: TwinParams) -> Draws:
     p = params
     dtype = p.dtype
     N, m, D = p.n_agents, p.n_vectors, p.max_degree
-    specs = {}
+    specs: dict[str, tuple[tuple[int, ...], str]] = {}
     if p.random_disturbance:
         specs["disturbance"] = ((N, 3), "normal")
     if p.noisy:
