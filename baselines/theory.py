@@ -24,6 +24,13 @@ from .controllers import velocity_free_law
 from .gains import Gains
 
 
+def _leader_gain(gains: Gains) -> float:
+    """``k_1`` of ``lt`` (40), which leader-follower mode needs (as :meth:`Gains.validate` checks)."""
+    if gains.k_1 is None:
+        raise ValueError("leader_follower mode needs the gains k_1 and c_d (eq. 40), got None")
+    return gains.k_1
+
+
 def _quad(v: NDArray, w: NDArray) -> NDArray:
     """``v^T W v`` over the last axis; v (..., 3), W (3, 3)."""
     return np.einsum("...i,ij,...j->...", v, w, v)
@@ -69,7 +76,7 @@ def lyapunov_terms(
         if quat_d is None:
             raise ValueError("leader_follower mode needs quat_d for the Lyapunov function elf_lyapunov")
         qbar = so3.quat_mul(quat_d, so3.quat_inv(quat[..., 0, :]))
-        out["leader"] = 2.0 * gains.k_1 * _quad(qbar[..., :3], w["d"])
+        out["leader"] = 2.0 * _leader_gain(gains) * _quad(qbar[..., :3], w["d"])
     else:
         out["leader"] = np.zeros_like(out["edges"])
     out["V"] = out["edges"] + out["aux"] + out["leader"] + out["kinetic"]
@@ -284,7 +291,7 @@ def undesired_equilibrium(
             f"{vec[:, eig].round(4).tolist()} (mu = {mu[eig]:.4g})"
         )
     elif case == "leader":
-        if not lf:
+        if not lf or qd is None:  # qd is set exactly in leader-follower mode
             raise ValueError("case 'leader' needs mode='leader_follower'")
         mu, vec = eigenvectors(w["d"])
         s = _pi_rotation(vec[:, eig])
@@ -416,6 +423,8 @@ def paper_jacobian(config: SyncConfig, gains: Gains, eq: Equilibrium) -> NDArray
                 [rows_w[0], rows_w[1], z((3 * n, 3 * n))],
             ]
         )
+    if eq.quat_d is None:
+        raise ValueError(f"a leader-follower equilibrium needs quat_d, got None ({eq.case!r} equilibrium)")
     qbar = so3.quat_mul(eq.quat_d, so3.quat_inv(eq.quat[0]))
     fd = block(qbar, w["d"])
     a_sel = np.zeros((3, 3 * n))
@@ -426,6 +435,6 @@ def paper_jacobian(config: SyncConfig, gains: Gains, eq: Equilibrium) -> NDArray
             [z((3 * m_e, 3 * m_e)), z((3 * m_e, 3 * n)), z((3 * m_e, 3)), -0.5 * c.T],
             [z((3 * n, 3 * m_e)), -0.5 * dstar, z((3 * n, 3)), -0.5 * rbig],
             [z((3, 3 * m_e)), z((3, 3 * n)), z((3, 3)), -0.5 * a_sel @ rbig],
-            [rows_w[0], rows_w[1], gains.k_1 * jinv @ cd, z((3 * n, 3 * n))],
+            [rows_w[0], rows_w[1], _leader_gain(gains) * jinv @ cd, z((3 * n, 3 * n))],
         ]
     )
