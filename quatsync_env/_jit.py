@@ -25,6 +25,7 @@ import hashlib
 import os
 import warnings
 from pathlib import Path
+from typing import TypeGuard
 
 try:  # numba is a declared dependency, but the plain-Python execution must keep working without it
     from numba import __version__ as _numba_version
@@ -48,7 +49,7 @@ def _local_imports(path: Path) -> frozenset[Path]:
     return _parse_imports(path, st.st_mtime_ns, st.st_size)
 
 
-def _is_type_checking(node: ast.AST) -> bool:
+def _is_type_checking(node: ast.AST) -> TypeGuard[ast.If]:
     t = node.test if isinstance(node, ast.If) else None
     return (isinstance(t, ast.Name) and t.id == "TYPE_CHECKING") or (
         isinstance(t, ast.Attribute) and t.attr == "TYPE_CHECKING"

@@ -178,12 +178,12 @@ class SyncConfig:
     def __post_init__(self) -> None:
         set_ = object.__setattr__
         # scalars: checked, then stored as plain Python int / float / bool (numpy scalars are accepted)
-        for name, lo, hi in (
+        for name, lo_int, hi_int in (
             ("n_agents", 1, MAX_AGENTS),
             ("substeps", 1, dynamics.MAX_SUBSTEPS),
             ("graph_seed", 0, 2**63 - 1),
         ):
-            set_(self, name, _int_field(name, getattr(self, name), lo, hi))
+            set_(self, name, _int_field(name, getattr(self, name), lo_int, hi_int))
         if self.max_steps is not None:
             set_(self, "max_steps", _int_field("max_steps", self.max_steps, 1, MAX_STEPS, "a positive integer or None"))
         for name, choices in (("mode", MODES), ("init_attitude", INIT_ATTITUDES), ("graph", graph_mod.GRAPH_KINDS)):

@@ -161,8 +161,8 @@ class Graph:
         index = np.full((n_agents, d_max), -1, dtype=np.int64)
         index[recv, np.arange(len(recv)) - starts[recv]] = send
         mask = (index >= 0).astype(float)
-        for x in (arr, index, mask):
-            x.setflags(write=False)
+        for frozen in (arr, index, mask):
+            frozen.setflags(write=False)
         return cls(n_agents, arr, index, mask, bool(directed))
 
     @property

@@ -9,6 +9,7 @@ each (the table in the README).
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from typing import Any
 
 from .config import SyncConfig, apply_overrides
@@ -61,7 +62,7 @@ def noisy_biased_sensors(**overrides: Any) -> SyncConfig:
     return _hard({"measurement_noise_std": 0.01, "measurement_bias_std": 0.003}, overrides)
 
 
-HARD_SCENARIOS = {
+HARD_SCENARIOS: dict[str, Callable[..., SyncConfig]] = {
     "coarse_sampling": coarse_sampling,
     "delayed_links": delayed_links,
     "lossy_links": lossy_links,
