@@ -3,6 +3,7 @@ equilibria, the sampled-data margin; and the two scripts' command lines."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -40,6 +41,17 @@ def test_lyapunov_terms_are_sign_invariant_and_match_measurement_form():
     g = cfg.graph_obj
     meas = edge_terms(b, g.src, g.dst, np.array(gains.c_rho)).sum(axis=-1)
     np.testing.assert_allclose(t1["edges"], 0.5 * gains.k_q * meas, rtol=1e-10)
+
+
+def test_leader_follower_terms_name_a_missing_k_1_or_quat_d():
+    cfg = paper_leader_follower()
+    quat = so3.random_quat(np.random.default_rng(0), 10)
+    with pytest.raises(ValueError, match="k_1"):
+        th.lyapunov_terms(cfg, Gains.paper("leaderless"), quat, quat, np.zeros((10, 3)), so3.IDENTITY)
+    gains = Gains.paper("leader_follower")
+    eq = dataclasses.replace(th.undesired_equilibrium(cfg, gains, "desired"), quat_d=None)
+    with pytest.raises(ValueError, match="quat_d"):
+        th.paper_jacobian(cfg, gains, eq)
 
 
 @pytest.mark.parametrize("mode", ["leaderless", "leader_follower"])
