@@ -113,6 +113,30 @@ def test_loaded_policy_runs_in_the_pettingzoo_loop_like_a_baseline(tiny):
         LoadedPolicy(run, n_envs=2)(obs)
 
 
+def _subnormals_kept() -> bool:
+    tiny = np.finfo(np.float64).tiny
+    return bool(np.float64(tiny) / np.float64(2.0) != 0.0)
+
+
+def test_training_and_a_loaded_policy_leave_the_callers_subnormals_alone(tiny, tmp_path):
+    """Torch flushes subnormals while it learns and acts (fast near synchronisation), but the setting is the
+    thread's: numpy and the compiled physics of the caller's process must round as before afterwards."""
+    run, _ = tiny
+    assert _subnormals_kept()  # the module's PPO run (the fixture) left it alone
+    policy = LoadedPolicy(f"{run}::final")
+    assert _subnormals_kept()
+    env = quatsync_env.parallel_env(policy.config)
+    obs, _ = env.reset(seed=5)
+    policy(obs)
+    assert _subnormals_kept()
+    with common.subnormals_flushed():
+        assert not _subnormals_kept()
+        with common.subnormals_flushed():  # nested: the inner block does not switch it back on the way out
+            pass
+        assert not _subnormals_kept()
+    assert _subnormals_kept()
+
+
 def test_a_named_model_is_that_file_or_an_error_naming_it(tiny, tmp_path):
     run, _ = tiny
     assert LoadedPolicy(run).model_path.name == "best_model.zip"  # RUN alone: the best model

@@ -18,6 +18,7 @@ explicit ``--run-dir`` that already exists is an error.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime as _dt
 import json
@@ -26,8 +27,11 @@ import os
 import re
 import warnings
 import zipfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from quatsync_env.config import SyncConfig
 from quatsync_env.scenarios import SCENARIOS, make_scenario
@@ -377,25 +381,53 @@ def error_scaling_of(args: dict[str, Any]):
     )
 
 
-def set_torch_threads(n: int) -> None:
-    """``torch.set_num_threads(n)`` (n > 0) and flush subnormal floats to zero (:func:`flush_subnormals`)."""
+def set_torch_threads(n: int, flush: bool = True) -> None:
+    """``torch.set_num_threads(n)`` (n > 0); with ``flush``, subnormal floats are flushed to zero for the rest
+    of the process (:func:`flush_subnormals`: for a script that owns its process, e.g. ``train.rllib``)."""
     import torch
 
     if n > 0:
         torch.set_num_threads(n)
-    flush_subnormals()
+    if flush:
+        flush_subnormals()
 
 
 def flush_subnormals() -> None:
-    """Make torch flush subnormal floats to zero on the CPU.
+    """Make torch flush subnormal floats to zero on the CPU, for the rest of the process.
 
     Near synchronisation a policy's inputs and hidden activations can reach float32 subnormals (below
     1.2e-38), where the CPU's slow path makes a ``linear``/``tanh`` call cost milliseconds. Rounding
     them to zero changes no action measurably (1e-39 contributes nothing next to O(1) features).
+    The setting is the CPU thread's (MXCSR): numpy and the compiled physics flush too. Code that runs
+    inside someone else's process uses :func:`subnormals_flushed` instead.
     """
     import torch
 
     torch.set_flush_denormal(True)
+
+
+_TINY = np.float64(np.finfo(np.float64).tiny)
+
+
+def _flushing() -> bool:
+    """Whether this thread flushes subnormals now (the smallest normal float halved gives zero)."""
+    return bool(_TINY / np.float64(2.0) == 0.0)
+
+
+@contextlib.contextmanager
+def subnormals_flushed() -> Iterator[None]:
+    """Flush subnormals (:func:`flush_subnormals`) inside the block only: the thread's previous setting is
+    restored on the way out, so loading or running a policy does not change how the caller's numpy rounds."""
+    import torch
+
+    was = _flushing()
+    if not was:
+        torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        if not was:
+            torch.set_flush_denormal(False)
 
 
 def build_env(

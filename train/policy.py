@@ -29,12 +29,12 @@ from quatsync_env.core import ObsLayout, agent_name
 from .common import (
     SPEC_SEP,
     error_scaling_of,
-    flush_subnormals,
     model_files,
     model_spec,
     read_config_json,
     residual_base,
     set_torch_threads,
+    subnormals_flushed,
 )
 from .vec_env import VecErrorScaling, VecFrameDelta, residual_action, with_authority
 
@@ -111,8 +111,9 @@ class LoadedPolicy:
     result is scaled by the run's ``action_scale`` (:attr:`action_bound`). :attr:`last_features` is the
     policy's input of the last step.
 
-    ``torch_threads`` (default 1) is applied with :func:`train.common.set_torch_threads`, which also flushes
-    subnormals (None leaves torch's settings alone).
+    ``torch_threads`` (default 1) is applied with :func:`train.common.set_torch_threads` (None leaves torch's
+    thread count alone). Subnormals are flushed while the model loads and acts only
+    (:func:`train.common.subnormals_flushed`): the caller's numpy and physics round as before.
     """
 
     def __init__(
@@ -138,7 +139,7 @@ class LoadedPolicy:
         if torch_threads is not None:
             # one thread: a small MLP on a few hundred rows is fastest so, and on a loaded 2-core machine
             # torch's default (one thread per core) made each linear/tanh call 10-20x slower (spinning threads)
-            set_torch_threads(int(torch_threads))
+            set_torch_threads(int(torch_threads), flush=False)
         meta = read_config_json(self.run_dir)
         self.meta = meta
         self.algo = meta["algo"]
@@ -167,8 +168,8 @@ class LoadedPolicy:
                 self.residual, self.config, n_envs, args.get("scenario"), meta.get("residual_params")
             )
         cls = self._algo_class()
-        flush_subnormals()
-        self.model = cls.load(str(model_path), device=device)
+        with subnormals_flushed():
+            self.model = cls.load(str(model_path), device=device)
         self._build_stack(vn_path)
         self.last_features: NDArray | None = None
         self.reset()
@@ -283,10 +284,13 @@ class LoadedPolicy:
         else:
             x = self._stack.step_wait()[0]
         self.last_features = x
-        if self.recurrent:
-            act, self._lstm = self.model.predict(x, state=self._lstm, episode_start=self._starts, deterministic=True)
-        else:
-            act, _ = self.model.predict(x, deterministic=True)
+        with subnormals_flushed():  # fast near synchronisation; the caller's numpy rounds as before after
+            if self.recurrent:
+                act, self._lstm = self.model.predict(
+                    x, state=self._lstm, episode_start=self._starts, deterministic=True
+                )
+            else:
+                act, _ = self.model.predict(x, deterministic=True)
         self._starts[:] = False
         act = np.clip(act, -1.0, 1.0)
         self._stack.step_async(act)  # down the stack: the error scaling's action map, if any

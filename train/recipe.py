@@ -80,7 +80,7 @@ def prepare(args, algo: str, default_budget: int):
     eval_config = config.replace(**common.parse_overrides(args.eval_override)) if args.eval_override else config
     if args.run_dir is not None and Path(args.run_dir).exists():  # before building anything
         raise FileExistsError(f"run folder {args.run_dir!r} already exists; refusing to overwrite it")
-    common.set_torch_threads(args.torch_threads)
+    common.set_torch_threads(args.torch_threads, flush=False)  # subnormals: flushed while learning only
     run_stack = functools.partial(  # the run's wrapper stack, the same for training and evaluation
         common.build_env,
         frame_stack=args.frame_stack,
@@ -278,9 +278,10 @@ def learn(model, args, run_dir: Path, algo: str, remaining: int, cbs: list, rese
     if not bar and every > 0:
         cbs.append(progress_lines(every, int(args.total_timesteps), algo, cbs))
     try:
-        model.learn(
-            total_timesteps=remaining, callback=cbs, progress_bar=bar, reset_num_timesteps=reset, tb_log_name=algo
-        )
+        with common.subnormals_flushed():  # fast near synchronisation; the caller's setting comes back after
+            model.learn(
+                total_timesteps=remaining, callback=cbs, progress_bar=bar, reset_num_timesteps=reset, tb_log_name=algo
+            )
     except KeyboardInterrupt:
         path = save_checkpoint(model, run_dir)
         raise cli.Interrupted(
