@@ -22,6 +22,8 @@ single environment seeded ``seed + b``.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -40,19 +42,33 @@ def _record(b, measured, hist, h):
                 hist[b, h, j, l_, c] = measured[b, j, l_, c]
 
 
-@njit
-def channel(b, t, measured, hist, nbr_index, delay, lost, slot_mask, received, sent_time, age):
-    """The channel stage for copy ``b`` at step ``t`` (after the measurement of step ``t``).
+class Links(NamedTuple):
+    """The channel's arrays as the compiled stages read them (the same arrays as :class:`Channel`'s)."""
 
-    Args:
-        measured (B, N, m, 3): what every sensor reports at ``t``; hist (B, H, N, m, 3): the last ``H``
-            steps' reports (a ring, ``t`` at ``t % H``; ``H`` = largest delay + 1); nbr_index (N, D);
-            delay (B, N, D) int64: each link's delay at ``t`` [control periods]; lost (B, N, D) uint8:
-            1 if the message on a link is lost at ``t``; slot_mask (B, N, D): 0 for a link that is down.
-    Updates:
-        received (B, N, D, m, 3), sent_time (B, N, D) int64: the newest value each slot holds and the
-        step it was sent at; age (B, N, D) int64: ``t - sent_time``.
-    """
+    hist: NDArray
+    """(B, H, N, m, 3): the last ``H`` steps' reports (a ring, step ``t`` at ``t % H``; ``H`` = largest delay + 1)."""
+    delay: NDArray
+    """(B, N, D) int64: each link's delay at this step [control periods]."""
+    lost: NDArray
+    """(B, N, D) uint8: 1 if the message on a link is lost at this step."""
+    slot_mask: NDArray
+    """(B, N, D): 1.0 for a slot whose link is up now, 0 for a link that is down (or padding)."""
+    received: NDArray
+    """(B, N, D, m, 3): the newest value each slot holds."""
+    sent_time: NDArray
+    """(B, N, D) int64: the step the value each slot holds was sent at."""
+    age: NDArray
+    """(B, N, D) int64: ``t - sent_time``."""
+
+
+@njit
+def channel(b, t, p, work, links):
+    """The channel stage for copy ``b`` at step ``t`` (after the measurement of step ``t``): what
+    every sensor reports (``work.measured`` (B, N, m, 3)) into the history, then each slot of
+    ``p.nbr_index`` (N, D) takes the newest report that has arrived over its link (:class:`Links`,
+    updated: ``received``, ``sent_time``, ``age``)."""
+    measured, hist, nbr_index, delay, lost = work.measured, links.hist, p.nbr_index, links.delay, links.lost
+    slot_mask, received, sent_time, age = links.slot_mask, links.received, links.sent_time, links.age
     H = hist.shape[1]
     N, m = measured.shape[1], measured.shape[2]
     _record(b, measured, hist, t % H)
@@ -72,8 +88,10 @@ def channel(b, t, measured, hist, nbr_index, delay, lost, slot_mask, received, s
 
 
 @njit
-def channel_reset(b, measured, hist, nbr_index, received, sent_time, age):
+def channel_reset(b, p, work, links):
     """Start copy ``b``'s channel at step 0: every slot holds its neighbour's current report."""
+    measured, hist, nbr_index = work.measured, links.hist, p.nbr_index
+    received, sent_time, age = links.received, links.sent_time, links.age
     N, m = measured.shape[1], measured.shape[2]
     for h in range(hist.shape[1]):
         _record(b, measured, hist, h)
@@ -121,6 +139,8 @@ class Channel:
         self._current = np.zeros(B, dtype=np.int64)  # index of the active graph of each copy
         base = np.array(np.broadcast_to(g.neighbor_mask, (B, N, D)), dtype=np.float64)  # a writable copy
         self.slot_mask = base if self._masks is None else np.ascontiguousarray(self._masks[self._current])
+        self.links = Links(**{name: getattr(self, name) for name in Links._fields})
+        """The arrays above as the stages read them (updated in place, so built once)."""
 
     def schedule(self, steps: NDArray, rngs: list[np.random.Generator], idx: NDArray | None = None) -> None:
         """Set :attr:`slot_mask` for the copies ``idx`` (all by default) at their step counts ``steps``."""

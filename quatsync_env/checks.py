@@ -132,7 +132,8 @@ def check_action(
     if a.shape != shape:
         hint = " (transposed?)" if a.ndim == 2 and a.shape == shape[::-1] else ""
         raise ValueError(f"{name} must have shape {shape}, got {a.shape}{hint}")
-    if finite:
+    # a finite sum means every entry is finite (one reduction instead of two); else look closer
+    if finite and not math.isfinite(a.sum()):
         ok = np.isfinite(a)
         if not ok.all():
             row = tuple(int(i) for i in np.argwhere(~ok)[0][:-1])

@@ -1,7 +1,10 @@
 """The batched simulator: ``B`` environments x ``N`` agents, shared by every front end.
 
-State arrays: ``quat`` (B, N, 4) scalar-last, ``omega`` (B, N, 3) [rad/s], ``quat_d`` (B, 4) (the
-leader's reference; identity and unused in leaderless mode), ``steps`` (B,). Each environment copy
+The state is :class:`~quatsync_env.pipeline.State`, one array per field of
+:data:`~quatsync_env.pipeline.STATE_FIELDS` (:mod:`quatsync_env.state`): ``quat`` (B, N, 4) scalar-last,
+``omega`` (B, N, 3) [rad/s], ``quat_d`` (B, 4) (the leader's reference; identity and unused in
+leaderless mode), and whatever field a stage registers; allocation, reset, reset options and the
+global :meth:`Simulator.state` follow from those descriptions. ``steps`` (B,). Each environment copy
 owns its own ``np.random.Generator`` (seeded ``seed + b`` like SB3's ``VecEnv.seed``), so copy ``b``
 of a batch is bit-identical to a single environment seeded ``seed + b``.
 
@@ -25,25 +28,18 @@ from .checks import as_real_array, check_action, check_omega, check_quaternions
 from .config import SyncConfig
 from .layout import ObsLayout
 from .measurements import body_vectors
+from .pipeline import LEADER_METRICS, STATE_FIELDS, Frame, Inputs, Rewards, State, Static, Work
 from .plant import Plant
 from .rewards import precision_term
 
 __all__ = ["ObsLayout", "ResetNeededError", "Simulator", "agent_name", "check_seed"]
 
-RESET_OPTION_KEYS = ("quat", "omega", "quat_d")
+RESET_OPTION_KEYS = tuple(STATE_FIELDS)
+"""The reset options: one per state field (refused for a field the scenario does not have)."""
 TERMINATION_REASON = "max_rate"
 """``infos[...]["termination_reason"]`` of an episode ended because a body exceeded ``config.max_rate``."""
-BACKENDS = ("auto", "numba")
 MAX_OBS_ENTRIES = 2**29
 """Largest ``n_envs * n_agents * obs_dim``: each float64 observation array is then 4 GiB."""
-
-
-def _writable_c(a: NDArray) -> NDArray:
-    """``a`` itself if it is a writable C-contiguous float64 array, else such a copy (one kernel signature)."""
-    f = a.flags
-    if a.dtype == np.float64 and f.c_contiguous and f.writeable:
-        return a
-    return np.array(a, dtype=np.float64, order="C")
 
 
 class ResetNeededError(RuntimeError, ValueError):
@@ -73,12 +69,12 @@ class Simulator:
     Args:
         config: the scenario.
         n_envs: number B of independent environment copies.
-        backend: ``"auto"`` or ``"numba"``: the stages run compiled (numba is a dependency). The same
-            stage functions run as plain Python when numba is missing or ``NUMBA_DISABLE_JIT=1``
-            (:attr:`backend` is then ``"python"``).
+
+    The stages run compiled (numba is a dependency; :attr:`backend` ``"numba"``); the same stage
+    functions run as plain Python when numba is missing or ``NUMBA_DISABLE_JIT=1`` (``"python"``).
     """
 
-    def __init__(self, config: SyncConfig, n_envs: int = 1, backend: str = "auto") -> None:
+    def __init__(self, config: SyncConfig, n_envs: int = 1) -> None:
         if not isinstance(config, SyncConfig):
             raise TypeError(f"config must be a SyncConfig, got {type(config).__name__}")
         if isinstance(n_envs, (bool, np.bool_)) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
@@ -89,16 +85,8 @@ class Simulator:
                 f"n_envs = {n_envs} x {config.n_agents} agents x {ObsLayout.from_config(config).dim} observation "
                 f"entries = {size:.3g} exceeds {MAX_OBS_ENTRIES:.3g} ({8 * MAX_OBS_ENTRIES / 2**30:.0f} GiB per array)"
             )
-        if backend == "numpy":
-            raise ValueError(
-                "backend='numpy' no longer exists: the step has a single implementation (quatsync_env.pipeline); "
-                "set NUMBA_DISABLE_JIT=1 to run it as plain Python"
-            )
-        if backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-        if backend == "numba" and not _jit.AVAILABLE:
-            raise ValueError("backend='numba' needs the numba package, which is not importable")
         self.backend = "numba" if _jit.COMPILED else "python"
+        """How the stages run: ``"numba"`` (compiled) or ``"python"``."""
         self.config = config
         self.n_envs = int(n_envs)
         self.graph = config.graph_obj
@@ -107,23 +95,16 @@ class Simulator:
         self.obs_dim = self.layout.dim
         self.horizon = config.horizon
         B, N, m = self.n_envs, self.n_agents, config.n_vectors
-        self.inertia = np.ascontiguousarray(config.inertia)
-        self.inertia_inv = np.ascontiguousarray(np.linalg.inv(self.inertia))
-        # the tables the stages read (writable C-contiguous copies: one compiled signature)
-        self._edges = np.array(self.graph.edges, dtype=np.int64).reshape(-1, 2)
-        self._nbr = np.array(self.graph.neighbor_index, dtype=np.int64)
-        self._leader_flag = np.zeros(N)
-        if config.leader_follower:
-            self._leader_flag[0] = 1.0
-        self._ref = np.array(config.ref_vectors, dtype=np.float64)
-        self._weights = np.array(config.reward_vector_weights, dtype=np.float64)
-        self._rule = np.array(config.substep_rule, dtype=np.float64)
-        self._fp, self._fl = pipeline.parameters(config)
+        self._params = pipeline.parameters(config)
+        self._offsets = pipeline.offsets(config)
+        self.inertia = self._params.inertia
+        self.inertia_inv = self._params.inertia_inv
         self.channel = Channel(config, B)
         self.plant = Plant(config, B)
-        self.quat = np.tile(so3.IDENTITY, (B, N, 1))
-        self.omega = np.zeros((B, N, 3))
-        self.quat_d = np.tile(so3.IDENTITY, (B, 1))
+        self._active = {name: f.active(config) for name, f in STATE_FIELDS.items()}
+        self._state = State(**{name: f.at_rest(B, config) for name, f in STATE_FIELDS.items()})
+        # the fields the step writes into fresh arrays (an inactive one stays at rest, in place)
+        self._fresh = tuple(f.stepped and self._active[name] for name, f in STATE_FIELDS.items())
         self._quat_d0 = self.quat_d.copy()  # Q_d at the start of each copy's episode (moving reference)
         self.steps = np.zeros(B, dtype=np.int64)
         self.terminated = np.zeros(B, dtype=bool)
@@ -134,18 +115,51 @@ class Simulator:
         self.obs = np.zeros((B, N, self.obs_dim))
         self._rngs: list[np.random.Generator] | None = None
         self._has_reset = np.zeros(B, dtype=bool)
+        self._all_reset = False
         self._noisy = config.measurement_noise_std > 0.0
         self._biased = config.measurement_bias_std > 0.0
         self._noise = np.zeros((B, N, m, 3) if self._noisy else (1, 1, 1, 3))
         self.bias = np.zeros((B, N, m, 3) if self._biased else (1, 1, 1, 3))
         """(B, N, m, 3) this episode's sensor bias per agent and vector (a zero (1, 1, 1, 3) array without
         ``measurement_bias_std``)."""
-        self._exact = np.zeros((B, N, m, 3))
-        self._measured = np.zeros((B, N, m, 3)) if (self._noisy or self._biased) else self._exact
-        self._ref_b = np.zeros((B, 1, m, 3))
+        exact = np.zeros((B, N, m, 3))
+        measured = np.zeros((B, N, m, 3)) if (self._noisy or self._biased) else exact
+        work = Work(exact=exact, measured=measured, ref_b=np.zeros((B, 1, m, 3)))
+        self._action = np.zeros((B, N, 3))  # the action of the step being taken (validated, copied in)
+        inputs = Inputs(
+            action=self._action, steps=self.steps, coast=self.terminated, disturbance=self.plant.torque,
+            noise=self._noise, bias=self.bias,
+        )  # fmt: skip
+        # every array the step reads besides the state is updated in place, so this is built once
+        self._static = pipeline.plain(
+            Static(params=self._params, layout=self._offsets, inputs=inputs, links=self.channel.links, work=work)
+        )
+        self._info_rewards = [(k, i) for i, k in enumerate(Rewards._fields) if k != "reward"]
         # draws per step come from the copies' generators only when some stage needs them
         self._draws = self._noisy or config.disturbance_std > 0.0 or self.channel.active
         self._draws = self._draws or (config.switching_edges is not None and config.switch_mode == "random")
+
+    # ----------------------------------------------------------------------------------------
+    @property
+    def fields(self) -> State:
+        """The current state, one array per field of :data:`~quatsync_env.pipeline.STATE_FIELDS`
+        (the arrays themselves: writing into them changes the state)."""
+        return self._state
+
+    @property
+    def quat(self) -> NDArray:
+        """(B, N, 4) each body's attitude ``Q_i``, scalar last."""
+        return self._state.quat
+
+    @property
+    def omega(self) -> NDArray:
+        """(B, N, 3) each body's rate [rad/s]."""
+        return self._state.omega
+
+    @property
+    def quat_d(self) -> NDArray:
+        """(B, 4) the leader's reference ``Q_d`` (identity in leaderless mode)."""
+        return self._state.quat_d
 
     # ----------------------------------------------------------------------------------------
     # seeding and reset
@@ -176,8 +190,9 @@ class Simulator:
             seed: if given, reseed before drawing (all copies: ``seed + b``; with ``env_indices``
                 only those copies, ``seed + k`` for the k-th listed index).
             env_indices: copies to reset.
-            options: ``quat`` (N, 4), ``omega`` (N, 3), ``quat_d`` (4,) override this episode's
-                draw for every selected copy.
+            options: a value per state field (:data:`RESET_OPTION_KEYS`) overrides this episode's draw
+                for every selected copy: ``quat`` (N, 4), ``omega`` (N, 3) [rad/s], ``quat_d`` (4,) (in
+                leader-follower mode), and each registered field's (:mod:`quatsync_env.state`).
         Returns:
             the observations of all copies, shape (B, N, obs_dim).
         """
@@ -199,29 +214,9 @@ class Simulator:
         N = self.n_agents
         for b in idx:
             rng = rngs[b]
-            if cfg.init_quat is not None:
-                quat = np.array(cfg.init_quat)
-            elif cfg.init_attitude == "uniform":
-                quat = so3.random_quat(rng, N)
-            else:
-                common = so3.random_quat(rng)
-                offsets = so3.random_quat_within(rng, np.deg2rad(cfg.init_max_angle_deg), N)
-                quat = so3.quat_mul(offsets, common)
-            if cfg.init_omega is not None:
-                omega = np.array(cfg.init_omega)
-            else:
-                direction = rng.standard_normal((N, 3))
-                direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
-                omega = direction * (cfg.init_max_rate * rng.random((N, 1)) ** (1.0 / 3.0))
-            if not cfg.leader_follower:
-                quat_d = so3.IDENTITY
-            elif cfg.quat_d is not None:
-                quat_d = cfg.quat_d
-            else:
-                quat_d = so3.random_quat(rng)
-            self.quat[b] = opts.get("quat", quat)
-            self.omega[b] = opts.get("omega", omega)
-            self.quat_d[b] = opts.get("quat_d", quat_d)
+            for (name, f), arr in zip(STATE_FIELDS.items(), self._state, strict=True):
+                value = f.initial(cfg, rng)  # drawn even when an option overrides it (the same stream)
+                arr[b] = opts.get(name, value)
             if self._biased:
                 self.bias[b] = cfg.measurement_bias_std * rng.standard_normal((N, cfg.n_vectors, 3))
         self._quat_d0[idx] = self.quat_d[idx]
@@ -229,6 +224,7 @@ class Simulator:
         self.terminated[idx] = False
         self._any_terminated = bool(self.terminated.any())
         self._has_reset[idx] = True
+        self._all_reset = bool(self._has_reset.all())
         self.channel.schedule(self.steps, self.rngs, idx)
         self._observe(idx)
         return self.obs
@@ -247,15 +243,12 @@ class Simulator:
                 stacklevel=3,
             )
         out: dict[str, NDArray] = {}
-        N = self.n_agents
-        if options.get("quat") is not None:
-            out["quat"] = check_quaternions("options['quat']", options["quat"], (N, 4))
-        if options.get("omega") is not None:
-            out["omega"] = check_omega("options['omega']", options["omega"], N, self.config.max_rate)
-        if options.get("quat_d") is not None:
-            if not self.config.leader_follower:
-                raise ValueError("options['quat_d'] is only meaningful in mode='leader_follower'")
-            out["quat_d"] = check_quaternions("options['quat_d']", options["quat_d"], (4,))
+        for name, f in STATE_FIELDS.items():
+            if options.get(name) is None:
+                continue
+            if not self._active[name]:
+                raise ValueError(f"options[{name!r}] is only meaningful {f.needs}")
+            out[name] = f.check(f"options[{name!r}]", options[name], self.config)
         return out
 
     def set_state(
@@ -308,14 +301,13 @@ class Simulator:
         ``|omega_i|`` exceeds ``config.max_rate``; such a copy coasts torque-free (its actions are
         ignored, its state stays finite) until it is reset. The front ends end its episode.
         """
-        if not self._has_reset.all():
+        if not self._all_reset:
             missing = np.flatnonzero(~self._has_reset)
             raise ResetNeededError(f"step() called before reset() (environment copies {missing.tolist()})")
-        action = self.check_action(action)
+        np.copyto(self._action, self.check_action(action))
         if self._any_terminated:
-            action = action.copy()
-            action[self.terminated] = 0.0
-        out = self._step(action)
+            self._action[self.terminated] = 0.0
+        out = self._step()
         if self.config.w_precision > 0.0:
             self._add_precision(out[1], out[3])
         # eq:followersb has no bound on the rate: above max_rate the episode ends (docs/reliability.md)
@@ -341,54 +333,39 @@ class Simulator:
             for b in idx:
                 self._noise[b] = rngs[b].standard_normal(shape)
 
-    def _step(self, action: NDArray) -> tuple[NDArray, NDArray, NDArray, dict[str, NDArray]]:
-        """:meth:`step` after validation: the random inputs of the stages, then the pipeline.
+    def _step(self) -> tuple[NDArray, NDArray, NDArray, dict[str, NDArray]]:
+        """:meth:`step` after validation (the action in ``self._action``): the random inputs of the stages,
+        then the pipeline.
 
         Per copy the draws come in this order: disturbance, measurement noise, link jitter, losses,
         random switching (each only when configured)."""
-        cfg = self.config
-        B, N = self.n_envs, self.n_agents
+        B = self.n_envs
         rngs = self.rngs if self._draws else []
-        coasting = self.terminated if self._any_terminated else None  # torque-free: no disturbance either
-        disturbance = self.plant.draw(rngs, coasting) if self.plant.disturbed else self.plant.torque
+        if self.plant.disturbed:
+            self.plant.draw(rngs)  # into plant.torque, which the stages read
         self.steps += 1
+        before = self._state
+        after = State._make([np.empty_like(a) if fresh else a for a, fresh in zip(before, self._fresh, strict=True)])
         if self.plant.moving_reference:
-            self.quat_d = self.plant.reference(self._quat_d0, self.steps)
+            after = after._replace(quat_d=self.plant.reference(self._quat_d0, self.steps))
         self._draw_noise(range(B))
         ch = self.channel
         if ch.active:
             ch.draw(rngs)
         ch.schedule(self.steps, rngs)
-        quat, omega = np.empty_like(self.quat), np.empty_like(self.omega)
-        torque_ctrl, torque = np.empty((B, N, 3)), np.empty((B, N, 3))
-        obs = np.empty((B, N, self.obs_dim))
-        agent_out = np.empty((5, B, N))
-        copy_out = np.zeros((4, B))
-        clipped = np.empty((B, N), dtype=np.int64)
-        self._peak_rate = pipeline.step_kernel(
-            _writable_c(self.quat), _writable_c(self.omega), _writable_c(action), disturbance,
-            _writable_c(self.quat_d), self.steps, self._noise, self.bias,
-            self.inertia, self.inertia_inv, self._rule, self._ref, self._weights, self._nbr, self._edges,
-            self._leader_flag, self._fp, self._fl,
-            ch.hist, ch.delay, ch.lost, ch.slot_mask, ch.received, ch.sent_time, ch.age,
-            quat, omega, torque_ctrl, torque, self._exact, self._measured, self._ref_b, obs, agent_out, copy_out,
-            clipped,
-        )  # fmt: skip
-        self.quat, self.omega = quat, omega
-        self.obs = obs
+        rewards, metrics, out = pipeline.allocate(B, self.n_agents, self.obs_dim)
+        frame = Frame(before=before, after=after, rewards=rewards, metrics=metrics, out=out)
+        self._peak_rate = pipeline.step(self._static, frame)
+        self._state = after
+        self.obs = out.obs
         info: dict[str, NDArray] = {}
-        if cfg.leader_follower:
-            info["leader_angle_deg"] = copy_out[pipeline.C_LEADER_ANGLE]
-            info["max_angle_to_ref_deg"] = copy_out[pipeline.C_MAX_REF]
-        info["reward_attitude"] = agent_out[pipeline.A_ATT]
-        info["reward_leader"] = agent_out[pipeline.A_LEAD]
-        info["reward_kinetic"] = agent_out[pipeline.A_KIN]
-        info["reward_effort"] = agent_out[pipeline.A_EFF]
-        info["max_edge_angle_deg"] = copy_out[pipeline.C_MAX_EDGE]
-        info["max_omega"] = copy_out[pipeline.C_MAX_OMEGA]
-        info["clipped"] = clipped
+        if self.config.leader_follower:
+            info.update((k, getattr(metrics, k)) for k in LEADER_METRICS)
+        info.update((k, rewards[i]) for k, i in self._info_rewards)
+        info.update((k, v) for k, v in zip(metrics._fields, metrics, strict=True) if k not in LEADER_METRICS)
+        info["clipped"] = out.clipped
         truncated = self.steps >= self.horizon
-        return obs, agent_out[pipeline.A_REWARD], truncated, info
+        return out.obs, rewards.reward, truncated, info
 
     def check_env_indices(self, env_indices: Any) -> NDArray:
         """``env_indices`` as an int64 array of distinct copies in [0, B); None means all copies."""
@@ -428,16 +405,20 @@ class Simulator:
         """Fresh observations of the copies ``idx`` into :attr:`obs` (measure, reference, the channel's
         restart, observe; noise drawn from each copy's generator)."""
         self._draw_noise(idx)
-        ch = self.channel
-        pipeline.observe_kernel(
-            np.asarray(idx, dtype=np.int64), _writable_c(self.quat), _writable_c(self.omega),
-            _writable_c(self.quat_d), self._noise, self.bias, self._ref, self._nbr, self._leader_flag,
-            self._fp, self._fl, ch.hist, ch.slot_mask, ch.received, ch.sent_time, ch.age,
-            self._exact, self._measured, self._ref_b, self.obs,
-        )  # fmt: skip
+        pipeline.observe(np.asarray(idx, dtype=np.int64), self._static, self._state, self.obs)
 
     # ----------------------------------------------------------------------------------------
     def state(self) -> NDArray:
-        """True global state per copy: ``[quat (N*4), omega (N*3)]``, shape (B, 7N), float64."""
+        """True global state per copy: the fields of :data:`~quatsync_env.pipeline.STATE_FIELDS` in the
+        global state, flattened per copy in order: ``[quat (N*4), omega (N*3)]`` (and a registered field's
+        entries when its option is on), shape (B, state_dim), float64."""
         B = self.n_envs
-        return np.concatenate((self.quat.reshape(B, -1), self.omega.reshape(B, -1)), axis=-1)
+        return np.concatenate([a.reshape(B, -1) for a in self.global_fields()], axis=-1)
+
+    def global_fields(self) -> list[NDArray]:
+        """The arrays of the fields in the global state (active, ``in_global_state``), in order."""
+        return [
+            a
+            for (name, f), a in zip(STATE_FIELDS.items(), self._state, strict=True)
+            if f.in_global_state and self._active[name]
+        ]

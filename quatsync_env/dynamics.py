@@ -160,28 +160,32 @@ def rk4_body(q0, q1, q2, q3, w0, w1, w2, t0, t1, t2, J, Ji, h, n):
 
 
 @njit
-def transition(b, quat, omega, torque, inertia, inertia_inv, dt, substeps, rule, quat_out, omega_out):
-    """The transition stage for copy ``b``: every body over one control period ``dt`` [s] with its
+def transition(b, p, s, nxt, out):
+    """The transition stage for copy ``b``: every body over one control period ``p.dt`` [s] with its
     torque held (zero-order hold), adaptive substeps per body (:func:`substep_count`).
 
     Args:
-        quat (B, N, 4), omega (B, N, 3) [rad/s], torque (B, N, 3) [N m]: state and held torque;
-        inertia, inertia_inv (N, 3, 3); rule (4,): :func:`adaptive_rule`'s ``(k, dw, w_fixed^2, c)``.
+        p: :class:`~quatsync_env.pipeline.Params`: ``inertia``, ``inertia_inv`` (N, 3, 3), ``dt``, ``substeps``,
+            ``rule`` (4,) :func:`adaptive_rule`'s ``(k, dw, w_fixed^2, c)``;
+        s: the :class:`~quatsync_env.pipeline.State` before the step: ``quat`` (B, N, 4), ``omega`` (B, N, 3) [rad/s];
+        out: ``torque`` (B, N, 3) [N m], the torque each body feels over the period.
     Outputs:
-        quat_out (B, N, 4), omega_out (B, N, 3) for copy ``b``.
+        ``nxt.quat`` (B, N, 4), ``nxt.omega`` (B, N, 3) for copy ``b``.
     """
+    quat, omega, torque, rule, dt, substeps = s.quat, s.omega, out.torque, p.rule, p.dt, p.substeps
+    quat_out, omega_out, inertia, inertia_inv = nxt.quat, nxt.omega, p.inertia, p.inertia_inv
     h_fixed = dt / substeps
     for i in range(quat.shape[1]):
         t0, t1, t2 = torque[b, i, 0], torque[b, i, 1], torque[b, i, 2]
         w0, w1, w2 = omega[b, i, 0], omega[b, i, 1], omega[b, i, 2]
         n = substep_count(w0, w1, w2, t0, t1, t2, substeps, rule[0], rule[2], rule[3])
         h = h_fixed if n == substeps else dt / n
-        s = rk4_body(
+        y = rk4_body(
             quat[b, i, 0], quat[b, i, 1], quat[b, i, 2], quat[b, i, 3], w0, w1, w2, t0, t1, t2,
             inertia[i], inertia_inv[i], h, n,
         )  # fmt: skip
-        quat_out[b, i, 0], quat_out[b, i, 1], quat_out[b, i, 2], quat_out[b, i, 3] = s[0], s[1], s[2], s[3]
-        omega_out[b, i, 0], omega_out[b, i, 1], omega_out[b, i, 2] = s[4], s[5], s[6]
+        quat_out[b, i, 0], quat_out[b, i, 1], quat_out[b, i, 2], quat_out[b, i, 3] = y[0], y[1], y[2], y[3]
+        omega_out[b, i, 0], omega_out[b, i, 1], omega_out[b, i, 2] = y[4], y[5], y[6]
 
 
 # ------------------------------------------------------------------------------------------------

@@ -11,6 +11,8 @@ from numpy.typing import NDArray
 
 from .config import SyncConfig, apply_overrides
 from .core import Simulator
+from .pipeline import STATE_FIELDS
+from .state import StateField
 
 RENDER_MODES = ["human", "rgb_array"]
 STATE_DTYPES = ("float32", "float64")
@@ -23,21 +25,27 @@ def check_state_dtype(state_dtype: Any) -> np.dtype:
     return np.dtype(str(state_dtype))
 
 
+def _global_fields(config: SyncConfig) -> list[StateField]:
+    """The state fields in the global state of ``config``, in order."""
+    return [f for f in STATE_FIELDS.values() if f.in_global_state and f.active(config)]
+
+
 def state_space_for(config: SyncConfig, dtype: np.dtype) -> gymnasium.spaces.Box:
-    """Bounded global state Box ``(7N,)``: quaternion components in [-1, 1], rates in +-omega_obs_bound."""
+    """Bounded global state Box: each field of the global state (:data:`~quatsync_env.pipeline.STATE_FIELDS`)
+    flattened in order, within its bound: ``(7N,)`` by default, quaternion components in [-1, 1], rates in
+    +-omega_obs_bound."""
     n = config.n_agents
-    high = np.concatenate((np.ones(4 * n), np.full(3 * n, config.omega_obs_bound))).astype(dtype)
+    high = np.concatenate([np.full(n * f.width, f.bound(config)) for f in _global_fields(config)]).astype(dtype)
     return gymnasium.spaces.Box(-high, high, dtype=dtype)
 
 
 def global_state(sim: Simulator, dtype: np.dtype, b: int = 0) -> NDArray:
-    """Copy ``b``'s state ``[quat (N*4), omega (N*3)]`` as a fresh ``dtype`` array, clipped to
-    :func:`state_space_for` (rates to ``+-omega_obs_bound``; ``sim.state()`` is the unclipped float64 state)."""
-    n, bound = sim.n_agents, sim.config.omega_obs_bound
-    out = np.empty(7 * n, dtype=dtype)
-    out[: 4 * n] = np.clip(sim.quat[b].reshape(-1), -1.0, 1.0)  # a unit norm can round to 1 + eps
-    out[4 * n :] = np.clip(sim.omega[b].reshape(-1), -bound, bound)
-    return out
+    """Copy ``b``'s global state (``[quat (N*4), omega (N*3)]`` by default, as :meth:`Simulator.state`) as a
+    fresh ``dtype`` array, clipped to :func:`state_space_for` (rates to ``+-omega_obs_bound``; a unit norm can
+    round to 1 + eps); ``sim.state()`` is the unclipped float64 state."""
+    parts = [np.clip(a[b].reshape(-1), -f.bound(sim.config), f.bound(sim.config))
+             for f, a in zip(_global_fields(sim.config), sim.global_fields(), strict=True)]  # fmt: skip
+    return np.concatenate(parts).astype(dtype)
 
 
 class SimFrontEnd:

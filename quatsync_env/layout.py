@@ -18,7 +18,7 @@ with ``observe_link_age``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import gymnasium
 import numpy as np
@@ -28,6 +28,19 @@ from ._jit import njit
 
 if TYPE_CHECKING:
     from .config import SyncConfig
+
+
+class ObsOffsets(NamedTuple):
+    """The start of each part of the observation vector and its length ``dim`` (from :class:`ObsLayout`)."""
+
+    own: int
+    neighbors: int
+    mask: int
+    leader_flag: int
+    reference: int
+    omega: int
+    link_age: int
+    dim: int
 
 
 @dataclass(frozen=True)
@@ -84,6 +97,10 @@ class ObsLayout:
     def dim(self) -> int:
         return self.link_age.stop
 
+    def offsets(self) -> ObsOffsets:
+        """Where each part starts in the flat vector (and ``dim``), for the compiled :func:`observe`."""
+        return ObsOffsets(**{name: getattr(self, name).start for name in ObsOffsets._fields[:-1]}, dim=self.dim)
+
     def decode(self, obs: NDArray) -> dict[str, NDArray]:
         """Split flat observations (..., dim) into named parts.
 
@@ -121,32 +138,33 @@ class ObsLayout:
 
 
 @njit
-def observe(b, measured, received, nbr_index, slot_mask, leader_flag, ref_b, omega, bound, age, dt, flags, obs):
-    """The observation stage for copy ``b``: writes ``obs[b]`` (N, dim) in the :class:`ObsLayout` order.
+def observe(b, p, lay, work, links, omega, obs):
+    """The observation stage for copy ``b``: writes ``obs[b]`` (N, dim) at the offsets ``lay``
+    (:meth:`ObsLayout.offsets`).
 
     Args:
-        measured (B, N, m, 3): the sensors' vectors; received (B, N, D, m, 3): what each slot holds when
-            the channel is active (``flags[0]``), else unused (neighbour slots then read ``measured``);
-        nbr_index (N, D) int64 (-1 padded); slot_mask (B, N, D): 1 for a slot whose link is up now;
-        leader_flag (N,); ref_b (B, 1, m, 3): the leader's ``b_d``; omega (B, N, 3), clipped to ``bound``;
-        age (B, N, D) int64 control periods since each slot's value was sent, times ``dt`` in the obs.
-        flags: (channel active, leader-follower, include omega, include age).
+        p: :class:`~quatsync_env.pipeline.Params` (``nbr_index`` (N, D) int64 -1 padded, ``leader_flag`` (N,),
+            ``omega_bound`` [rad/s], ``dt`` [s], ``channel_active``, ``leader_follower``);
+        work: ``measured`` (B, N, m, 3) the sensors' vectors, ``ref_b`` (B, 1, m, 3) the leader's ``b_d``;
+        links: :class:`~quatsync_env.channel.Links`: ``received`` (B, N, D, m, 3) what each slot holds when
+            the channel is active (else neighbour slots read ``measured``), ``slot_mask`` (B, N, D) 1 for a slot
+            whose link is up now, ``age`` (B, N, D) int64 control periods since each slot's value was sent
+            (times ``dt`` in the obs); omega (B, N, 3) [rad/s], clipped to ``omega_bound``.
     """
+    measured, received, slot_mask, age = work.measured, links.received, links.slot_mask, links.age
+    nbr_index = p.nbr_index
     N, m, D = measured.shape[1], measured.shape[2], nbr_index.shape[1]
     m3 = 3 * m
-    off_mask = m3 + D * m3
-    off_flag = off_mask + D
-    off_ref = off_flag + 1
-    off_om = off_ref + m3
-    off_age = off_om + (3 if flags[2] else 0)
+    with_omega = lay.link_age > lay.omega
+    with_age = lay.dim > lay.link_age
     for i in range(N):
         for l_ in range(m):
             for c in range(3):
-                obs[b, i, 3 * l_ + c] = measured[b, i, l_, c]
+                obs[b, i, lay.own + 3 * l_ + c] = measured[b, i, l_, c]
         for k in range(D):
-            base = m3 + k * m3
+            base = lay.neighbors + k * m3
             mk = slot_mask[b, i, k]
-            if flags[0]:
+            if p.channel_active:
                 for l_ in range(m):
                     for c in range(3):
                         obs[b, i, base + 3 * l_ + c] = received[b, i, k, l_, c] * mk
@@ -155,12 +173,13 @@ def observe(b, measured, received, nbr_index, slot_mask, leader_flag, ref_b, ome
                 for l_ in range(m):
                     for c in range(3):
                         obs[b, i, base + 3 * l_ + c] = measured[b, j, l_, c] * mk
-            obs[b, i, off_mask + k] = mk
-            if flags[3]:
-                obs[b, i, off_age + k] = age[b, i, k] * dt if nbr_index[i, k] >= 0 else 0.0
-        obs[b, i, off_flag] = leader_flag[i]
+            obs[b, i, lay.mask + k] = mk
+            if with_age:
+                obs[b, i, lay.link_age + k] = age[b, i, k] * p.dt if nbr_index[i, k] >= 0 else 0.0
+        obs[b, i, lay.leader_flag] = p.leader_flag[i]
         for r in range(m3):
-            obs[b, i, off_ref + r] = ref_b[b, 0, r // 3, r % 3] if (flags[1] and i == 0) else 0.0
-        if flags[2]:
+            obs[b, i, lay.reference + r] = work.ref_b[b, 0, r // 3, r % 3] if (p.leader_follower and i == 0) else 0.0
+        if with_omega:
+            bound = p.omega_bound
             for c in range(3):
-                obs[b, i, off_om + c] = min(max(omega[b, i, c], -bound), bound)
+                obs[b, i, lay.omega + c] = min(max(omega[b, i, c], -bound), bound)

@@ -39,17 +39,20 @@ def add_noise(b: NDArray, std: float, rng: np.random.Generator) -> NDArray:
 
 
 @njit
-def measure(b, quat, ref_vectors, noise_std, noise, bias, exact, measured):
+def measure(b, p, quat, inp, work):
     """The measurement stage for copy ``b``: ``vector`` for every agent and reference vector.
 
     Args:
-        quat (B, N, 4); ref_vectors (m, 3) the ``a_l``; noise_std: 0 for exact sensors, else the std of
-        the standard normal draws ``noise`` (B, N, m, 3); bias (B, N, m, 3) this episode's sensor bias
-        (a (1, 1, 1, 3) zero array when there is none).
+        p: :class:`~quatsync_env.pipeline.Params`: ``ref_vectors`` (m, 3) the ``a_l``, ``noise_std`` (0 for exact
+            sensors); quat (B, N, 4); inp: :class:`~quatsync_env.pipeline.Inputs`: ``noise`` (B, N, m, 3) standard
+            normal draws, ``bias`` (B, N, m, 3) this episode's sensor bias (a (1, 1, 1, 3) zero array when there
+            is none).
     Outputs:
-        exact (B, N, m, 3): ``R_i^T a_l``; measured (B, N, m, 3): what agent i's sensor reports (the
-        same array as ``exact`` when sensors are exact and unbiased).
+        ``work.exact`` (B, N, m, 3): ``R_i^T a_l``; ``work.measured`` (B, N, m, 3): what agent i's sensor reports
+        (the same array as ``exact`` when sensors are exact and unbiased).
     """
+    ref_vectors, noise_std, noise, bias = p.ref_vectors, p.noise_std, inp.noise, inp.bias
+    exact, measured = work.exact, work.measured
     with_bias = bias.shape[0] > 1 or bias.shape[1] > 1 or bias.shape[2] > 1
     perturbed = noise_std > 0.0 or with_bias
     for i in range(quat.shape[1]):
@@ -70,8 +73,10 @@ def measure(b, quat, ref_vectors, noise_std, noise, bias, exact, measured):
 
 
 @njit
-def reference_stage(b, quat_d, ref_vectors, ref_b):
-    """The leader's reference vectors for copy ``b``, ``l2``: ``ref_b[b, 0, l] = R(Q_d)^T a_l``."""
+def reference_stage(b, p, quat_d, work):
+    """The leader's reference vectors for copy ``b``, ``l2``: ``work.ref_b[b, 0, l] = R(Q_d)^T a_l``
+    (``quat_d`` (B, 4), ``p.ref_vectors`` (m, 3))."""
+    ref_vectors, ref_b = p.ref_vectors, work.ref_b
     q0, q1, q2, q3 = quat_d[b, 0], quat_d[b, 1], quat_d[b, 2], quat_d[b, 3]
     for l_ in range(ref_vectors.shape[0]):
         y = rotate_inv_scalar(q0, q1, q2, q3, ref_vectors[l_, 0], ref_vectors[l_, 1], ref_vectors[l_, 2])

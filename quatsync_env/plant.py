@@ -31,12 +31,12 @@ class Plant:
         self.torque = np.zeros((n_envs, config.n_agents, 3))
         """(B, N, 3) [N m] this control period's disturbance torque (zeros when undisturbed)."""
 
-    def draw(self, rngs: list[np.random.Generator], coasting: NDArray | None = None) -> NDArray:
+    def draw(self, rngs: list[np.random.Generator]) -> NDArray:
         """This control period's disturbance torque (B, N, 3) [N m]: the constant part plus the draws.
 
-        ``coasting`` (B,) bool, optional: copies that coast torque-free (terminated, see
-        :attr:`~quatsync_env.core.Simulator.terminated`) get no disturbance either; their draws are
-        still made, so each copy's generator advances the same way whatever happens to the others."""
+        Every copy draws, also one that coasts torque-free (terminated, see
+        :attr:`~quatsync_env.core.Simulator.terminated`; the disturbance stage leaves its torque out), so
+        each copy's generator advances the same way whatever happens to the others."""
         cfg = self.config
         if cfg.disturbance_std > 0.0:
             N = cfg.n_agents
@@ -45,8 +45,6 @@ class Plant:
                 self.torque[b] = cfg.disturbance_torque + cfg.disturbance_std * z
         else:
             self.torque[:] = cfg.disturbance_torque
-        if coasting is not None:
-            self.torque[coasting] = 0.0
         return self.torque
 
     def reference(self, quat_d0: NDArray, steps: NDArray) -> NDArray:

@@ -96,18 +96,20 @@ def _weighted_sq_diff(x, b, i, y, b2, j, weights):
 
 
 @njit
-def reward_stage(
-    b, exact, ref_b, omega, torque_ctrl, inertia, nbr_index, weights, k, share, shared, leader_follower, out
-):
-    """The reward stage for copy ``b`` (module docstring): ``out[0..4, b, :]`` = reward and its
-    attitude, leader, kinetic and effort terms (B, N each).
+def reward_stage(b, p, work, omega, command, rew):
+    """The reward stage for copy ``b`` (module docstring): the reward and its attitude, leader, kinetic
+    and effort terms, each (B, N), into :class:`~quatsync_env.pipeline.Rewards` ``rew``.
 
     Args:
-        exact (B, N, m, 3): exact measurements (``vector``); ref_b (B, 1, m, 3): the leader's ``b_d`` (``l2``);
-        omega (B, N, 3) after the step; torque_ctrl (B, N, 3): the commanded torque (disturbances excluded);
-        nbr_index (N, D) int64 (-1 padded); weights (m,) the ``c_l``; k (4,): ``-dt`` times the weights
-        ``w_attitude, w_leader, w_kinetic, w_effort``; share: :func:`link_share` of the graph.
+        p: :class:`~quatsync_env.pipeline.Params`: ``nbr_index`` (N, D) int64 (-1 padded), ``weights`` (m,) the
+            ``c_l``, ``k_attitude`` ... ``k_effort``: ``-dt`` times the weights ``w_attitude, w_leader, w_kinetic,
+            w_effort``, ``link_share`` (:func:`link_share` of the graph), ``inertia``, ``shared_reward``;
+        work: ``exact`` (B, N, m, 3) exact measurements (``vector``), ``ref_b`` (B, 1, m, 3) the leader's ``b_d``
+            (``l2``); omega (B, N, 3) after the step; command (B, N, 3): the commanded torque [N m] (the
+            actuator's lag and the disturbances excluded).
     """
+    exact, ref_b, nbr_index, weights = work.exact, work.ref_b, p.nbr_index, p.weights
+    share, inertia = p.link_share, p.inertia
     N = exact.shape[1]
     total = 0.0
     for i in range(N):
@@ -118,20 +120,21 @@ def reward_stage(
             if j >= 0:
                 att += share * _weighted_sq_diff(exact, b, i, exact, b, j, weights)
         lead = 0.0
-        if leader_follower and i == 0:
+        if p.leader_follower and i == 0:
             lead = _weighted_sq_diff(exact, b, 0, ref_b, b, 0, weights)
-        t0, t1, t2 = torque_ctrl[b, i, 0], torque_ctrl[b, i, 1], torque_ctrl[b, i, 2]
-        ra, rl = k[0] * att, k[1] * lead
-        rk = k[2] * kinetic_body(omega[b, i, 0], omega[b, i, 1], omega[b, i, 2], inertia[i])
-        re = k[3] * (t0 * t0 + t1 * t1 + t2 * t2)
-        out[1, b, i], out[2, b, i], out[3, b, i], out[4, b, i] = ra, rl, rk, re
+        t0, t1, t2 = command[b, i, 0], command[b, i, 1], command[b, i, 2]
+        ra, rl = p.k_attitude * att, p.k_leader * lead
+        rk = p.k_kinetic * kinetic_body(omega[b, i, 0], omega[b, i, 1], omega[b, i, 2], inertia[i])
+        re = p.k_effort * (t0 * t0 + t1 * t1 + t2 * t2)
+        rew.reward_attitude[b, i], rew.reward_leader[b, i], rew.reward_kinetic[b, i] = ra, rl, rk
+        rew.reward_effort[b, i] = re
         r = ra + rl + rk + re
-        out[0, b, i] = r
+        rew.reward[b, i] = r
         total += r
-    if shared:
+    if p.shared_reward:
         mean = total / N
         for i in range(N):
-            out[0, b, i] = mean
+            rew.reward[b, i] = mean
 
 
 @njit(inline="always")
@@ -148,10 +151,11 @@ def _keep_larger_angle(y_best, x_best, y, x, first):
 
 
 @njit
-def metrics_stage(b, quat, omega, edges, quat_d, leader_follower, out):
-    """The metrics stage for copy ``b``: ``out[:, b]`` = max edge angle [deg] (0 without edges), max
-    ``|omega_i|`` [rad/s] (NaN once any is NaN), and in leader-follower mode the leader's angle to
-    ``Q_d`` and the largest angle to ``Q_d`` [deg]. Returns the max rate."""
+def metrics_stage(b, p, quat, omega, quat_d, met):
+    """The metrics stage for copy ``b`` into :class:`~quatsync_env.pipeline.Metrics` ``met``: the max edge
+    angle [deg] over ``p.edges`` (0 without edges), max ``|omega_i|`` [rad/s] (NaN once any is NaN), and in
+    leader-follower mode the leader's angle to ``Q_d`` and the largest angle to ``Q_d`` [deg]. Returns the max rate."""
+    edges = p.edges
     deg = 180.0 / math.pi
     y_best, x_best = 0.0, 1.0
     for e in range(edges.shape[0]):
@@ -161,7 +165,7 @@ def metrics_stage(b, quat, omega, edges, quat_d, leader_follower, out):
             quat[b, v, 0], quat[b, v, 1], quat[b, v, 2], quat[b, v, 3],
         )  # fmt: skip
         y_best, x_best = _keep_larger_angle(y_best, x_best, y, x, e == 0)
-    out[0, b] = 2.0 * math.atan2(y_best, x_best) * deg if edges.shape[0] > 0 else 0.0
+    met.max_edge_angle_deg[b] = 2.0 * math.atan2(y_best, x_best) * deg if edges.shape[0] > 0 else 0.0
     max_w = 0.0
     for i in range(quat.shape[1]):
         nw = math.sqrt(
@@ -171,14 +175,14 @@ def metrics_stage(b, quat, omega, edges, quat_d, leader_follower, out):
             max_w = nw
         elif max_w == max_w and nw > max_w:
             max_w = nw
-    out[1, b] = max_w
-    if leader_follower:
+    met.max_omega[b] = max_w
+    if p.leader_follower:
         p0, p1, p2, p3 = quat_d[b, 0], quat_d[b, 1], quat_d[b, 2], quat_d[b, 3]
         y_best, x_best = 0.0, 1.0
         for i in range(quat.shape[1]):
             y, x = relative_parts(p0, p1, p2, p3, quat[b, i, 0], quat[b, i, 1], quat[b, i, 2], quat[b, i, 3])
             if i == 0:
-                out[2, b] = 2.0 * math.atan2(y, x) * deg
+                met.leader_angle_deg[b] = 2.0 * math.atan2(y, x) * deg
             y_best, x_best = _keep_larger_angle(y_best, x_best, y, x, i == 0)
-        out[3, b] = 2.0 * math.atan2(y_best, x_best) * deg
+        met.max_angle_to_ref_deg[b] = 2.0 * math.atan2(y_best, x_best) * deg
     return max_w

@@ -44,13 +44,8 @@ from .gym_env import QuatSyncEnv
 AUTORESET_MODES = tuple(m.value for m in AutoresetMode)
 
 
-# rows of the pipeline's (K, B, N) per-agent output (``reward`` is a view of its A_REWARD row)
-_KERNEL_TERMS = {
-    "reward_attitude": pipeline.A_ATT,
-    "reward_leader": pipeline.A_LEAD,
-    "reward_kinetic": pipeline.A_KIN,
-    "reward_effort": pipeline.A_EFF,
-}
+# rows of the step's (K, B, N) per-agent output (``reward`` is a view of its first row)
+_KERNEL_TERMS = {k: row for row, k in enumerate(pipeline.Rewards._fields) if k != "reward"}
 
 
 class InfoBatcher:
@@ -306,7 +301,8 @@ class QuatSyncVectorEnv(VectorEnv):
         return obs.reshape(obs.shape[0], -1).astype(np.float32)
 
     def state(self) -> NDArray:
-        """The global state of every copy, (num_envs, 7N), as ``QuatSyncEnv.state`` row by row."""
+        """The global state of every copy, (num_envs, state_dim) ((num_envs, 7N) by default), as
+        ``QuatSyncEnv.state`` row by row."""
         return np.stack([global_state(self.sim, self._state_dtype, b) for b in range(self.num_envs)])
 
     def render(self) -> tuple[NDArray, ...] | None:

@@ -70,16 +70,6 @@ def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
 
 
-# Simulator.step has one implementation (quatsync_env.pipeline); tests/test_pipeline.py checks it
-# against an independent numpy oracle and as plain Python (NUMBA_DISABLE_JIT=1).
-BACKENDS = ["auto"]
-
-
-@pytest.fixture(params=BACKENDS)
-def backend(request) -> str:
-    return request.param
-
-
 @pytest.fixture(params=sorted(ENV_CASES), ids=sorted(ENV_CASES))
 def env_case(request) -> tuple[str, dict]:
     return request.param, dict(ENV_CASES[request.param])

@@ -20,13 +20,12 @@ def test_least_squares_rate_is_exact_for_exact_derivatives(rng):
     np.testing.assert_allclose(omega_from_vector_rates(b, d), w, rtol=1e-10, atol=1e-12)
 
 
-@pytest.mark.parametrize("backend", ["auto"])
-def test_estimate_from_the_frame_difference_is_first_order_in_dt(backend, rng):
+def test_estimate_from_the_frame_difference_is_first_order_in_dt(rng):
     """The controller's omega_hat after one period equals the true rate to O(dt): the error halves with dt."""
     errs = []
     for dt in (0.004, 0.002, 0.001):
         cfg = SyncConfig(n_agents=3, graph="path", dt=dt, init_max_rate=2.0)
-        sim = Simulator(cfg, 4, backend=backend)
+        sim = Simulator(cfg, 4)
         obs = sim.reset(seed=11)
         ctrl = DifferentiatedRateController(cfg, n_envs=4)
         ctrl.act_batch(obs)  # the first period has no previous measurement: omega_hat = 0

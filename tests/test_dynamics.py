@@ -207,9 +207,9 @@ def test_unit_norm_after_1e5_steps():
 # the Simulator's stepping
 
 
-def test_simulator_applies_max_torque_times_clipped_action(rng, backend):
+def test_simulator_applies_max_torque_times_clipped_action(rng):
     cfg = SyncConfig(n_agents=3, edges=((0, 1), (1, 2)), max_torque=0.3, substeps=2)
-    sim = Simulator(cfg, backend=backend)
+    sim = Simulator(cfg)
     sim.reset(seed=0)
     q0, w0 = sim.quat.copy(), sim.omega.copy()
     action = np.array([[[0.5, -0.2, 1.0], [2.0, -3.0, 0.1], [0.0, 0.0, -1.0]]])
@@ -224,12 +224,12 @@ def test_simulator_applies_max_torque_times_clipped_action(rng, backend):
 
 @pytest.mark.parametrize("noise", [0.0, 0.05], ids=["exact", "noisy"])
 @pytest.mark.parametrize("mode", ["leaderless", "leader_follower"])
-def test_batched_step_equals_single_environments(noise, mode, backend):
+def test_batched_step_equals_single_environments(noise, mode):
     """Simulator(n_envs=B) seeded s is bit-identical to B Simulators seeded s + b, step after step."""
     cfg = SyncConfig(mode=mode, measurement_noise_std=noise, include_angular_velocity=True, max_steps=15)
     n_envs, seed = 4, 21
-    batched = Simulator(cfg, n_envs=n_envs, backend=backend)
-    singles = [Simulator(cfg, backend=backend) for _ in range(n_envs)]
+    batched = Simulator(cfg, n_envs=n_envs)
+    singles = [Simulator(cfg) for _ in range(n_envs)]
     obs_b = batched.reset(seed=seed)
     for b, s in enumerate(singles):
         np.testing.assert_array_equal(obs_b[b], s.reset(seed=seed + b)[0])

@@ -33,7 +33,7 @@ from quatsync_env.core import Simulator
 sim = Simulator(SyncConfig(n_agents=3, graph="path"), n_envs=1)
 sim.reset(seed=0)
 _, _, _, info = sim.step(np.full((1, 3, 3), 0.5))
-stats = pipeline.step_kernel.stats
+stats = pipeline._step.stats
 print(json.dumps({
     "file": quatsync_env.__file__,
     "kinetic": float(info["reward_kinetic"].sum()),
@@ -87,7 +87,7 @@ def test_every_compiled_function_carries_the_source_closure_stamp() -> None:
     files = {p.name for p in _jit.source_closure(pipeline.__file__)}
     assert {"pipeline.py", "dynamics.py", "channel.py", "rewards.py", "measurements.py", "layout.py", "so3.py"} <= files
     assert "config.py" not in files  # layout imports it only under TYPE_CHECKING
-    kernels = (pipeline.step_kernel, pipeline.observe_kernel, dynamics.transition, channel.channel)
+    kernels = (pipeline._step, pipeline._observe, dynamics.transition, channel.channel)
     for f in (*kernels, rewards.reward_stage):
         stamp = f._cache._impl.locator.get_source_stamp()
         assert stamp[-1] == _jit.source_hash(f.py_func.__code__.co_filename)

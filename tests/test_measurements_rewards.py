@@ -35,13 +35,13 @@ def test_add_noise_unit_and_seeded(rng):
     assert 0.05 < np.linalg.norm(n1 - b, axis=-1).mean() < 0.3
 
 
-def _sim(n_envs=1, backend="auto", **overrides):
+def _sim(n_envs=1, **overrides):
     cfg = qs.apply_overrides(None, overrides)
-    return Simulator(cfg, n_envs=n_envs, backend=backend)
+    return Simulator(cfg, n_envs=n_envs)
 
 
-def test_observation_is_exact_by_default(backend):
-    sim = _sim(n_agents=5, graph="star", backend=backend)
+def test_observation_is_exact_by_default():
+    sim = _sim(n_agents=5, graph="star")
     obs = sim.reset(seed=4)
     exact = sim.measurements()
     np.testing.assert_array_equal(sim.layout.decode(obs)["own"], exact)
@@ -49,9 +49,9 @@ def test_observation_is_exact_by_default(backend):
     np.testing.assert_array_equal(sim.layout.decode(obs)["own"], sim.measurements())
 
 
-def test_measurement_noise_is_seeded_unit_and_from_the_env_generator(backend):
+def test_measurement_noise_is_seeded_unit_and_from_the_env_generator():
     std = 0.05
-    a, b, c = (_sim(n_agents=4, graph="path", measurement_noise_std=std, backend=backend) for _ in range(3))
+    a, b, c = (_sim(n_agents=4, graph="path", measurement_noise_std=std) for _ in range(3))
     global_state = np.random.get_state()[1].copy()  # noqa: NPY002 - checking it stays untouched
     oa, ob, oc = a.reset(seed=1), b.reset(seed=1), c.reset(seed=2)
     np.testing.assert_array_equal(oa, ob)
@@ -73,9 +73,9 @@ def test_measurement_noise_is_seeded_unit_and_from_the_env_generator(backend):
     np.testing.assert_array_equal(parts["neighbors"][0, 1, 0], parts["own"][0, nbr[1, 0]])
 
 
-def test_noisy_reward_equals_exact_reward(backend):
-    noisy = _sim(n_agents=4, graph="path", measurement_noise_std=0.2, backend=backend)
-    exact = _sim(n_agents=4, graph="path", backend=backend)
+def test_noisy_reward_equals_exact_reward():
+    noisy = _sim(n_agents=4, graph="path", measurement_noise_std=0.2)
+    exact = _sim(n_agents=4, graph="path")
     noisy.reset(seed=5)
     exact.reset(seed=5)
     exact.set_state(quat=noisy.quat.copy(), omega=noisy.omega.copy())
@@ -110,12 +110,12 @@ def _expected_terms(cfg, quat, omega, quat_d, torque):
 
 @pytest.mark.parametrize("mode", ["leaderless", "leader_follower"])
 @pytest.mark.parametrize("shared", [False, True])
-def test_reward_terms_match_the_lyapunov_terms_and_sum_to_the_reward(mode, shared, backend):
+def test_reward_terms_match_the_lyapunov_terms_and_sum_to_the_reward(mode, shared):
     weights = dict(w_attitude=1.3, w_leader=0.7, w_kinetic=2.0, w_effort=0.05)
     cfg = SyncConfig(
         n_agents=6, graph="random_tree", graph_seed=2, mode=mode, max_torque=0.5, shared_reward=shared, **weights
     )
-    sim = Simulator(cfg, backend=backend)
+    sim = Simulator(cfg)
     sim.reset(seed=8)
     rng = np.random.default_rng(1)
     for _ in range(3):
@@ -141,14 +141,14 @@ def test_reward_terms_match_the_lyapunov_terms_and_sum_to_the_reward(mode, share
     assert np.all(reward < 0)
 
 
-def test_directed_links_count_once_in_the_team_cost_as_undirected_ones(backend):
+def test_directed_links_count_once_in_the_team_cost_as_undirected_ones():
     """Directed: the edge's receiver pays its whole term e_k, so the team's attitude cost is
     w_attitude sum_k e_k as on the same undirected edges (not half of it)."""
     edges = ((0, 1), (0, 2), (1, 3), (1, 4), (2, 5))
     out = {}
     for directed in (False, True):
         cfg = SyncConfig(n_agents=6, edges=edges, directed=directed, w_attitude=1.3)
-        sim = Simulator(cfg, backend=backend)
+        sim = Simulator(cfg)
         sim.reset(seed=3)
         _, _, _, info = sim.step(np.zeros((1, 6, 3)))
         att, _, _, _ = _expected_terms(cfg, sim.quat[0], sim.omega[0], sim.quat_d[0], np.zeros((6, 3)))
@@ -158,9 +158,9 @@ def test_directed_links_count_once_in_the_team_cost_as_undirected_ones(backend):
     np.testing.assert_allclose(out[True].sum(), out[False].sum(), rtol=1e-12)
 
 
-def test_perfect_synchronisation_at_rest_scores_zero(rng, backend):
+def test_perfect_synchronisation_at_rest_scores_zero(rng):
     for mode in ("leaderless", "leader_follower"):
-        sim = _sim(n_agents=10, mode=mode, backend=backend)
+        sim = _sim(n_agents=10, mode=mode)
         common = so3.random_quat(rng)
         signs = np.where(rng.random(10) < 0.5, -1.0, 1.0)[:, None]  # Q and -Q are the same attitude
         sim.reset(seed=0, options={"quat": signs * common, "omega": np.zeros((10, 3))})
@@ -173,9 +173,9 @@ def test_perfect_synchronisation_at_rest_scores_zero(rng, backend):
             np.testing.assert_allclose(info["leader_angle_deg"], 0.0, atol=1e-6)
 
 
-def test_metrics_agree_with_scipy_relative_rotations(backend):
+def test_metrics_agree_with_scipy_relative_rotations():
     cfg = SyncConfig(mode="leader_follower", init_max_rate=1.0)
-    sim = Simulator(cfg, n_envs=3, backend=backend)
+    sim = Simulator(cfg, n_envs=3)
     sim.reset(seed=11)
     _, _, _, info = sim.step(np.random.default_rng(2).uniform(-1, 1, (3, 10, 3)))
     for b in range(3):
@@ -187,14 +187,14 @@ def test_metrics_agree_with_scipy_relative_rotations(backend):
         np.testing.assert_allclose(info["leader_angle_deg"][b], np.rad2deg(to_ref[0]), atol=1e-10)
         np.testing.assert_allclose(info["max_angle_to_ref_deg"][b], np.rad2deg(to_ref.max()), atol=1e-10)
         np.testing.assert_allclose(info["max_omega"][b], np.linalg.norm(sim.omega[b], axis=-1).max(), rtol=1e-15)
-    lless = Simulator(SyncConfig(n_agents=3, graph="path"), backend=backend)
+    lless = Simulator(SyncConfig(n_agents=3, graph="path"))
     lless.reset(seed=0)
     _, _, _, info = lless.step(np.zeros((1, 3, 3)))
     assert "leader_angle_deg" not in info and "max_angle_to_ref_deg" not in info
 
 
-def test_clipping_is_counted_and_applied(backend):
-    a, b = _sim(n_agents=3, graph="path", backend=backend), _sim(n_agents=3, graph="path", backend=backend)
+def test_clipping_is_counted_and_applied():
+    a, b = _sim(n_agents=3, graph="path"), _sim(n_agents=3, graph="path")
     a.reset(seed=0)
     b.reset(seed=0)
     act = np.array([[[1.5, 0.2, -1.0], [-3.0, 2.0, 1.0001], [0.0, 0.0, 0.0]]])
@@ -220,14 +220,13 @@ def test_parallel_env_infos_hold_every_term_and_metric():
     assert infos["agent_0"]["reward_leader"] < 0 and infos["agent_1"]["reward_leader"] == 0.0
 
 
-@pytest.mark.parametrize("backend", ["auto"])
 @pytest.mark.parametrize("shared", [False, True])
-def test_precision_term_is_the_log_of_the_attitude_cost_and_off_by_default(backend, shared):
+def test_precision_term_is_the_log_of_the_attitude_cost_and_off_by_default(shared):
     from quatsync_env.rewards import precision_term
 
     base = SyncConfig(n_agents=4, graph="star", mode="leader_follower", shared_reward=shared)
     cfg = base.replace(w_precision=0.5, precision_eps=1e-6)
-    a, b = Simulator(base, 2, backend=backend), Simulator(cfg, 2, backend=backend)
+    a, b = Simulator(base, 2), Simulator(cfg, 2)
     a.reset(seed=4)
     b.reset(seed=4)
     act = np.random.default_rng(0).uniform(-1, 1, (2, 4, 3))

@@ -126,10 +126,9 @@ def test_gym_env_terminates_and_refuses_to_step_past_the_end() -> None:
         env.step(np.zeros(6, dtype=np.float32))
 
 
-@pytest.mark.parametrize("backend", ["auto"])
-def test_terminated_copy_coasts_torque_free_until_reset(backend: str) -> None:
+def test_terminated_copy_coasts_torque_free_until_reset() -> None:
     cfg = SyncConfig(n_agents=2, graph="path", max_rate=20.0)
-    sim = Simulator(cfg, n_envs=2, backend=backend)
+    sim = Simulator(cfg, n_envs=2)
     sim.reset(seed=0)
     act = np.zeros((2, 2, 3))
     act[0] = 1.0

@@ -220,13 +220,10 @@ def test_nan_state_shows_in_the_metrics() -> None:
     np.testing.assert_array_equal(out[0][0], ref[0][0])
 
 
-def test_backend_argument() -> None:
-    cfg = SyncConfig()
-    assert Simulator(cfg).backend == "numba"
-    with pytest.raises(ValueError, match="single implementation"):
-        Simulator(cfg, backend="numpy")
-    with pytest.raises(ValueError, match="backend"):
-        Simulator(cfg, backend="cuda")
+def test_backend_reports_compiled_execution() -> None:
+    assert Simulator(SyncConfig()).backend == "numba"
+    with pytest.raises(TypeError, match="backend"):
+        Simulator(SyncConfig(), backend="numba")  # type: ignore[call-arg]
 
 
 def test_per_agent_infos_equals_per_agent_info() -> None:
