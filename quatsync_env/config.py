@@ -133,6 +133,9 @@ class SyncConfig:
     # --- actions --------------------------------------------------------------------------
     max_torque: float = 1.0
     """Torque [N m] per unit action: ``tau = max_torque * clip(action, -1, 1)``."""
+    actuator_lag: float = 0.0
+    """Time constant T [s] of a first-order actuator lag ``T dtau/dt = u - tau`` (quatsync_env.actuator_lag);
+    0 = the paper's instantaneous torque."""
 
     # --- observations ---------------------------------------------------------------------
     include_angular_velocity: bool = False
@@ -208,6 +211,7 @@ class SyncConfig:
             ("w_kinetic", math.inf),
             ("w_effort", math.inf),
             ("w_precision", math.inf),
+            ("actuator_lag", math.inf),
             ("init_max_rate", self.max_rate),
             ("init_max_angle_deg", 180.0),
         ):

@@ -6,6 +6,7 @@ control period is::
 
     command     the action clipped to [-1, 1] and scaled to torque           (command, here)
     actuator    the torque the actuator delivers for that command             (actuator, here)
+                and its first-order lag (``actuator_lag > 0``)                  (actuator_lag.actuator_lag)
     disturbance the external torque added to it                              (disturbance, here; plant.Plant draws)
     transition  RK4 of eqs. (2)-(3) with the torque held, adaptive substeps  (dynamics.transition)
     measure     eq. (4), plus sensor bias and noise                          (measurements.measure)
@@ -42,6 +43,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._jit import njit
+from .actuator_lag import ACTUATOR_TORQUE, actuator_lag
 from .channel import Links, channel, channel_reset
 from .dynamics import transition
 from .layout import ObsLayout, ObsOffsets
@@ -69,6 +71,8 @@ class Params(NamedTuple):
     """(N, 3, 3) ``J_i^-1``."""
     max_torque: float
     """Torque [N m] per unit action."""
+    actuator_lag: float
+    """Time constant [s] of the actuator's lag (0: instantaneous)."""
     disturbed: bool
     """Whether an external disturbance torque acts."""
     ref_vectors: NDArray
@@ -104,9 +108,10 @@ class State(NamedTuple):
     quat: NDArray
     omega: NDArray
     quat_d: NDArray
+    actuator_torque: NDArray
 
 
-STATE_FIELDS: dict[str, StateField] = {f.name: f for f in (QUAT, OMEGA, QUAT_D)}
+STATE_FIELDS: dict[str, StateField] = {f.name: f for f in (QUAT, OMEGA, QUAT_D, ACTUATOR_TORQUE)}
 """What each :class:`State` field is (:class:`~quatsync_env.state.StateField`), by name, in order."""
 if tuple(STATE_FIELDS) != State._fields:  # pragma: no cover - a registration mistake, caught on import
     raise RuntimeError(f"STATE_FIELDS {tuple(STATE_FIELDS)} must name State's fields {State._fields} in order")
@@ -194,6 +199,7 @@ def parameters(config: SyncConfig) -> Params:
         inertia=inertia,
         inertia_inv=np.ascontiguousarray(np.linalg.inv(inertia)),
         max_torque=config.max_torque,
+        actuator_lag=config.actuator_lag,
         disturbed=config.disturbed,
         ref_vectors=np.array(config.ref_vectors, dtype=np.float64),
         noise_std=config.measurement_noise_std,
@@ -307,6 +313,7 @@ def _step(static, frame):
     for b in range(s.quat.shape[0]):
         command(b, p, inp, o)
         actuator(b, p, inp, o)
+        actuator_lag(b, p, inp, s, n, o)
         disturbance(b, p, inp, o)
         transition(b, p, s, n, o)
         measure(b, p, n.quat, inp, w)

@@ -366,12 +366,19 @@ def test_params_refuse_bad_input():
         twin.TwinParams.from_config(SyncConfig(), substep_bound=0)
 
 
+NOT_IN_TWIN = {"actuator_lag"}
+"""SyncConfig fields only the numba step implements (the twin refuses them away from their default)."""
+
+
 def test_every_config_field_is_covered(monkeypatch):
-    """The twin implements every SyncConfig field; a field it does not know, set away from its default, is
-    refused by name (a new field must be added to the twin, or stay at its default, before the twin runs it)."""
+    """The twin implements every SyncConfig field but those of NOT_IN_TWIN; a field it does not know, set away
+    from its default, is refused by name (a new field must be added to the twin, or stay at its default, before
+    the twin runs it)."""
     import dataclasses
 
-    assert {f.name for f in dataclasses.fields(SyncConfig)} == set(twin.COVERED_FIELDS)
+    assert {f.name for f in dataclasses.fields(SyncConfig)} == set(twin.COVERED_FIELDS) | NOT_IN_TWIN
+    with pytest.raises(ValueError, match="SyncConfig.actuator_lag"):
+        twin.TwinParams.from_config(SyncConfig(actuator_lag=0.1))
     monkeypatch.setattr(twin, "COVERED_FIELDS", twin.COVERED_FIELDS - {"link_jitter"})
     twin.TwinParams.from_config(SyncConfig())  # at its default: accepted
     with pytest.raises(ValueError, match="SyncConfig.link_jitter"):
