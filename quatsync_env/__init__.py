@@ -7,6 +7,7 @@ Public entry points: :class:`SyncConfig`, :mod:`scenarios`, :func:`parallel_env`
 
 from __future__ import annotations
 
+from importlib import metadata
 from typing import Any
 
 import gymnasium
@@ -32,7 +33,10 @@ __all__ = [
     "graph",
     "so3",
 ]
-__version__ = "0.1.0"
+try:  # the version is written once, in pyproject.toml
+    __version__ = metadata.version("quatsync")
+except metadata.PackageNotFoundError:  # pragma: no cover - a source tree that was never installed
+    __version__ = "0+unknown"
 
 
 def parallel_env(

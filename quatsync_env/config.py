@@ -8,9 +8,7 @@ so a misspelled key raises ``TypeError`` and a bad value raises ``ValueError`` n
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
-import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -20,6 +18,7 @@ from numpy.typing import NDArray
 
 from . import dynamics
 from . import graph as graph_mod
+from ._compat import drop_moved, refuse_moved, refusing_moved
 from .checks import _as_float_array, _float_field, _int_field, _readonly, check_omega, check_quaternions
 
 MODES = ("leaderless", "leader_follower")
@@ -544,62 +543,17 @@ class SyncConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> SyncConfig:
-        """Inverse of :meth:`to_dict`; unknown keys raise ``TypeError``. The controller settings older
-        versions stored (:data:`MOVED_FIELDS`) are dropped, with a warning when they differ from the
-        controller's defaults (identity ``P_i(0)``, the paper's gains for the mode)."""
+        """Inverse of :meth:`to_dict`; unknown keys raise ``TypeError``. The controller settings that
+        configs saved by version 0.1 may hold (:data:`quatsync_env._compat.MOVED_FIELDS`) are dropped, with a
+        warning when they differ from the controller's defaults (identity ``P_i(0)``, the paper's gains)."""
         d = dict(d)
-        _drop_moved(d)
+        drop_moved(d)
         if d.get("edges") is not None:
             d["edges"] = tuple(tuple(e) for e in d["edges"])
         return apply_overrides(None, d)
 
 
-MOVED_FIELDS = {
-    "aux_quat0": "baselines.VelocityFreeController(config, aux_quat0=...)",
-    "controller_gains": "baselines.VelocityFreeController(config, gains=...) (the paper's: "
-    "baselines.Gains.paper(mode); a named scenario's: baselines.Gains.for_scenario(name))",
-}
-"""Controller settings that were ``SyncConfig`` fields (the environment never read them), and where they are now."""
-
-
-def _refuse_moved(keys: Any) -> None:
-    moved = [k for k in MOVED_FIELDS if k in keys]
-    if moved:
-        raise TypeError(
-            "; ".join(f"{k} moved to {MOVED_FIELDS[k]}: SyncConfig holds no controller state" for k in moved)
-        )
-
-
-def _refusing_moved(init: Any) -> Any:
-    """``SyncConfig.__init__`` that names the new place of a moved field instead of Python's bare
-    "unexpected keyword argument" (``functools.wraps`` keeps the signature the dataclass wrote)."""
-
-    @functools.wraps(init)
-    def __init__(self: SyncConfig, *args: Any, **kwargs: Any) -> None:
-        _refuse_moved(kwargs)
-        init(self, *args, **kwargs)
-
-    return __init__
-
-
-SyncConfig.__init__ = _refusing_moved(SyncConfig.__init__)  # type: ignore[method-assign]
-
-
-def _drop_moved(d: dict[str, Any]) -> None:
-    """Remove the :data:`MOVED_FIELDS` from a saved config dict, warning when one held a non-default value."""
-    from .scenarios import PAPER_GAINS  # scenarios imports this module
-
-    for k in MOVED_FIELDS:
-        if k not in d:
-            continue
-        v = d.pop(k)
-        if k == "aux_quat0":
-            default = v is None or np.allclose(np.asarray(v, dtype=float), [0.0, 0.0, 0.0, 1.0], rtol=0, atol=1e-12)
-        else:
-            ref = PAPER_GAINS.get(d.get("mode", "leaderless"), {})
-            default = v is None or _plain(v) == _plain(ref)
-        if not default:
-            warnings.warn(f"ignored {k} = {v!r} of a saved config: it moved to {MOVED_FIELDS[k]}", stacklevel=3)
+SyncConfig.__init__ = refusing_moved(SyncConfig.__init__)  # type: ignore[method-assign]
 
 
 def _member_graph(n_agents: int, pairs: tuple, directed: bool) -> graph_mod.Graph:
@@ -633,7 +587,7 @@ def apply_overrides(config: SyncConfig | None, overrides: Mapping[str, Any]) -> 
         raise TypeError(f"config must be a SyncConfig or None, got {type(base).__name__}")
     if not isinstance(overrides, Mapping) or not all(isinstance(k, str) for k in overrides):
         raise TypeError(f"overrides must be a mapping with str keys, got {overrides!r}")
-    _refuse_moved(overrides)
+    refuse_moved(overrides)
     unknown = sorted(set(overrides) - _FIELD_NAMES)
     if unknown:
         raise TypeError(f"unknown SyncConfig key(s) {unknown}; valid keys are {sorted(_FIELD_NAMES)}")

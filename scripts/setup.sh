@@ -22,3 +22,5 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ constraints.txt -nt
     "$venv/bin/python" -m pip install -q -c constraints.txt -e ".[$extras]"
     touch "$stamp"
 fi
+# warm the numba disk cache (one reset and step compile the step's stages), so a new user's first step is fast
+"$venv/bin/python" -c "import quatsync_env as q; e = q.parallel_env(); e.reset(seed=0); e.step({a: e.action_space(a).sample() for a in e.agents})"
