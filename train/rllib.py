@@ -24,7 +24,6 @@ import dataclasses
 import json
 import os
 import re
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,6 +47,7 @@ from quatsync_env.core import Simulator, agent_name
 from quatsync_env.parallel_env import observation_space_for
 
 from . import cli, common, features
+from .evaluate import EVAL_SEED
 
 ALGO = "rllib_ppo"
 POLICY_ID = "shared"
@@ -90,7 +90,8 @@ class Args:
         default=0, metadata={"help": "at the end, evaluate the final policy on this many full-length episodes"}
     )
     eval_seed: int = field(
-        default=12345, metadata={"help": "seed of the evaluation's initial conditions (train.compare's default)"}
+        default=EVAL_SEED,
+        metadata={"help": "seed of the evaluation's initial conditions (train.compare's held-out stream)"},
     )
     evaluate: str | None = field(
         default=None, metadata={"help": "only evaluate this run folder (--eval-episodes, default 20), no training"}
@@ -388,4 +389,4 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    cli.run(main)

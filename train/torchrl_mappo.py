@@ -1,8 +1,8 @@
 """TorchRL MAPPO (critic on the global state) or IPPO (critic on each agent's observation), shared weights.
 
 ``python -m train.torchrl_mappo --help``; needs the ``torchrl`` extra. An example of quatsync in TorchRL
-(``PettingZooWrapper`` over :func:`quatsync_env.parallel_env`, see :mod:`train.torchrl_env`), written after
-TorchRL's multi-agent PPO tutorial: one policy network shared by all agents (a ``MultiAgentMLP`` with
+(the batched :class:`train.torchrl_env.QuatSyncTorchEnv`: ``--n-envs`` copies stepped by one simulator),
+written after TorchRL's multi-agent PPO tutorial: one policy network shared by all agents (a ``MultiAgentMLP`` with
 ``share_params=True``, Tanh-Normal actions in [-1, 1]), a clipped PPO loss and GAE.
 
 - ``--critic state`` (MAPPO): one MLP reads the global state ``[quat, omega]`` (7N, float32) and outputs
@@ -10,21 +10,22 @@ TorchRL's multi-agent PPO tutorial: one policy network shared by all agents (a `
   own velocity-free observation).
 - ``--critic local`` (IPPO): a shared per-agent MLP on the agent's own observation.
 
-Prints one line per iteration (mean per-agent reward per control period, which is ``-dt * cost``) and
+Prints one line per iteration (mean per-agent reward per control period, which is ``-dt * cost``, and the
+synchronisation metrics of the collected batch: the mean edge angle and, over the episodes that ended in it,
+the final error and the success rate at 1 deg, :func:`train.torchrl_env.sync_episode_metrics`) and
 writes nothing unless ``--save PATH`` (a new file) is given. Frames count env-steps (one per control
 period of one environment copy, N agent-steps each), as TorchRL does.
 """
 
 from __future__ import annotations
 
-import argparse
-import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from . import common
-from .torchrl_env import GROUP, make_torchrl_env
+from . import cli, common
+from .torchrl_env import GROUP, make_torchrl_env, sync_episode_metrics
 
 
 def build_modules(env: Any, critic: str, hidden: int = 128, depth: int = 2):
@@ -110,15 +111,16 @@ def train(
     seed: int = 1,
     save: str | None = None,
     verbose: bool = True,
+    on_iteration: Callable[[], None] | None = None,
 ) -> dict[str, Any]:
-    """Train; returns ``{"mean_reward": [per iteration], "agent_steps": n, "wall_s": s, "policy": module}``."""
+    """Train; returns ``{"mean_reward": [per iteration], "sync": [per iteration: the batch's
+    :func:`~train.torchrl_env.sync_episode_metrics`], "agent_steps": n, "wall_s": s, "policy": module}``."""
     import torch
     from tensordict.nn import set_composite_lp_aggregate
     from torchrl.collectors import Collector
     from torchrl.data.replay_buffers import ReplayBuffer
     from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
     from torchrl.data.replay_buffers.storages import LazyTensorStorage
-    from torchrl.envs import SerialEnv
     from torchrl.objectives import ClipPPOLoss, ValueEstimators
 
     if save is not None and Path(save).exists():
@@ -130,17 +132,13 @@ def train(
     set_composite_lp_aggregate(False).set()
     torch.manual_seed(seed)
     config = common.make_config(scenario, overrides or [])
-    if n_envs == 1:
-        env = make_torchrl_env(config, seed=seed)
-    else:
-        env = SerialEnv(n_envs, lambda: make_torchrl_env(config))
-        env.set_seed(seed)
+    env = make_torchrl_env(config, seed=seed, num_envs=n_envs)
     policy, value = build_modules(env, critic)
     collector = Collector(
         env, policy, frames_per_batch=frames_per_batch, total_frames=frames_per_batch * iterations, device="cpu"
     )
     buffer = ReplayBuffer(
-        storage=LazyTensorStorage(frames_per_batch * n_envs),
+        storage=LazyTensorStorage(frames_per_batch),
         sampler=SamplerWithoutReplacement(),
         batch_size=minibatch_size,
     )
@@ -163,7 +161,7 @@ def train(
     optim = torch.optim.Adam(loss.parameters(), lr)
     n_agents = env.observation_spec[GROUP, "observation"].shape[-2]
     t0 = time.time()
-    history = []
+    history, sync_history = [], []
     frames = 0
     for it, data in enumerate(collector):
         with torch.no_grad():
@@ -183,37 +181,54 @@ def train(
                 torch.nn.utils.clip_grad_norm_(loss.parameters(), 1.0)
                 optim.step()
         collector.update_policy_weights_()
+        if on_iteration is not None:  # e.g. a clock (benchmarks/libraries.py)
+            on_iteration()
         mean_reward = float(data["next", GROUP, "reward"].mean())
         history.append(mean_reward)
+        sync = sync_episode_metrics(data)
+        sync_history.append(sync)
         if verbose:
+            metrics = ""
+            if sync:
+                metrics = f", mean edge angle {sync['sync/max_edge_angle_deg']:.2f} deg"
+            if sync.get("sync/episodes"):
+                metrics += (
+                    f", {sync['sync/episodes']:.0f} episodes ended: final error {sync['sync/final_error_deg']:.2f} deg,"
+                    f" success at 1 deg {sync['sync/success_1deg']:.2f}"
+                )
             print(
-                f"[torchrl {critic}] it {it + 1}: {frames * n_agents} agent-steps, mean reward {mean_reward:.5f}, "
-                f"{time.time() - t0:.0f} s",
+                f"[torchrl {critic}] it {it + 1}: {frames * n_agents} agent-steps, mean reward {mean_reward:.5f}"
+                f"{metrics}, {time.time() - t0:.0f} s",
                 flush=True,
             )
     collector.shutdown()
     if save is not None:
         torch.save(policy.state_dict(), save)
-    return {"mean_reward": history, "agent_steps": frames * n_agents, "wall_s": time.time() - t0, "policy": policy}
+    wall = time.time() - t0
+    return {
+        "mean_reward": history,
+        "sync": sync_history,
+        "agent_steps": frames * n_agents,
+        "wall_s": wall,
+        "policy": policy,
+    }
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    p = argparse.ArgumentParser(
-        description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
-    )
+    p = cli.parser(__name__, __doc__.splitlines()[0])
     p.add_argument("--scenario", default="default", help="scenario name (quatsync_env.scenarios)")
     p.add_argument("--override", nargs="*", default=[], help="SyncConfig overrides key=value, e.g. max_steps=1000")
     p.add_argument("--critic", choices=["state", "local"], default="state", help="state: MAPPO; local: IPPO")
     p.add_argument("--iterations", type=int, default=10)
     p.add_argument("--frames-per-batch", type=int, default=1000, help="env-steps collected per iteration")
-    p.add_argument("--n-envs", type=int, default=1, help="environment copies stepped in series (SerialEnv)")
+    p.add_argument("--n-envs", type=int, default=1, help="environment copies, stepped together (one batched env)")
     p.add_argument("--num-epochs", type=int, default=5)
     p.add_argument("--minibatch-size", type=int, default=200, help="env-steps per minibatch")
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--gamma", type=float, default=0.99)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--save", default=None, help="write the policy's state_dict here (must not exist)")
-    a = p.parse_args(argv)
+    a = cli.parse(p, argv)
     return train(
         scenario=a.scenario,
         overrides=a.override,
@@ -231,4 +246,4 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    cli.run(main)
