@@ -210,3 +210,22 @@ def njit(func=None, /, *, cache: bool = True, **kwargs):
         return _enable_cache(d) if cache else d
 
     return decorate(func) if func is not None else decorate
+
+
+def rows(container, block):
+    """The named tuple class ``container`` built from the rows of the array ``block``, in field order
+    (``block[k]`` is field ``k``; ``block.shape[0] == len(container._fields)``). A block of rows crosses
+    into compiled code as one array; compiled, this is resolved at compile time (no loop, no list)."""
+    return container(*block)
+
+
+if AVAILABLE:
+    from numba.extending import overload as _overload
+
+    @_overload(rows)
+    def _rows(container, block):
+        cls = container.instance_class
+        fields = ", ".join(f"block[{k}]" for k in range(len(cls._fields)))
+        namespace = {"cls": cls}
+        exec(f"def impl(container, block):\n    return cls({fields})\n", namespace)  # one line per arity
+        return namespace["impl"]

@@ -28,7 +28,7 @@ from .checks import as_real_array, check_action, check_omega, check_quaternions
 from .config import SyncConfig
 from .layout import ObsLayout
 from .measurements import body_vectors
-from .pipeline import LEADER_METRICS, STATE_FIELDS, Frame, Inputs, Rewards, State, Static, Work
+from .pipeline import LEADER_METRICS, STATE_FIELDS, Frame, Inputs, Metrics, Outputs, Rewards, State, Static, Work
 from .plant import Plant
 from .rewards import precision_term
 
@@ -134,7 +134,14 @@ class Simulator:
         self._static = pipeline.plain(
             Static(params=self._params, layout=self._offsets, inputs=inputs, links=self.channel.links, work=work)
         )
-        self._info_rewards = [(k, i) for i, k in enumerate(Rewards._fields) if k != "reward"]
+        self._n_rewards, self._n_metrics = len(Rewards._fields), len(Metrics._fields)
+        self._reward_row = Rewards._fields.index("reward")
+        self._out_specs = pipeline.output_specs(B, N, self.obs_dim)
+        # info's entries: (key, 0 for a Rewards row or 1 for a Metrics row, the row), in the order of step()'s doc
+        leader = [(k, 1, Metrics._fields.index(k)) for k in LEADER_METRICS] if config.leader_follower else []
+        terms = [(k, 0, i) for i, k in enumerate(Rewards._fields) if k != "reward"]
+        copy = [(k, 1, i) for i, k in enumerate(Metrics._fields) if k not in LEADER_METRICS]
+        self._info_rows = leader + terms + copy
         # draws per step come from the copies' generators only when some stage needs them
         self._draws = self._noisy or config.disturbance_std > 0.0 or self.channel.active
         self._draws = self._draws or (config.switching_edges is not None and config.switch_mode == "random")
@@ -353,19 +360,20 @@ class Simulator:
         if ch.active:
             ch.draw(rngs)
         ch.schedule(self.steps, rngs)
-        rewards, metrics, out = pipeline.allocate(B, self.n_agents, self.obs_dim)
-        frame = Frame(before=before, after=after, rewards=rewards, metrics=metrics, out=out)
+        # fresh outputs every step (a caller may keep the last step's): the reward terms and the metrics
+        # as rows of one array each, as plain tuples in their containers' field order
+        rewards = np.empty((self._n_rewards, B, self.n_agents))
+        metrics = np.zeros((self._n_metrics, B))
+        out = Outputs._make([np.empty(shape, dtype) for shape, dtype in self._out_specs])
+        frame = Frame(before=tuple(before), after=tuple(after), rewards=rewards, metrics=metrics, out=tuple(out))
         self._peak_rate = pipeline.step(self._static, frame)
         self._state = after
         self.obs = out.obs
-        info: dict[str, NDArray] = {}
-        if self.config.leader_follower:
-            info.update((k, getattr(metrics, k)) for k in LEADER_METRICS)
-        info.update((k, rewards[i]) for k, i in self._info_rewards)
-        info.update((k, v) for k, v in zip(metrics._fields, metrics, strict=True) if k not in LEADER_METRICS)
+        parts = (rewards, metrics)
+        info = {key: parts[c][row] for key, c, row in self._info_rows}
         info["clipped"] = out.clipped
         truncated = self.steps >= self.horizon
-        return out.obs, rewards.reward, truncated, info
+        return out.obs, rewards[self._reward_row], truncated, info
 
     def check_env_indices(self, env_indices: Any) -> NDArray:
         """``env_indices`` as an int64 array of distinct copies in [0, B); None means all copies."""

@@ -42,7 +42,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from ._jit import njit
+from ._jit import njit, rows
 from .actuator_lag import ACTUATOR_TORQUE, actuator_lag
 from .channel import Links, channel, channel_reset
 from .dynamics import transition
@@ -146,7 +146,7 @@ class Work(NamedTuple):
 
 
 class Rewards(NamedTuple):
-    """(B, N) each: the reward and its terms; rows of one (5, B, N) array (:func:`allocate`)."""
+    """(B, N) each: the reward and its terms; rows of one (5, B, N) array (:attr:`Frame.rewards`)."""
 
     reward: NDArray
     reward_attitude: NDArray
@@ -156,7 +156,7 @@ class Rewards(NamedTuple):
 
 
 class Metrics(NamedTuple):
-    """(B,) each: the step's metrics; rows of one (4, B) array (:func:`allocate`)."""
+    """(B,) each: the step's metrics; rows of one (4, B) array (:attr:`Frame.metrics`)."""
 
     max_edge_angle_deg: NDArray
     max_omega: NDArray
@@ -224,18 +224,15 @@ def offsets(config: SyncConfig) -> ObsOffsets:
     return ObsLayout.from_config(config).offsets()
 
 
-def allocate(n_envs: int, n_agents: int, obs_dim: int) -> tuple[Rewards, Metrics, Outputs]:
-    """Fresh output containers of one step (the metrics zeroed: the leader's stay 0 without a leader)."""
+def output_specs(n_envs: int, n_agents: int, obs_dim: int) -> tuple[tuple[tuple[int, ...], type], ...]:
+    """The (shape, dtype) of each :class:`Outputs` field, in field order (the simulator allocates fresh
+    arrays of these every step)."""
     B, N = n_envs, n_agents
-    rewards = Rewards(*np.empty((len(Rewards._fields), B, N)))
-    metrics = Metrics(*np.zeros((len(Metrics._fields), B)))
-    out = Outputs(
-        obs=np.empty((B, N, obs_dim)),
-        clipped=np.empty((B, N), dtype=np.int64),
-        command=np.empty((B, N, 3)),
-        torque=np.empty((B, N, 3)),
-    )
-    return rewards, metrics, out
+    specs = Outputs(
+        obs=((B, N, obs_dim), np.float64), clipped=((B, N), np.int64),
+        command=((B, N, 3), np.float64), torque=((B, N, 3), np.float64),
+    )  # fmt: skip
+    return tuple(specs)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -293,8 +290,11 @@ class Frame(NamedTuple):
     before: State
     after: State
     """The state after the step (written; its ``quat_d`` is the reference at the new time, set before)."""
-    rewards: Rewards
-    metrics: Metrics
+    rewards: NDArray
+    """(5, B, N) the :class:`Rewards`, one row per field in field order (one array crosses into the
+    compiled code; :func:`~quatsync_env._jit.rows` names its rows there)."""
+    metrics: NDArray
+    """(4, B) the :class:`Metrics`, likewise (zeroed: the leader's stay 0 without a leader)."""
     out: Outputs
 
 
@@ -308,7 +308,8 @@ def _step(static, frame):
     st, f = Static(*static), Frame(*frame)
     p, lay, inp = Params(*st.params), ObsOffsets(*st.layout), Inputs(*st.inputs)
     lk, w = Links(*st.links), Work(*st.work)
-    s, n, rew, met, o = State(*f.before), State(*f.after), Rewards(*f.rewards), Metrics(*f.metrics), Outputs(*f.out)
+    s, n, o = State(*f.before), State(*f.after), Outputs(*f.out)
+    rew, met = rows(Rewards, f.rewards), rows(Metrics, f.metrics)
     peak = 0.0
     for b in range(s.quat.shape[0]):
         command(b, p, inp, o)
@@ -329,12 +330,14 @@ def _step(static, frame):
     return peak
 
 
-def step(static: tuple, frame: Frame) -> float:
+def step(static: tuple, frame: tuple) -> float:
     """One control period for every copy: the stages of the module docstring, in order, reading
     ``static`` (:func:`plain` of a :class:`Static`: ``inputs.action`` holds the action) and
     ``frame.before``, writing ``frame.after``, ``rewards``, ``metrics``, ``out`` and the channel's and
-    the measurements' arrays. Returns the largest body rate over all copies [rad/s]."""
-    return _step(static, tuple(map(tuple, frame)))
+    the measurements' arrays. ``frame`` is a :class:`Frame` of plain tuples (its containers as
+    ``tuple(container)``), passed on as ``tuple(frame)``. Returns the largest body rate over all copies
+    [rad/s]."""
+    return _step(static, tuple(frame))
 
 
 @njit

@@ -9,6 +9,7 @@ import re
 from pathlib import Path
 
 from quatsync_env import pipeline
+from quatsync_env._jit import rows
 
 TESTS = Path(__file__).parent
 
@@ -34,14 +35,16 @@ REFERENCES = {
 
 def _stages() -> set[str]:
     """The module-level functions that ``pipeline._step`` and ``pipeline._observe`` call, except the
-    containers' constructors."""
+    containers' constructors (and ``rows``, which builds a container from an array's rows)."""
     names: set[str] = set()
     for kernel in (pipeline._step, pipeline._observe):
         tree = ast.parse(inspect.getsource(kernel.py_func if hasattr(kernel, "py_func") else kernel))
         for node in ast.walk(tree):
             if isinstance(node, ast.Call) and isinstance(node.func, ast.Name):
                 obj = getattr(pipeline, node.func.id, None)
-                if obj is not None and not isinstance(obj, type) and node.func.id not in ("range", "max", "min"):
+                if obj is None or isinstance(obj, type) or obj is rows:
+                    continue
+                if node.func.id not in ("range", "max", "min"):
                     names.add(node.func.id)
     return names
 

@@ -590,7 +590,7 @@ def reset_core(quat, omega, quat_d, bias, noise, graph, params: TwinParams) -> t
     (identity in leaderless mode), with this episode's sensor ``bias`` (N, m, 3), the reset's standard
     normal sensor ``noise`` (N, m, 3) and the graph ``graph`` drawn at step 0 (random switching):
     measure, reference, the channel's start (every slot holds the neighbours' reports of step 0),
-    observe (pipeline.observe_kernel). Returns ``(state, obs)``."""
+    observe (pipeline._observe). Returns ``(state, obs)``."""
     dtype = params.dtype
     N, m, D, H = params.n_agents, params.n_vectors, params.max_degree, params.history
     quat, omega = jnp.asarray(quat, dtype), jnp.asarray(omega, dtype)
