@@ -50,17 +50,17 @@ def actuator_lag(b, p, inp, s, nxt, out):
     x = -p.dt / T
     decay = math.exp(x)
     mean = math.expm1(x) / x  # (T / dt) (1 - e^{-dt/T}), accurate for T >> dt too
-    coast = inp.coast[b]
-    for i in range(out.command.shape[1]):
+    coast, cmd, torque, state, state_out = inp.coast[b], out.command, out.torque, s.actuator_torque, nxt.actuator_torque
+    for i in range(cmd.shape[1]):
         for c in range(3):
             if coast:
-                out.torque[b, i, c] = 0.0
-                nxt.actuator_torque[b, i, c] = 0.0
+                torque[b, i, c] = 0.0
+                state_out[b, i, c] = 0.0
             else:
-                u = out.command[b, i, c]
-                d = s.actuator_torque[b, i, c] - u
-                out.torque[b, i, c] = u + d * mean
-                nxt.actuator_torque[b, i, c] = u + d * decay
+                u = cmd[b, i, c]
+                d = state[b, i, c] - u
+                torque[b, i, c] = u + d * mean
+                state_out[b, i, c] = u + d * decay
 
 
 def _check_torque(label: str, value: Any, config: SyncConfig) -> NDArray:

@@ -152,19 +152,23 @@ def observe(b, p, lay, work, links, omega, obs):
             (times ``dt`` in the obs); omega (B, N, 3) [rad/s], clipped to ``omega_bound``.
     """
     measured, received, slot_mask, age = work.measured, links.received, links.slot_mask, links.age
-    nbr_index = p.nbr_index
+    nbr_index, leader_flag, ref_b, dt, bound = p.nbr_index, p.leader_flag, work.ref_b, p.dt, p.omega_bound
+    channel_active, leader_follower = p.channel_active, p.leader_follower
+    own, neighbors, mask, flag, reference, omega_at, link_age = (
+        lay.own, lay.neighbors, lay.mask, lay.leader_flag, lay.reference, lay.omega, lay.link_age
+    )
     N, m, D = measured.shape[1], measured.shape[2], nbr_index.shape[1]
     m3 = 3 * m
-    with_omega = lay.link_age > lay.omega
-    with_age = lay.dim > lay.link_age
+    with_omega = link_age > omega_at
+    with_age = lay.dim > link_age
     for i in range(N):
         for l_ in range(m):
             for c in range(3):
-                obs[b, i, lay.own + 3 * l_ + c] = measured[b, i, l_, c]
+                obs[b, i, own + 3 * l_ + c] = measured[b, i, l_, c]
         for k in range(D):
-            base = lay.neighbors + k * m3
+            base = neighbors + k * m3
             mk = slot_mask[b, i, k]
-            if p.channel_active:
+            if channel_active:
                 for l_ in range(m):
                     for c in range(3):
                         obs[b, i, base + 3 * l_ + c] = received[b, i, k, l_, c] * mk
@@ -173,13 +177,12 @@ def observe(b, p, lay, work, links, omega, obs):
                 for l_ in range(m):
                     for c in range(3):
                         obs[b, i, base + 3 * l_ + c] = measured[b, j, l_, c] * mk
-            obs[b, i, lay.mask + k] = mk
+            obs[b, i, mask + k] = mk
             if with_age:
-                obs[b, i, lay.link_age + k] = age[b, i, k] * p.dt if nbr_index[i, k] >= 0 else 0.0
-        obs[b, i, lay.leader_flag] = p.leader_flag[i]
+                obs[b, i, link_age + k] = age[b, i, k] * dt if nbr_index[i, k] >= 0 else 0.0
+        obs[b, i, flag] = leader_flag[i]
         for r in range(m3):
-            obs[b, i, lay.reference + r] = work.ref_b[b, 0, r // 3, r % 3] if (p.leader_follower and i == 0) else 0.0
+            obs[b, i, reference + r] = ref_b[b, 0, r // 3, r % 3] if (leader_follower and i == 0) else 0.0
         if with_omega:
-            bound = p.omega_bound
             for c in range(3):
-                obs[b, i, lay.omega + c] = min(max(omega[b, i, c], -bound), bound)
+                obs[b, i, omega_at + c] = min(max(omega[b, i, c], -bound), bound)

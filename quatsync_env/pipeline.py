@@ -241,7 +241,7 @@ def output_specs(n_envs: int, n_agents: int, obs_dim: int) -> tuple[tuple[tuple[
 def command(b, p, inp, out):
     """The command stage for copy ``b``: ``out.command = max_torque * clip(action, -1, 1)`` (B, N, 3)
     [N m], entries outside [-1, 1] counted in ``out.clipped`` (B, N)."""
-    action, cmd, clipped = inp.action, out.command, out.clipped
+    action, cmd, clipped, max_torque = inp.action, out.command, out.clipped, p.max_torque
     for i in range(action.shape[1]):
         n_clip = 0
         for c in range(3):
@@ -249,7 +249,7 @@ def command(b, p, inp, out):
             if abs(a) > 1.0:
                 n_clip += 1
                 a = min(max(a, -1.0), 1.0)
-            cmd[b, i, c] = p.max_torque * a
+            cmd[b, i, c] = max_torque * a
         clipped[b, i] = n_clip
 
 
@@ -257,20 +257,21 @@ def command(b, p, inp, out):
 def actuator(b, p, inp, out):
     """The actuator stage for copy ``b``: the paper's instantaneous actuator, ``out.torque = out.command``
     (zero for a copy that coasts, ``inp.coast``)."""
-    coast = inp.coast[b]
-    for i in range(out.command.shape[1]):
+    coast, cmd, torque = inp.coast[b], out.command, out.torque
+    for i in range(cmd.shape[1]):
         for c in range(3):
-            out.torque[b, i, c] = 0.0 if coast else out.command[b, i, c]
+            torque[b, i, c] = 0.0 if coast else cmd[b, i, c]
 
 
 @njit
 def disturbance(b, p, inp, out):
     """The disturbance stage for copy ``b``: ``out.torque += inp.disturbance`` (B, N, 3) [N m] when the
     scenario is disturbed, except in a copy that coasts torque-free (``inp.coast``)."""
+    torque, dist = out.torque, inp.disturbance
     if p.disturbed and not inp.coast[b]:
-        for i in range(out.torque.shape[1]):
+        for i in range(torque.shape[1]):
             for c in range(3):
-                out.torque[b, i, c] = out.torque[b, i, c] + inp.disturbance[b, i, c]
+                torque[b, i, c] = torque[b, i, c] + dist[b, i, c]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -310,21 +311,24 @@ def _step(static, frame):
     lk, w = Links(*st.links), Work(*st.work)
     s, n, o = State(*f.before), State(*f.after), Outputs(*f.out)
     rew, met = rows(Rewards, f.rewards), rows(Metrics, f.metrics)
+    # the arrays read inside the loop, out of their containers once (a field read in the loop would
+    # cost a reference count per copy)
+    quat, omega, quat_d, steps, obs, cmd = n.quat, n.omega, n.quat_d, inp.steps, o.obs, o.command
     peak = 0.0
-    for b in range(s.quat.shape[0]):
+    for b in range(quat.shape[0]):
         command(b, p, inp, o)
         actuator(b, p, inp, o)
         actuator_lag(b, p, inp, s, n, o)
         disturbance(b, p, inp, o)
         transition(b, p, s, n, o)
-        measure(b, p, n.quat, inp, w)
+        measure(b, p, quat, inp, w)
         if p.leader_follower:
-            reference_stage(b, p, n.quat_d, w)
+            reference_stage(b, p, quat_d, w)
         if p.channel_active:
-            channel(b, inp.steps[b], p, w, lk)
-        observe_stage(b, p, lay, w, lk, n.omega, o.obs)
-        reward_stage(b, p, w, n.omega, o.command, rew)
-        r = metrics_stage(b, p, n.quat, n.omega, n.quat_d, met)
+            channel(b, steps[b], p, w, lk)
+        observe_stage(b, p, lay, w, lk, omega, obs)
+        reward_stage(b, p, w, omega, cmd, rew)
+        r = metrics_stage(b, p, quat, omega, quat_d, met)
         if r > peak:
             peak = r
     return peak

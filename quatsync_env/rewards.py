@@ -109,7 +109,10 @@ def reward_stage(b, p, work, omega, command, rew):
             actuator's lag and the disturbances excluded).
     """
     exact, ref_b, nbr_index, weights = work.exact, work.ref_b, p.nbr_index, p.weights
-    share, inertia = p.link_share, p.inertia
+    share, inertia, leader_follower = p.link_share, p.inertia, p.leader_follower
+    k_attitude, k_leader, k_kinetic, k_effort = p.k_attitude, p.k_leader, p.k_kinetic, p.k_effort
+    reward, r_attitude, r_leader, r_kinetic = rew.reward, rew.reward_attitude, rew.reward_leader, rew.reward_kinetic
+    r_effort = rew.reward_effort
     N = exact.shape[1]
     total = 0.0
     for i in range(N):
@@ -120,21 +123,20 @@ def reward_stage(b, p, work, omega, command, rew):
             if j >= 0:
                 att += share * _weighted_sq_diff(exact, b, i, exact, b, j, weights)
         lead = 0.0
-        if p.leader_follower and i == 0:
+        if leader_follower and i == 0:
             lead = _weighted_sq_diff(exact, b, 0, ref_b, b, 0, weights)
         t0, t1, t2 = command[b, i, 0], command[b, i, 1], command[b, i, 2]
-        ra, rl = p.k_attitude * att, p.k_leader * lead
-        rk = p.k_kinetic * kinetic_body(omega[b, i, 0], omega[b, i, 1], omega[b, i, 2], inertia[i])
-        re = p.k_effort * (t0 * t0 + t1 * t1 + t2 * t2)
-        rew.reward_attitude[b, i], rew.reward_leader[b, i], rew.reward_kinetic[b, i] = ra, rl, rk
-        rew.reward_effort[b, i] = re
+        ra, rl = k_attitude * att, k_leader * lead
+        rk = k_kinetic * kinetic_body(omega[b, i, 0], omega[b, i, 1], omega[b, i, 2], inertia[i])
+        re = k_effort * (t0 * t0 + t1 * t1 + t2 * t2)
+        r_attitude[b, i], r_leader[b, i], r_kinetic[b, i], r_effort[b, i] = ra, rl, rk, re
         r = ra + rl + rk + re
-        rew.reward[b, i] = r
+        reward[b, i] = r
         total += r
     if p.shared_reward:
         mean = total / N
         for i in range(N):
-            rew.reward[b, i] = mean
+            reward[b, i] = mean
 
 
 @njit(inline="always")
@@ -155,7 +157,9 @@ def metrics_stage(b, p, quat, omega, quat_d, met):
     """The metrics stage for copy ``b`` into :class:`~quatsync_env.pipeline.Metrics` ``met``: the max edge
     angle [deg] over ``p.edges`` (0 without edges), max ``|omega_i|`` [rad/s] (NaN once any is NaN), and in
     leader-follower mode the leader's angle to ``Q_d`` and the largest angle to ``Q_d`` [deg]. Returns the max rate."""
-    edges = p.edges
+    edges, leader_follower = p.edges, p.leader_follower
+    max_edge, max_omega = met.max_edge_angle_deg, met.max_omega
+    leader_angle, max_to_ref = met.leader_angle_deg, met.max_angle_to_ref_deg
     deg = 180.0 / math.pi
     y_best, x_best = 0.0, 1.0
     for e in range(edges.shape[0]):
@@ -165,7 +169,7 @@ def metrics_stage(b, p, quat, omega, quat_d, met):
             quat[b, v, 0], quat[b, v, 1], quat[b, v, 2], quat[b, v, 3],
         )  # fmt: skip
         y_best, x_best = _keep_larger_angle(y_best, x_best, y, x, e == 0)
-    met.max_edge_angle_deg[b] = 2.0 * math.atan2(y_best, x_best) * deg if edges.shape[0] > 0 else 0.0
+    max_edge[b] = 2.0 * math.atan2(y_best, x_best) * deg if edges.shape[0] > 0 else 0.0
     max_w = 0.0
     for i in range(quat.shape[1]):
         nw = math.sqrt(
@@ -175,14 +179,14 @@ def metrics_stage(b, p, quat, omega, quat_d, met):
             max_w = nw
         elif max_w == max_w and nw > max_w:
             max_w = nw
-    met.max_omega[b] = max_w
-    if p.leader_follower:
+    max_omega[b] = max_w
+    if leader_follower:
         p0, p1, p2, p3 = quat_d[b, 0], quat_d[b, 1], quat_d[b, 2], quat_d[b, 3]
         y_best, x_best = 0.0, 1.0
         for i in range(quat.shape[1]):
             y, x = relative_parts(p0, p1, p2, p3, quat[b, i, 0], quat[b, i, 1], quat[b, i, 2], quat[b, i, 3])
             if i == 0:
-                met.leader_angle_deg[b] = 2.0 * math.atan2(y, x) * deg
+                leader_angle[b] = 2.0 * math.atan2(y, x) * deg
             y_best, x_best = _keep_larger_angle(y_best, x_best, y, x, i == 0)
-        met.max_angle_to_ref_deg[b] = 2.0 * math.atan2(y_best, x_best) * deg
+        max_to_ref[b] = 2.0 * math.atan2(y_best, x_best) * deg
     return max_w
