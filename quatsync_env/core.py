@@ -137,6 +137,7 @@ class Simulator:
         self._n_rewards, self._n_metrics = len(Rewards._fields), len(Metrics._fields)
         self._reward_row = Rewards._fields.index("reward")
         self._out_specs = pipeline.output_specs(B, N, self.obs_dim)
+        self._obs_row, self._clipped_row = Outputs._fields.index("obs"), Outputs._fields.index("clipped")
         # info's entries: (key, 0 for a Rewards row or 1 for a Metrics row, the row), in the order of step()'s doc
         leader = [(k, 1, Metrics._fields.index(k)) for k in LEADER_METRICS] if config.leader_follower else []
         terms = [(k, 0, i) for i, k in enumerate(Rewards._fields) if k != "reward"]
@@ -352,7 +353,7 @@ class Simulator:
             self.plant.draw(rngs)  # into plant.torque, which the stages read
         self.steps += 1
         before = self._state
-        after = State._make([np.empty_like(a) if fresh else a for a, fresh in zip(before, self._fresh, strict=True)])
+        after = State._make([np.empty(a.shape) if fresh else a for a, fresh in zip(before, self._fresh, strict=True)])
         if self.plant.moving_reference:
             after = after._replace(quat_d=self.plant.reference(self._quat_d0, self.steps))
         self._draw_noise(range(B))
@@ -364,16 +365,16 @@ class Simulator:
         # as rows of one array each, as plain tuples in their containers' field order
         rewards = np.empty((self._n_rewards, B, self.n_agents))
         metrics = np.zeros((self._n_metrics, B))
-        out = Outputs._make([np.empty(shape, dtype) for shape, dtype in self._out_specs])
-        frame = Frame(before=tuple(before), after=tuple(after), rewards=rewards, metrics=metrics, out=tuple(out))
+        out = tuple([np.empty(shape, dtype) for shape, dtype in self._out_specs])  # Outputs' fields, in order
+        frame = Frame(before=tuple(before), after=tuple(after), rewards=rewards, metrics=metrics, out=out)
         self._peak_rate = pipeline.step(self._static, frame)
         self._state = after
-        self.obs = out.obs
+        self.obs = obs = out[self._obs_row]
         parts = (rewards, metrics)
         info = {key: parts[c][row] for key, c, row in self._info_rows}
-        info["clipped"] = out.clipped
+        info["clipped"] = out[self._clipped_row]
         truncated = self.steps >= self.horizon
-        return out.obs, rewards[self._reward_row], truncated, info
+        return obs, rewards[self._reward_row], truncated, info
 
     def check_env_indices(self, env_indices: Any) -> NDArray:
         """``env_indices`` as an int64 array of distinct copies in [0, B); None means all copies."""
