@@ -13,6 +13,8 @@ from numpy.typing import NDArray
 
 from .config import SyncConfig, apply_overrides
 from .core import Simulator
+from .pipeline import STATE_FIELDS
+from .state import StateField
 
 RENDER_MODES = ["human", "rgb_array"]
 STATE_DTYPES = ("float32", "float64")
@@ -59,26 +61,38 @@ def check_state_dtype(state_dtype: Any) -> np.dtype:
     return np.dtype(str(state_dtype))
 
 
+def _global_fields(config: SyncConfig) -> list[StateField]:
+    """The state fields in the global state of ``config``, in order."""
+    return [f for f in STATE_FIELDS.values() if f.in_global_state and f.active(config)]
+
+
 def state_space_for(config: SyncConfig, dtype: np.dtype) -> gymnasium.spaces.Box:
-    """Bounded global state Box ``(7N,)``: quaternion components in [-1, 1], rates in +-omega_obs_bound."""
+    """Bounded global state Box: each field of the global state (:data:`~quatsync_env.pipeline.STATE_FIELDS`)
+    flattened in order, within its bound: ``(7N,)`` by default, quaternion components in [-1, 1], rates in
+    +-omega_obs_bound."""
     n = config.n_agents
-    high = np.concatenate((np.ones(4 * n), np.full(3 * n, config.omega_obs_bound))).astype(dtype)
+    high = np.concatenate([np.full(n * f.width, f.bound(config)) for f in _global_fields(config)]).astype(dtype)
     return gymnasium.spaces.Box(-high, high, dtype=dtype)
 
 
 def global_state(sim: Simulator, dtype: np.dtype, b: int = 0) -> NDArray:
-    """Copy ``b``'s state ``[quat (N*4), omega (N*3)]`` as a fresh ``dtype`` array, clipped to
-    :func:`state_space_for` (rates to ``+-omega_obs_bound``; ``sim.state()`` is the unclipped float64 state)."""
+    """Copy ``b``'s global state (``[quat (N*4), omega (N*3)]`` by default, as :meth:`Simulator.state`) as a
+    fresh ``dtype`` array, clipped to :func:`state_space_for` (rates to ``+-omega_obs_bound``; a unit norm can
+    round to 1 + eps); ``sim.state()`` is the unclipped float64 state."""
     return global_states(sim, dtype, slice(b, b + 1))[0]
 
 
 def global_states(sim: Simulator, dtype: np.dtype, copies: slice | NDArray = slice(None)) -> NDArray:
-    """:func:`global_state` of the selected copies (all by default) at once: shape (B', 7N)."""
-    quat, omega = sim.quat[copies], sim.omega[copies]
-    n, bound = sim.n_agents, sim.config.omega_obs_bound
-    out = np.empty((quat.shape[0], 7 * n), dtype=dtype)
-    np.clip(quat.reshape(-1, 4 * n), -1.0, 1.0, out=out[:, : 4 * n])  # a unit norm can round to 1 + eps
-    np.clip(omega.reshape(-1, 3 * n), -bound, bound, out=out[:, 4 * n :])
+    """:func:`global_state` of the selected copies (all by default) at once: shape (B', state_dim)."""
+    fields = list(zip(_global_fields(sim.config), sim.global_fields(), strict=True))
+    rows = np.arange(sim.n_envs)[copies]
+    widths = [a[0].size for _, a in fields]
+    out = np.empty((rows.shape[0], sum(widths)), dtype=dtype)
+    start = 0
+    for (f, a), w in zip(fields, widths, strict=True):
+        bound = f.bound(sim.config)
+        np.clip(a[copies].reshape(-1, w), -bound, bound, out=out[:, start : start + w])
+        start += w
     return out
 
 
