@@ -230,6 +230,8 @@ def checkpoint_timesteps(path: str | os.PathLike) -> int | None:
 WHICH = ("best", "final", "pretrained")
 """The models of a run folder a spec can name (``RUN::WHICH``)."""
 SPEC_SEP = "::"
+RLLIB_ALGO = "rllib_ppo"
+"""The ``algo`` of a :mod:`train.rllib` run's ``config.json`` (:data:`train.rllib_policy.ALGO`)."""
 MODEL_FILES: dict[str, tuple[str, str | None]] = {
     "best": ("best_model.zip", "best_vecnormalize.pkl"),
     "final": ("final_model.zip", "vecnormalize.pkl"),
@@ -261,7 +263,12 @@ def model_files(run_dir: str | os.PathLike, which: str | None = None) -> tuple[P
     has), never another model in its place; a model zip that cannot be loaded (:func:`checkpoint_problem`) is a
     ``ValueError`` naming the file and the problem."""
     d = Path(run_dir)
-    read_config_json(d)  # a run folder at all
+    if read_config_json(d)["algo"] == RLLIB_ALGO:  # its model is an RLModule state, not a zip
+        from .rllib_policy import checkpoint_of, load_module_state, module_state_file
+
+        state = module_state_file(checkpoint_of(d, which))
+        load_module_state(state)  # loadable, checked before any rollout
+        return state, None
     if which is not None and which not in WHICH:
         raise ValueError(f"which must be one of {WHICH} (or None), got {which!r}")
     order = [which] if which is not None else ["best", "final"]
@@ -290,7 +297,8 @@ def model_files(run_dir: str | os.PathLike, which: str | None = None) -> tuple[P
 
 
 def default_which(run_dir: str | os.PathLike) -> str:
-    """The model ``RUN`` alone names: ``best``, or ``final`` when the run has no ``best_model.zip``."""
+    """The model ``RUN`` alone names: ``best``, or ``final`` when the run has no ``best_model.zip`` (an RLlib
+    run always: it has no periodic evaluation)."""
     return "best" if (Path(run_dir) / MODEL_FILES["best"][0]).is_file() else "final"
 
 

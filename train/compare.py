@@ -252,8 +252,6 @@ def evaluate_scenario(
 ) -> tuple[list[dict[str, Any]], dict[str, dict[str, NDArray]]]:
     """Rows (ranked, the plant-limit row first) and per-policy results of every policy on one scenario
     (``scenario``: its name, for the tuned gains; None when the config carries overrides)."""
-    from .policy import LoadedPolicy
-
     rows: list[dict[str, Any]] = []
     series: dict[str, dict[str, NDArray]] = {}
     pooled: dict[str, dict[str, NDArray]] = {}
@@ -271,7 +269,7 @@ def evaluate_scenario(
         results = []
         for spec in paths:
             path, which = model_spec(spec, args.which)
-            pol = LoadedPolicy(path, which=which, n_envs=args.episodes, n_agents=config.n_agents)
+            pol = load_trained(path, which, args.episodes, config.n_agents)
             _check_layout(pol, config, path)
             t0 = time.time()
             results.append(ev.rollout(pol, config, args.episodes, args.seed))
@@ -297,6 +295,18 @@ def evaluate_scenario(
         series[LIMIT] = per
         ranked = [row, *ranked]
     return ranked, series
+
+
+def load_trained(path: str, which: str | None, n_envs: int, n_agents: int) -> Any:
+    """The trained policy of run folder ``path``: :class:`train.rllib_policy.RLlibPolicy` for an RLlib run
+    (loaded without Ray), else :class:`train.policy.LoadedPolicy` (SB3)."""
+    if common.read_config_json(path)["algo"] == common.RLLIB_ALGO:
+        from .rllib_policy import RLlibPolicy
+
+        return RLlibPolicy(path, which=which, n_envs=n_envs, n_agents=n_agents)
+    from .policy import LoadedPolicy
+
+    return LoadedPolicy(path, which=which, n_envs=n_envs, n_agents=n_agents)
 
 
 def _check_layout(pol: Any, config: SyncConfig, path: str) -> None:

@@ -7,6 +7,14 @@ own virtual environment (``scripts/setup.sh`` makes ``.venv-rllib``); see docs/l
   ``--num-envs-per-env-runner`` copies of the environment. ``--address`` joins an existing Ray cluster
   (``ray start --head`` on one machine, ``ray start --address=HEAD:6379`` on the others); without it
   Ray starts locally.
+- ``--sampler vector`` (the default): each runner steps its copies with one batched simulator, presented
+  to RLlib's ``SingleAgentEnvRunner`` as one Gymnasium vector env of copies x agents single-agent slots
+  (:class:`train.slot_vector_env.QuatSyncSlotVectorEnv`) and one shared RLModule (``default_policy``).
+  ``--sampler multi_agent``: RLlib's ``MultiAgentEnvRunner`` over :class:`QuatSyncMultiAgentEnv`, one
+  simulator per copy, stepped one after the other, and the RLModule ``shared`` that every agent maps to
+  (slower: per-agent episode bookkeeping in Python).
+- Logs: ``progress.csv`` (one line per iteration: returns, PPO losses, synchronisation metrics of the
+  training episodes) and the same values as TensorBoard scalars in ``tb/``.
 - The run folder is the one of :mod:`train.common` (never overwritten): ``config.json``,
   ``checkpoints/ckpt_<n>_steps/`` (RLlib algorithm checkpoints, n = agent-steps), ``final/`` and
   ``timing.txt``. ``--resume RUN`` continues from RUN's latest checkpoint in a new folder, with RUN's
@@ -22,8 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,9 +54,11 @@ from quatsync_env.parallel_env import observation_space_for
 
 from . import cli, common, features
 from .evaluate import EVAL_SEED
+from .rllib_policy import ALGO, POLICY_ID, VECTOR_POLICY_ID, latest_rllib_checkpoint
+from .slot_vector_env import QuatSyncSlotVectorEnv
 
-ALGO = "rllib_ppo"
-POLICY_ID = "shared"
+SAMPLERS = ("vector", "multi_agent")
+SLOT_ENV_ID = "quatsync-slots"  # the Ray registry name of make_slot_env
 
 
 @dataclass
@@ -62,6 +70,13 @@ class Args:
     total_timesteps: int = field(default=2_000_000, metadata={"help": "agent-steps (agents x control periods)"})
     num_env_runners: int = field(default=2, metadata={"help": "Ray env-runner actors (0 = sample in the driver)"})
     num_envs_per_env_runner: int = field(default=16, metadata={"help": "environment copies per env runner"})
+    sampler: str = field(
+        default="vector",
+        metadata={
+            "help": "vector: each runner's copies in one batched simulator, as copies x agents single-agent "
+            "slots; multi_agent: RLlib's MultiAgentEnv, one simulator per copy (slower)"
+        },
+    )
     address: str | None = field(
         default=None, metadata={"help": "Ray cluster address (e.g. 'auto' or HEAD:6379); default: start Ray locally"}
     )
@@ -178,7 +193,8 @@ class SharedPPOModule(DefaultPPOTorchRLModule):
 
 
 def build_algo_config(args: Args, config: SyncConfig):
-    """The ``PPOConfig``: one RLModule ``shared`` that every agent maps to (parameter sharing)."""
+    """The ``PPOConfig``: one RLModule that every agent of every copy uses (parameter sharing), ``default_policy``
+    on the vector sampler, ``shared`` on the multi-agent one."""
     from ray.rllib.algorithms.ppo import PPOConfig
     from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
     from ray.rllib.core.rl_module.rl_module import RLModuleSpec
@@ -188,52 +204,94 @@ def build_algo_config(args: Args, config: SyncConfig):
             f"need num_env_runners >= 0 and num_envs_per_env_runner >= 1, got {args.num_env_runners} and "
             f"{args.num_envs_per_env_runner}"
         )
+    if args.sampler not in SAMPLERS:
+        raise ValueError(f"--sampler must be one of {SAMPLERS}, got {args.sampler!r}")
     hidden = [int(x) for x in args.net_arch]
-    return (
-        PPOConfig()
-        .environment(
-            QuatSyncMultiAgentEnv,
-            env_config={"sync_config": config.to_dict(), "frame_diff": args.frame_diff},
-        )
-        .env_runners(
-            num_env_runners=args.num_env_runners,
-            num_envs_per_env_runner=args.num_envs_per_env_runner,
-            num_cpus_per_env_runner=1,
-        )
-        .multi_agent(policies={POLICY_ID}, policy_mapping_fn=_map_to_shared, count_steps_by="agent_steps")
-        .rl_module(
-            rl_module_spec=MultiRLModuleSpec(
-                rl_module_specs={
-                    POLICY_ID: RLModuleSpec(
-                        module_class=SharedPPOModule,
-                        model_config={
-                            "fcnet_hiddens": hidden,
-                            "fcnet_activation": "tanh",
-                            "free_log_std": True,
-                            "log_std_init": args.log_std_init,
-                        },
-                    )
-                }
-            )
-        )
-        .training(
-            train_batch_size_per_learner=args.train_batch_size,
-            minibatch_size=args.minibatch_size,
-            num_epochs=args.num_epochs,
-            lr=args.learning_rate,
-            gamma=args.gamma,
-            lambda_=args.gae_lambda,
-            clip_param=args.clip_range,
-            entropy_coeff=args.ent_coef,
-            # as SB3's PPO (train.ppo): no KL penalty beside the clipped objective, value loss weight 0.5,
-            # gradient norm clipped at 0.5
-            use_kl_loss=False,
-            vf_loss_coeff=0.5,
-            grad_clip=0.5,
-            grad_clip_by="global_norm",
-        )
-        .debugging(seed=args.seed)
+    module = RLModuleSpec(
+        module_class=SharedPPOModule,
+        model_config={
+            "fcnet_hiddens": hidden,
+            "fcnet_activation": "tanh",
+            "free_log_std": True,
+            "log_std_init": args.log_std_init,
+        },
     )
+    env_config = {"sync_config": config.to_dict(), "frame_diff": args.frame_diff}
+    algo = PPOConfig()
+    if args.sampler == "vector":
+        from ray.tune.registry import register_env
+
+        # RLlib builds the runner's env with gymnasium.make_vec(num_envs=slots) through the vector entry
+        # point, which calls the registered creator make_slot_env(env_config | {"num_envs": slots})
+        register_env(SLOT_ENV_ID, make_slot_env)
+        algo = (
+            # the actions go to the env as sampled: the simulator clips them to [-1, 1] itself, and RLlib's
+            # per-slot unsquash and clip (a Python call per agent and step) halved the sampling rate
+            algo.environment(SLOT_ENV_ID, env_config=env_config, normalize_actions=False, clip_actions=False)
+            .env_runners(
+                num_env_runners=args.num_env_runners,
+                num_envs_per_env_runner=args.num_envs_per_env_runner * config.n_agents,
+                num_cpus_per_env_runner=1,
+                gym_env_vectorize_mode="vector_entry_point",
+            )
+            .rl_module(rl_module_spec=module)
+            .callbacks(on_sample_end=log_sync_metrics)
+        )
+    else:
+        algo = (
+            algo.environment(QuatSyncMultiAgentEnv, env_config=env_config)
+            .env_runners(
+                num_env_runners=args.num_env_runners,
+                num_envs_per_env_runner=args.num_envs_per_env_runner,
+                num_cpus_per_env_runner=1,
+            )
+            .multi_agent(policies={POLICY_ID}, policy_mapping_fn=_map_to_shared, count_steps_by="agent_steps")
+            .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs={POLICY_ID: module}))
+        )
+    return algo.training(
+        train_batch_size_per_learner=args.train_batch_size,
+        minibatch_size=args.minibatch_size,
+        num_epochs=args.num_epochs,
+        lr=args.learning_rate,
+        gamma=args.gamma,
+        lambda_=args.gae_lambda,
+        clip_param=args.clip_range,
+        entropy_coeff=args.ent_coef,
+        # as SB3's PPO (train.ppo): no KL penalty beside the clipped objective, value loss weight 0.5,
+        # gradient norm clipped at 0.5
+        use_kl_loss=False,
+        vf_loss_coeff=0.5,
+        grad_clip=0.5,
+        grad_clip_by="global_norm",
+    ).debugging(seed=args.seed)
+
+
+def make_slot_env(env_config: dict[str, Any]) -> QuatSyncSlotVectorEnv:
+    """The vector sampler's env (RLlib's env creator): ``env_config["num_envs"]`` slots, i.e. that many over N
+    copies of ``env_config["sync_config"]`` in one :class:`QuatSyncSlotVectorEnv`."""
+    config = SyncConfig.from_dict(env_config["sync_config"])
+    slots = int(env_config.get("num_envs", config.n_agents))
+    if slots < 1 or slots % config.n_agents:
+        raise ValueError(f"the vector sampler needs a multiple of n_agents={config.n_agents} slots, got {slots}")
+    return QuatSyncSlotVectorEnv(config, slots // config.n_agents, frame_diff=bool(env_config.get("frame_diff", True)))
+
+
+SYNC_KEYS = ("final_error_deg", "final_max_edge_deg", "success_1deg", "time_to_1deg_s", "saturation")
+
+
+def log_sync_metrics(*, env_runner: Any, metrics_logger: Any = None, **kwargs: Any) -> None:
+    """``on_sample_end`` callback: log the synchronisation metrics of the copy episodes that finished in this
+    sample under ``env_runners/sync/<key>``, means over the last ``metrics_num_episodes_for_smoothing``
+    episodes, as RLlib's own episode metrics (``time_to_1deg_s`` over the successful ones)."""
+    env = getattr(env_runner.env, "unwrapped", None)
+    if metrics_logger is None or not isinstance(env, QuatSyncSlotVectorEnv):
+        return
+    window = env_runner.config.metrics_num_episodes_for_smoothing
+    for ep in env.pop_finished_episodes():
+        for key, value in ep.items():
+            if np.isfinite(value):
+                metrics_logger.log_value(("sync", key), float(value), window=window)
+        metrics_logger.log_value(("sync", "episodes"), 1, reduce="sum")
 
 
 def _map_to_shared(agent_id: Any, episode: Any = None, **kwargs: Any) -> str:
@@ -250,20 +308,6 @@ def _ray_init(address: str | None) -> None:
     else:
         # "local": always a new local instance (never a cluster that a stale address file points to)
         ray.init(address="local", include_dashboard=False, log_to_driver=False)
-
-
-def latest_rllib_checkpoint(run_dir: str | os.PathLike) -> tuple[Path, int]:
-    """The newest ``checkpoints/ckpt_<n>_steps/`` folder of a run: (path, n)."""
-    ck = Path(run_dir) / "checkpoints"
-    found = []
-    for p in ck.glob("ckpt_*_steps") if ck.is_dir() else []:
-        m = re.fullmatch(r"ckpt_(\d+)_steps", p.name)
-        if m and p.is_dir():
-            found.append((int(m.group(1)), p))
-    if not found:
-        raise ValueError(f"no checkpoint in {str(ck)!r}; nothing to resume")
-    n, path = max(found)
-    return path, n
 
 
 def _agent_steps(result: dict[str, Any]) -> int:
@@ -300,6 +344,8 @@ def _prepare(args: Args) -> tuple[Args, SyncConfig, Path, Path | None, int]:
             "verbose",
         }
         args, config = common.resumed_args(args, ALGO, keep)
+        if "sampler" not in common.read_config_json(args.resume)["args"]:  # saved before --sampler existed
+            args = dataclasses.replace(args, sampler="multi_agent")
         ckpt, n_done = latest_rllib_checkpoint(args.resume)
         resumed_from = {"run_dir": str(args.resume), "checkpoint": str(ckpt), "timesteps": n_done}
     else:
@@ -332,8 +378,12 @@ def train(args: Args) -> Path:
     base = None
     next_ckpt = (steps_before // args.checkpoint_freq + 1) * args.checkpoint_freq if args.checkpoint_freq > 0 else None
     it = 0
+    from torch.utils.tensorboard import SummaryWriter
+
+    module_id = module_id_of(args.sampler)
+    tb = SummaryWriter(str(run_dir / "tb"))
     with open(run_dir / "progress.csv", "x") as log:
-        log.write("iteration,agent_steps,wall_s,episode_return_mean,agent_steps_per_s\n")
+        log.write(",".join(PROGRESS_COLUMNS) + "\n")
         while done < args.total_timesteps and time.time() < deadline:
             t_it = time.time()
             result = algo.train()
@@ -343,17 +393,25 @@ def train(args: Args) -> Path:
                 # restore_from_path may bring the old run's lifetime counters back: use the first delta
                 base = life - _iteration_agent_steps(result)
             done = steps_before + life - base
-            from ray.rllib.utils.metrics import ENV_RUNNER_RESULTS, EPISODE_RETURN_MEAN
-
-            ret = result.get(ENV_RUNNER_RESULTS, {}).get(EPISODE_RETURN_MEAN, float("nan"))
             rate = _iteration_agent_steps(result) / max(time.time() - t_it, 1e-9)
-            log.write(f"{it},{done},{time.time() - t0:.1f},{ret},{rate:.0f}\n")
+            row = progress_row(result, module_id)
+            row.update(iteration=it, agent_steps=done, wall_s=round(time.time() - t0, 1), agent_steps_per_s=round(rate))
+            log.write(",".join(str(row[c]) for c in PROGRESS_COLUMNS) + "\n")
             log.flush()
+            for col, tag in TB_TAGS.items():
+                if np.isfinite(row[col]):
+                    tb.add_scalar(tag, row[col], done)
+            tb.flush()
             if args.verbose:
-                print(f"[rllib] it {it}: {done} agent-steps, return {ret:.3f}, {rate:.0f} agent-steps/s", flush=True)
+                print(
+                    f"[rllib] it {it}: {done} agent-steps, return {row['episode_return_mean']:.3f}, final max edge "
+                    f"{row['sync_final_max_edge_deg']:.3g} deg, {rate:.0f} agent-steps/s",
+                    flush=True,
+                )
             if next_ckpt is not None and done >= next_ckpt:
                 algo.save_to_path(str(run_dir / "checkpoints" / f"ckpt_{done}_steps"))
                 next_ckpt = (done // args.checkpoint_freq + 1) * args.checkpoint_freq
+    tb.close()
     last = run_dir / "checkpoints" / f"ckpt_{done}_steps"
     if not last.exists():  # not saved by the periodic checkpoint of the last iteration
         algo.save_to_path(str(last))
@@ -369,6 +427,62 @@ def train(args: Args) -> Path:
 
         evaluate(run_dir, args.eval_episodes, seed=args.eval_seed)
     return run_dir
+
+
+PROGRESS_COLUMNS = (
+    "iteration",
+    "agent_steps",
+    "wall_s",
+    "episode_return_mean",
+    "episode_len_mean",
+    "episodes",
+    "policy_loss",
+    "vf_loss",
+    "entropy",
+    "vf_explained_var",
+    "total_loss",
+    *(f"sync_{k}" for k in SYNC_KEYS),
+    "sync_episodes",
+    "agent_steps_per_s",
+)
+"""The columns of a run's ``progress.csv`` (NaN where an iteration has no value: no episode ended yet)."""
+
+TB_TAGS = {
+    "episode_return_mean": "rollout/episode_return_mean",
+    "episode_len_mean": "rollout/episode_len_mean",
+    "policy_loss": "train/policy_loss",
+    "vf_loss": "train/vf_loss",
+    "entropy": "train/entropy",
+    "vf_explained_var": "train/vf_explained_var",
+    "total_loss": "train/total_loss",
+    **{f"sync_{k}": f"sync_train/{k}" for k in SYNC_KEYS},
+    "agent_steps_per_s": "time/agent_steps_per_s",
+}
+"""``progress.csv`` column -> TensorBoard tag (``tb/`` in the run folder; the step is the agent-step count)."""
+
+
+def module_id_of(sampler: str) -> str:
+    """The RLModule id a run of ``--sampler sampler`` trains (and its checkpoints hold)."""
+    return VECTOR_POLICY_ID if sampler == "vector" else POLICY_ID
+
+
+def progress_row(result: dict[str, Any], module_id: str) -> dict[str, float]:
+    """Returns, PPO losses and synchronisation metrics of one ``Algorithm.train()`` result (NaN where absent)."""
+    from ray.rllib.utils.metrics import ENV_RUNNER_RESULTS, LEARNER_RESULTS
+
+    runners = result.get(ENV_RUNNER_RESULTS, {})
+    learner = result.get(LEARNER_RESULTS, {}).get(module_id, {})
+    sync = runners.get("sync", {})
+    nan = float("nan")
+    row = {
+        "episode_return_mean": runners.get("episode_return_mean", nan),
+        "episode_len_mean": runners.get("episode_len_mean", nan),
+        "episodes": runners.get("num_episodes", 0),
+        **{k: learner.get(k, nan) for k in ("policy_loss", "vf_loss", "entropy", "vf_explained_var", "total_loss")},
+        **{f"sync_{k}": sync.get(k, nan) for k in SYNC_KEYS},
+        "sync_episodes": sync.get("episodes", 0),
+    }
+    return {k: float(v) for k, v in row.items()}
 
 
 def _iteration_agent_steps(result: dict[str, Any]) -> int:

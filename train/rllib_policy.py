@@ -1,14 +1,20 @@
-"""A trained :mod:`train.rllib` policy, loaded without a Ray cluster, and its evaluation against the analytic laws.
+"""A trained :mod:`train.rllib` policy, loaded without Ray, and its evaluation against the analytic laws.
 
 :class:`RLlibPolicy` has ``reset()`` / ``act_batch(obs (B, N, obs_dim)) -> (B, N, 3)``, the interface of
-:func:`train.evaluate.rollout`; :func:`evaluate` is ``python -m train.rllib --evaluate RUN``. Needs the
-``rllib`` extra (its own virtual environment, see :mod:`train.rllib`).
+:func:`train.evaluate.rollout`; :func:`evaluate` is ``python -m train.rllib --evaluate RUN``. Loading needs
+numpy only (no Ray, no torch): an RLlib checkpoint stores its RLModule's weights as a pickle of numpy arrays
+(``learner_group/learner/rl_module/<module>/module_state.pkl``), read here with an unpickler that admits
+numpy arrays and nothing else, and the actor's MLP is evaluated in numpy. So ``train.compare --models RUN``
+takes an RLlib run folder in the main environment, where Ray is not installed. ``tests/test_rllib.py``
+checks these actions equal RLlib's own ``RLModule.forward_inference``.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import pickle
+import re
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +26,129 @@ from quatsync_env.core import Simulator
 
 from . import common, features
 from .atomic import write_atomic
-from .rllib import ALGO, POLICY_ID, latest_rllib_checkpoint
+
+ALGO = common.RLLIB_ALGO
+POLICY_ID = "shared"  # the RLModule of --sampler multi_agent
+VECTOR_POLICY_ID = "default_policy"  # RLlib's single-agent module id (ray.rllib.core.DEFAULT_MODULE_ID)
+MODULE_DIR = Path("learner_group", "learner", "rl_module")
+"""Where an RLlib algorithm checkpoint keeps its RLModules (one folder per module id)."""
+
+
+def latest_rllib_checkpoint(run_dir: str | os.PathLike) -> tuple[Path, int]:
+    """The newest ``checkpoints/ckpt_<n>_steps/`` folder of a run: (path, n)."""
+    ck = Path(run_dir) / "checkpoints"
+    found = []
+    for p in ck.glob("ckpt_*_steps") if ck.is_dir() else []:
+        m = re.fullmatch(r"ckpt_(\d+)_steps", p.name)
+        if m and p.is_dir():
+            found.append((int(m.group(1)), p))
+    if not found:
+        raise ValueError(f"no checkpoint in {str(ck)!r}; nothing to resume")
+    n, path = max(found)
+    return path, n
+
+
+def checkpoint_of(run_dir: str | os.PathLike, which: str | None = "final") -> Path:
+    """The algorithm checkpoint folder of model ``which`` of an RLlib run: ``final`` (the end of training,
+    ``final/``; also what ``None`` names) or ``latest`` (the newest ``checkpoints/ckpt_<n>_steps/``).
+    A named model that is missing is a ``ValueError`` saying what the run has, never another model in its
+    place; ``best`` and ``pretrained`` are refused (an RLlib run has no periodic evaluation and no clone)."""
+    d = Path(run_dir)
+    if which is None:
+        which = "final"
+    if which not in ("final", "latest"):
+        raise ValueError(
+            f"model {str(d)}::{which}: an RLlib run has only its final model ('final', what the run folder alone "
+            "names) and its checkpoints ('latest'); it has no periodic evaluation to pick a best model from"
+        )
+    if which == "latest":
+        return latest_rllib_checkpoint(d)[0]
+    final = d / "final"
+    if not final.is_dir():
+        try:
+            have = f"its newest checkpoint is {latest_rllib_checkpoint(d)[0]} (python -m train.rllib --resume {d})"
+        except ValueError:
+            have = "it has no checkpoint either"
+        raise ValueError(f"model {str(d)}::final: {str(final)!r} is missing (training was interrupted?); {have}")
+    return final
+
+
+def module_state_file(ckpt: str | os.PathLike) -> Path:
+    """The ``module_state.pkl`` of the trained RLModule in an algorithm checkpoint folder (``default_policy``
+    of the vector sampler or ``shared`` of the multi-agent one); ``ValueError`` if there is none."""
+    base = Path(ckpt) / MODULE_DIR
+    for module_id in (VECTOR_POLICY_ID, POLICY_ID):
+        f = base / module_id / "module_state.pkl"
+        if f.is_file():
+            return f
+    raise ValueError(
+        f"{str(ckpt)!r} holds no RLModule {VECTOR_POLICY_ID!r} or {POLICY_ID!r} (no {base}/<id>/module_state.pkl)"
+    )
+
+
+class _NumpyOnly(pickle.Unpickler):
+    """Unpickles dicts of numpy arrays and refuses any other class (a module state is nothing else)."""
+
+    _ALLOWED = {
+        ("numpy", "ndarray"),
+        ("numpy", "dtype"),
+        ("numpy.core.multiarray", "_reconstruct"),
+        ("numpy._core.multiarray", "_reconstruct"),
+        ("numpy.core.multiarray", "scalar"),
+        ("numpy._core.multiarray", "scalar"),
+        ("numpy._core.numeric", "_frombuffer"),
+        ("numpy.core.numeric", "_frombuffer"),
+        ("collections", "OrderedDict"),
+    }
+
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) not in self._ALLOWED:
+            raise pickle.UnpicklingError(f"a module state holds numpy arrays only, not {module}.{name}")
+        return super().find_class(module, name)
+
+
+def load_module_state(path: str | os.PathLike) -> dict[str, NDArray]:
+    """The weights of an RLModule checkpoint file (``module_state.pkl``): parameter name -> numpy array."""
+    try:
+        with open(path, "rb") as fh:
+            state = _NumpyOnly(fh).load()
+    except (pickle.UnpicklingError, EOFError, ValueError, AttributeError) as e:
+        raise ValueError(f"RLModule state {str(path)!r} cannot be loaded: {e}") from None
+    if not isinstance(state, dict) or not all(isinstance(v, np.ndarray) for v in state.values()):
+        raise ValueError(f"RLModule state {str(path)!r} is not a dict of numpy arrays")
+    return state
+
+
+def _linear_layers(state: dict[str, NDArray], prefix: str) -> list[tuple[NDArray, NDArray]]:
+    """The ``(weight, bias)`` pairs of the torch ``Sequential`` whose parameters start with ``prefix``, in order."""
+    idx = sorted(int(m.group(1)) for k in state if (m := re.fullmatch(re.escape(prefix) + r"(\d+)\.weight", k)))
+    return [
+        (state[f"{prefix}{i}.weight"].astype(np.float32), state[f"{prefix}{i}.bias"].astype(np.float32)) for i in idx
+    ]
+
+
+class ActorMLP:
+    """The Gaussian mean of RLlib's default PPO module (``DefaultPPOTorchRLModule``, separate actor and critic
+    encoders, ``fcnet_activation="tanh"``, no head hidden layers, ``free_log_std``): ``tanh`` after every actor
+    encoder layer (``encoder.actor_encoder.net.mlp``), then the linear head ``pi.net.mlp``; in numpy."""
+
+    def __init__(self, state: dict[str, NDArray], source: str = "the module state"):
+        self.encoder = _linear_layers(state, "encoder.actor_encoder.net.mlp.")
+        self.head = _linear_layers(state, "pi.net.mlp.")
+        if not self.encoder or len(self.head) != 1 or "pi.log_std" not in state:
+            raise ValueError(
+                f"{source} is not the actor of train.rllib's PPO module (separate actor encoder, one linear head, "
+                f"a free log std); its parameters: {sorted(state)}"
+            )
+        self.obs_dim = self.encoder[0][0].shape[1]
+        self.act_dim = self.head[0][0].shape[0]
+
+    def __call__(self, x: NDArray) -> NDArray:
+        h = x.astype(np.float32)
+        for w, b in self.encoder:
+            h = np.tanh(h @ w.T + b)
+        w, b = self.head[0]
+        return h @ w.T + b
 
 
 class RLlibPolicy:
@@ -28,37 +156,40 @@ class RLlibPolicy:
 
     ``act_batch(obs (B, N, obs_dim)) -> (B, N, 3)``: the Gaussian mean of the shared RLModule, clipped
     to [-1, 1], with the run's frame difference applied per copy (zero delta after ``reset``).
-    ``which="final"`` (the end of training) or ``"latest"`` (the newest checkpoint); ``"final"`` falls
-    back to the newest checkpoint when the run was interrupted. ``"best"`` (``train.compare``'s default)
-    means ``"final"``: RLlib runs have no periodic evaluation to pick a best model from. The attributes
-    ``frame_stack``, ``recurrent`` and ``action_scale`` mirror :class:`train.policy.LoadedPolicy`'s.
-    Loads only the RLModule (torch), no Ray cluster.
+    ``which="final"`` (the end of training; ``None`` names it too) or ``"latest"`` (the newest checkpoint);
+    see :func:`checkpoint_of`. The attributes ``frame_stack``, ``recurrent`` and ``action_scale`` mirror
+    :class:`train.policy.LoadedPolicy`'s, ``meta`` is the run's ``config.json``. Needs no Ray.
     """
 
-    def __init__(self, run_dir: str | os.PathLike, which: str = "final", n_envs: int = 1, n_agents: int | None = None):
-        if which not in ("final", "latest", "best"):
-            raise ValueError(f"which must be 'final', 'latest' or 'best', got {which!r}")
+    def __init__(
+        self, run_dir: str | os.PathLike, which: str | None = "final", n_envs: int = 1, n_agents: int | None = None
+    ):
         self.run_dir = Path(run_dir)
         self.meta = common.read_config_json(self.run_dir)
         if self.meta["algo"] != ALGO:
             raise ValueError(f"{str(run_dir)!r} is a {self.meta['algo']} run, not {ALGO}")
+        if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
+            raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
         self.algo = ALGO
+        self.which = "final" if which is None else which
         self.config = SyncConfig.from_dict(self.meta["sync_config"])
         self.frame_diff = bool(self.meta["args"].get("frame_diff", True))
         self.frame_stack, self.recurrent, self.action_scale = 1, False, 1.0
         self.n_agents = self.config.n_agents if n_agents is None else int(n_agents)
         self.n_envs = int(n_envs)
-        final = self.run_dir / "final"
-        ckpt = final if which != "latest" and final.is_dir() else latest_rllib_checkpoint(self.run_dir)[0]
+        ckpt = checkpoint_of(self.run_dir, self.which)
         self.model_path = ckpt
-        from ray.rllib.core import COMPONENT_LEARNER, COMPONENT_LEARNER_GROUP, COMPONENT_RL_MODULE
-        from ray.rllib.core.rl_module.rl_module import RLModule
-
-        module_dir = ckpt / COMPONENT_LEARNER_GROUP / COMPONENT_LEARNER / COMPONENT_RL_MODULE / POLICY_ID
-        if not module_dir.is_dir():
-            raise ValueError(f"{str(ckpt)!r} holds no RLModule {POLICY_ID!r} ({module_dir} is missing)")
-        self.module = RLModule.from_checkpoint(str(module_dir))
+        """The algorithm checkpoint folder loaded."""
+        self.state_file = module_state_file(ckpt)
+        self.actor = ActorMLP(load_module_state(self.state_file), str(self.state_file))
         self.obs_dim = Simulator(self.config, 1).obs_dim
+        want = self.obs_dim * (2 if self.frame_diff else 1)
+        if self.actor.obs_dim != want or self.actor.act_dim != 3:
+            raise ValueError(
+                f"{str(self.state_file)!r} maps {self.actor.obs_dim} inputs to {self.actor.act_dim} outputs; the "
+                f"run's scenario needs {want} -> 3"
+            )
+        self.spec = f"{self.run_dir}::{self.which} ({ckpt})"
         self.reset()
 
     def reset(self, env_indices: NDArray | None = None) -> None:
@@ -71,9 +202,6 @@ class RLlibPolicy:
 
     def act_batch(self, obs: NDArray) -> NDArray:
         """(B, N, obs_dim) raw observations -> (B, N, 3) actions in [-1, 1]."""
-        import torch
-        from ray.rllib.core.columns import Columns
-
         B, N, d = obs.shape
         if B != self.n_envs or N != self.n_agents or d != self.obs_dim:
             raise ValueError(f"obs must have shape ({self.n_envs}, {self.n_agents}, {self.obs_dim}), got {obs.shape}")
@@ -83,9 +211,7 @@ class RLlibPolicy:
             self._prev = x
             x = features.with_frame_delta(x, prev, self.config.dt)
         self._starts[:] = False
-        with torch.no_grad():
-            out = self.module.forward_inference({Columns.OBS: torch.from_numpy(x.reshape(B * N, -1))})
-        mean = out[Columns.ACTION_DIST_INPUTS][:, :3].numpy()  # diagonal Gaussian: [mean, log_std]
+        mean = self.actor(x.reshape(B * N, -1))
         return np.clip(mean, -1.0, 1.0).reshape(B, N, 3).astype(np.float64)
 
 
@@ -101,7 +227,6 @@ def evaluate(run_dir: str | os.PathLike, episodes: int, seed: int, which: str = 
 
     stem = evaluation_stem(run_dir, which, episodes, seed)
 
-    common.set_torch_threads(1)  # one thread is several times faster at these batch sizes
     pol = RLlibPolicy(run_dir, which=which, n_envs=episodes)
     config = pol.config.replace(max_steps=None, w_precision=0.0)
     cargs = compare.Args(episodes=episodes, seed=seed, include_rate_reference=False, reps=1000, plots=False)
