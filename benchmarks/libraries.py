@@ -15,7 +15,9 @@ entry runs in turn (never two at once), with torch on one thread, on the default
   (BenchMARL's collection timer);
 - ``sb3 ppo``: SB3's PPO on :class:`train.vec_env.QuatSyncVecEnv` with ``train.rllib``'s batch (10,240
   agent-steps, minibatch 1,024, 5 epochs, 128-128 tanh), whole iterations;
-- ``rllib ppo``: ``train.rllib_bench`` (1 and 2 env runners), whole iterations and sampling alone.
+- ``rllib ppo``: ``train.rllib_bench`` (1 and 2 env runners, 16 copies each), whole iterations and sampling
+  alone, with both samplers of ``train.rllib``: ``vector`` (each runner's copies in one batched simulator, as
+  copies x agents single-agent slots) and ``multi_agent`` (RLlib's ``MultiAgentEnv``, one copy at a time).
 
 The machine may be shared: the load average before and after is printed, and ratios are meaningful only
 between rows of the same run.
@@ -188,10 +190,11 @@ def sb3_ppo(copies: int, batches: int, max_steps: int) -> dict[str, Any]:
     return {"agent_steps": n_steps * env.num_envs * batches, "wall_s": times[-1] - times[1]}
 
 
-def rllib(python: str, iterations: int) -> list[dict[str, Any]]:
+def rllib(python: str, iterations: int, samplers: list[str]) -> list[dict[str, Any]]:
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "rllib.json")
-        cmd = [python, "-m", "train.rllib_bench", "--runners", "1", "2", "--iterations", str(iterations), "--out", out]
+        cmd = [python, "-m", "train.rllib_bench", "--samplers", *samplers, "--runners", "1", "2"]
+        cmd += ["--iterations", str(iterations), "--out", out]
         subprocess.run(cmd, cwd=ROOT, check=True)
         with open(out) as fh:
             return json.load(fh)["rows"]
@@ -207,6 +210,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     p.add_argument("--skip", nargs="*", default=[], help="entries to skip: torchrl benchmarl sb3 rllib")
     p.add_argument("--rllib-python", default=None, help="the RLlib venv's python (e.g. .venv-rllib/bin/python)")
     p.add_argument("--rllib-iterations", type=int, default=4)
+    p.add_argument(
+        "--rllib-samplers", nargs="+", default=["vector", "multi_agent"], help="train.rllib --sampler values"
+    )
     p.add_argument("--out", default=None, help="write the rows as JSON here (must not exist)")
     a = p.parse_args(argv)
     if a.out is not None and Path(a.out).exists():
@@ -239,8 +245,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     if "sb3" not in a.skip:
         add("sb3 ppo", "QuatSyncVecEnv (16 copies)", sb3_ppo(16, a.batches, a.max_steps))
     if "rllib" not in a.skip and a.rllib_python:
-        for r in rllib(a.rllib_python, a.rllib_iterations):
-            add("rllib ppo", f"{r['num_env_runners']} env runner(s)", r)
+        for r in rllib(a.rllib_python, a.rllib_iterations, a.rllib_samplers):
+            add("rllib ppo", f"{r['sampler']} sampler, {r['num_env_runners']} env runner(s)", r)
             rows[-1]["sampling_agent_steps_per_s"] = r["sampling_agent_steps_per_s"]
     load1 = os.getloadavg()
     print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores; load average (1/5/15 min)")

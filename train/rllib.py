@@ -22,8 +22,9 @@ own virtual environment (``scripts/setup.sh`` makes ``.venv-rllib``); see docs/l
 - Timesteps count agent-steps, as in :mod:`train.ppo`. Observations get the frame difference
   ``(o_t - o_{t-1}) / dt`` like ``train.ppo --frame-diff`` (the default).
 
-:class:`train.rllib_policy.RLlibPolicy` loads a run's policy (no Ray cluster needed) with ``reset()`` /
-``act_batch(obs (B, N, obs_dim)) -> (B, N, 3)``, the interface of :func:`train.evaluate.rollout`.
+:class:`train.rllib_policy.RLlibPolicy` loads a run's policy without Ray (numpy only) with ``reset()`` /
+``act_batch(obs (B, N, obs_dim)) -> (B, N, 3)``, the interface of :func:`train.evaluate.rollout`, so
+``train.compare --models RUN`` takes an RLlib run folder in the main environment.
 """
 
 from __future__ import annotations
