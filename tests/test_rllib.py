@@ -196,6 +196,18 @@ def test_slot_vector_env_follows_the_simulator():
         env.step(act.T)
 
 
+def test_env_runners_get_distinct_copies():
+    """RLlib resets runner k's env with seed + k: runner 1's copies and runner 2's must not share a seed."""
+    config = make_config("default", ["max_steps=4", "n_agents=3", "graph=path"])
+    envs = [rllib.make_slot_env({"sync_config": config.to_dict(), "num_envs": 3 * 4}) for _ in range(2)]
+    # runners 1 and 2 of a run with --seed 1
+    first = [env.reset(seed=2 + k)[0].reshape(4, 3, -1)[:, 0] for k, env in enumerate(envs)]
+    starts = np.concatenate(first)
+    assert len({row.tobytes() for row in starts}) == 8
+    expected = Simulator(config, 1).reset(seed=2 * 4 + 1)[0, 0].astype(np.float32)  # runner 1, copy 1
+    np.testing.assert_array_equal(first[0][1, : expected.size], expected)
+
+
 def test_vector_sampler_logs_learns_the_wiring_and_compare_takes_the_run(tmp_path):
     """A tiny run on the vector sampler: every iteration ends episodes, so progress.csv has returns, PPO losses
     and the synchronisation metrics, and TensorBoard gets them; the numpy policy acts as RLlib's own module;

@@ -274,7 +274,9 @@ def make_slot_env(env_config: dict[str, Any]) -> QuatSyncSlotVectorEnv:
     slots = int(env_config.get("num_envs", config.n_agents))
     if slots < 1 or slots % config.n_agents:
         raise ValueError(f"the vector sampler needs a multiple of n_agents={config.n_agents} slots, got {slots}")
-    return QuatSyncSlotVectorEnv(config, slots // config.n_agents, frame_diff=bool(env_config.get("frame_diff", True)))
+    frame_diff = bool(env_config.get("frame_diff", True))
+    # RLlib resets runner k's env with seed + k: seed blocks keep the runners' copies on distinct seeds
+    return QuatSyncSlotVectorEnv(config, slots // config.n_agents, frame_diff=frame_diff, seed_blocks=True)
 
 
 SYNC_KEYS = ("final_error_deg", "final_max_edge_deg", "success_1deg", "time_to_1deg_s", "saturation")

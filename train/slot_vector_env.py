@@ -15,8 +15,10 @@ policy controls all of them. Slot ``k = copy * N + agent``. Per slot:
 
 Autoreset ``NEXT_STEP`` (Gymnasium's default, what RLlib's ``SingleAgentEnvRunner`` expects): the step after
 a copy ended resets it instead of stepping it, returning its first observation with reward 0, no flags, and
-ignoring its actions. Seeding: ``reset(seed=s)`` seeds copy ``b`` with ``s + b`` (as every front end does);
-later resets continue each copy's generator. ``infos`` is ``{}``.
+ignoring its actions. Seeding: ``reset(seed=s)`` seeds copy ``b`` with ``s + b`` (as every front end does),
+or with ``s * n_copies + b`` when ``seed_blocks``: RLlib seeds env runner ``k`` with ``seed + k``, and blocks
+of ``n_copies`` keep the copies of different runners on different seeds (``s + b`` would give runner 1's
+copy 1 the seed of runner 2's copy 0). Later resets continue each copy's generator. ``infos`` is ``{}``.
 
 Synchronisation metrics: :attr:`tracker`, a :class:`train.sync_episodes.SyncEpisodeTracker`, holds one entry
 per finished copy episode (final error, final max edge angle, success at 1 deg, time to 1 deg, saturation;
@@ -50,11 +52,19 @@ class QuatSyncSlotVectorEnv(VectorEnv):
         n_copies: number B of environment copies, stepped together.
         frame_diff: append ``(o_t - o_{t-1}) / dt`` to each slot's observation.
         threshold_deg: the success threshold of the synchronisation metrics [deg].
+        seed_blocks: ``reset(seed=s)`` seeds copy ``b`` with ``s * n_copies + b`` instead of ``s + b``.
     """
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP}
 
-    def __init__(self, config: SyncConfig, n_copies: int, frame_diff: bool = True, threshold_deg: float = 1.0):
+    def __init__(
+        self,
+        config: SyncConfig,
+        n_copies: int,
+        frame_diff: bool = True,
+        threshold_deg: float = 1.0,
+        seed_blocks: bool = False,
+    ):
         if not isinstance(config, SyncConfig):
             raise TypeError(f"config must be a SyncConfig, got {type(config).__name__}")
         if isinstance(n_copies, bool) or not isinstance(n_copies, (int, np.integer)) or n_copies < 1:
@@ -63,6 +73,7 @@ class QuatSyncSlotVectorEnv(VectorEnv):
         self.n_copies, self.n_agents = int(n_copies), config.n_agents
         self.num_envs = self.n_copies * self.n_agents
         self.frame_diff = bool(frame_diff)
+        self.seed_blocks = bool(seed_blocks)
         self.sim = Simulator(config, n_envs=self.n_copies)
         base = observation_space_for(self.sim)
         self.single_observation_space = frame_delta_space(base, config.dt) if self.frame_diff else base
@@ -90,11 +101,14 @@ class QuatSyncSlotVectorEnv(VectorEnv):
         return with_frame_delta(o, prev, self.config.dt).reshape(self.num_envs, -1)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        """Reset every copy; ``seed`` (an int) seeds copy ``b`` with ``seed + b``; ``options`` as the
-        simulator's (``quat``, ``omega``, ``quat_d``) for every copy."""
+        """Reset every copy; ``seed`` (an int) seeds copy ``b`` with ``seed + b`` (``seed * n_copies + b`` with
+        ``seed_blocks``); ``options`` as the simulator's (``quat``, ``omega``, ``quat_d``) for every copy."""
         if isinstance(seed, bool) or not (seed is None or isinstance(seed, (int, np.integer))):
             raise TypeError(f"seed must be an int or None (copy b gets seed + b), got {seed!r}")
-        obs = self.sim.reset(seed=check_seed(seed), options=options)
+        seed = check_seed(seed)
+        if seed is not None and self.seed_blocks:
+            seed = check_seed(int(seed) * self.n_copies)
+        obs = self.sim.reset(seed=seed, options=options)
         self._pending[:] = False
         self._has_reset = True
         self.tracker.on_reset(self.sim, None)
