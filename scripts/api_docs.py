@@ -1,7 +1,7 @@
 """Build the API reference (HTML, from the docstrings) with pdoc: ``python scripts/api_docs.py [OUT_DIR]``.
 
 Every module of quatsync_env, baselines and train is listed explicitly (quatsync_env's ``__all__`` would
-otherwise hide its submodules from pdoc), except the RLlib modules, which import Ray (it lives in
+otherwise hide its submodules from pdoc), except the RLlib training modules, which import Ray (it lives in
 .venv-rllib). Default output: ``api/``.
 """
 
@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 PACKAGES = ("quatsync_env", "baselines", "train")
-SKIP = ("train.rllib", "train.rllib_bench", "train.rllib_policy")
+SKIP = ("train.rllib", "train.rllib_bench")
 
 
 def modules() -> list[str]:
