@@ -1,7 +1,7 @@
 """Build the API reference (HTML, from the docstrings) with pdoc: ``python scripts/api_docs.py [OUT_DIR]``.
 
 Every module of quatsync_env, baselines and train is documented (quatsync_env's ``__all__`` hides most of
-its submodules from pdoc's own walk, so they are named explicitly, each once), except the RLlib modules,
+its submodules from pdoc's own walk, so they are named explicitly, each once), except the RLlib training modules,
 which import Ray (it lives in .venv-rllib). Default output: ``api/``. The docstrings' Sphinx roles
 (``:func:`x```, ``:class:`~a.b.C```, ...) are rendered as pdoc's linked inline code. A pdoc warning is an
 error here (``tests/test_docs.py`` builds the reference).
@@ -18,7 +18,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # this checkout's packages, not another installed copy
 PACKAGES = ("quatsync_env", "baselines", "train")
-SKIP = ("train.rllib", "train.rllib_bench", "train.rllib_policy")
+SKIP = ("train.rllib", "train.rllib_bench")
 ROLE = re.compile(r":(?:py:)?(?:func|class|meth|mod|data|attr|obj|exc|const):`~?([^`<]+?)(?:\s*<([^>]+)>)?`")
 
 
