@@ -16,7 +16,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from baselines.tuned import LAWS, config_for, make_law  # noqa: E402
+from baselines.tuned import LAWS, applies, config_for, make_law  # noqa: E402
 from quatsync_env.core import Simulator  # noqa: E402
 from quatsync_env.scenarios import make_scenario  # noqa: E402
 
@@ -27,6 +27,8 @@ def main() -> None:
         base = make_scenario(scenario)
         for law in LAWS:
             cfg = config_for(law, base)
+            if not applies(law, cfg):  # e.g. the rate feed-forward is a leader-follower law
+                continue
             sim = Simulator(cfg, n_envs=1)
             obs = sim.reset(seed=0)
             with warnings.catch_warnings():

@@ -25,3 +25,15 @@ def test_each_setup_installs_what_its_command_needs():
     assert extras["rllib"] == {"rllib", "train", "dev"}
     assert "setup.sh test" in (ROOT / "scripts" / "test.sh").read_text()
     assert re.search(r"^bash scripts/setup.sh$", (ROOT / "scripts" / "main.sh").read_text(), re.M)
+
+
+def test_warm_kernels_runs_every_law_that_applies(capsys):
+    """The set-up's last step (scripts/warm_kernels.py): one action of every tuned law in both modes, skipping
+    the laws a mode does not define (the rate feed-forward is leader-follower only), so the set-up finishes."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("warm_kernels", ROOT / "scripts" / "warm_kernels.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    mod.main()
+    assert "numba kernels compiled and cached" in capsys.readouterr().err
