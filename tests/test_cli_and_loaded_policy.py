@@ -10,6 +10,7 @@ import importlib
 import io
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -198,7 +199,10 @@ def test_usage_line_names_the_module(module, capsys):
     with pytest.raises(SystemExit) as e:
         mod.main(["--help"])
     assert e.value.code == 0
-    assert capsys.readouterr().out.startswith(f"usage: python -m {module} ")
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: python -m {module} ")
+    # the docstrings' Sphinx roles are plain text in the description and the epilog
+    assert not re.search(r":(func|class|meth|mod|data|attr):`", out), out
 
 
 def test_every_script_runs_through_the_one_entry_point():

@@ -104,7 +104,7 @@ def parser(module: str, description: str | None, epilog: str | None = None, **kw
     return argparse.ArgumentParser(
         prog=prog(module),
         description=None if description is None else common.plain_roles(description),  # Sphinx roles as plain text
-        epilog=epilog,
+        epilog=None if epilog is None else common.plain_roles(epilog),
         formatter_class=_HelpFormatter,
         **kw,
     )
