@@ -46,6 +46,18 @@ __all__ = [
 ]
 
 
+def check_observation_dict(observations: Any, n_envs: int, agent_names: list[str]) -> None:
+    """The checks of a policy's dict form (``{agent_name: obs}`` for one environment copy), shared by the
+    analytic controllers and ``train.policy.LoadedPolicy``: one copy, a dict, no unknown agent."""
+    if n_envs != 1:
+        raise ValueError(f"the dict form drives one environment; this policy has n_envs={n_envs}")
+    if not isinstance(observations, dict):
+        raise ValueError(f"observations must be a dict {{agent: obs}}, got {type(observations).__name__}")
+    unknown = sorted(set(observations) - set(agent_names), key=str)
+    if unknown:
+        raise ValueError(f"observations for unknown agent(s) {unknown}; agents are {agent_names}")
+
+
 class ObservationPolicy:
     """Base class: observation checks, the dict and batched forms, torque-to-action scaling.
 
@@ -96,13 +108,7 @@ class ObservationPolicy:
     # ------------------------------------------------------------------------------------------
     def __call__(self, observations: dict[str, Any]) -> dict[str, NDArray]:
         """Dict form: ``{agent_name: obs (obs_dim,)}`` -> ``{agent_name: action (3,)}`` (one control period)."""
-        if self.n_envs != 1:
-            raise ValueError(f"the dict form drives one environment; this policy has n_envs={self.n_envs}")
-        if not isinstance(observations, dict):
-            raise ValueError(f"observations must be a dict {{agent: obs}}, got {type(observations).__name__}")
-        unknown = sorted(set(observations) - set(self._index), key=str)
-        if unknown:
-            raise ValueError(f"observations for unknown agent(s) {unknown}; agents are {self.agent_names}")
+        check_observation_dict(observations, self.n_envs, self.agent_names)
         names = sorted(observations, key=self._index.__getitem__)
         if not names:
             return {}

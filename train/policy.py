@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
+from baselines.controllers import check_observation_dict
 from quatsync_env.config import SyncConfig
 from quatsync_env.core import ObsLayout, agent_name
 
@@ -248,13 +249,7 @@ class LoadedPolicy:
         """Dict form, as a baseline's: ``{agent_name: obs (obs_dim,)}`` -> ``{agent_name: action (3,)}`` (float64,
         one control period) for the one environment copy (``n_envs == 1``); every agent's observation is needed
         (the frame difference and stack are per agent, so no agent may skip a step)."""
-        if self.n_envs != 1:
-            raise ValueError(f"the dict form drives one environment; this policy has n_envs={self.n_envs}")
-        if not isinstance(observations, dict):
-            raise ValueError(f"observations must be a dict {{agent: obs}}, got {type(observations).__name__}")
-        unknown = sorted(set(observations) - set(self._index), key=str)
-        if unknown:
-            raise ValueError(f"observations for unknown agent(s) {unknown}; agents are {self.agent_names}")
+        check_observation_dict(observations, self.n_envs, self.agent_names)
         missing = [a for a in self.agent_names if a not in observations]
         if missing:
             raise ValueError(
