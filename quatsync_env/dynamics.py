@@ -43,7 +43,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from ._jit import njit
 
@@ -286,7 +286,7 @@ def integrate_adaptive(
     inertia: NDArray,
     inertia_inv: NDArray,
     dt: float,
-    counts: NDArray,
+    counts: ArrayLike,
     substeps: int | None = None,
 ) -> tuple[NDArray, NDArray]:
     """Advance ``eq:followersa``-``eq:followersb`` over ``dt`` [s] with the torque held, ``counts[..., i]`` RK4
