@@ -112,7 +112,7 @@ class Simulator:
         (its actions are ignored, no disturbance acts) until it is reset."""
         self._any_terminated = False
         self._peak_rate = 0.0  # largest |omega_i| over all copies after the last step
-        self.obs = np.zeros((B, N, self.obs_dim))
+        self.obs: NDArray = np.zeros((B, N, self.obs_dim))
         self._rngs: list[np.random.Generator] | None = None
         self._has_reset = np.zeros(B, dtype=bool)
         self._all_reset = False
@@ -365,7 +365,7 @@ class Simulator:
         # as rows of one array each, as plain tuples in their containers' field order
         rewards = np.empty((self._n_rewards, B, self.n_agents))
         metrics = np.zeros((self._n_metrics, B))
-        out = tuple([np.empty(shape, dtype) for shape, dtype in self._out_specs])  # Outputs' fields, in order
+        out: tuple[NDArray, ...] = tuple([np.empty(shape, dt) for shape, dt in self._out_specs])  # Outputs' fields
         frame = Frame(before=tuple(before), after=tuple(after), rewards=rewards, metrics=metrics, out=out)
         self._peak_rate = pipeline.step(self._static, frame)
         self._state = after

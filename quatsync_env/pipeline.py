@@ -228,11 +228,11 @@ def output_specs(n_envs: int, n_agents: int, obs_dim: int) -> tuple[tuple[tuple[
     """The (shape, dtype) of each :class:`Outputs` field, in field order (the simulator allocates fresh
     arrays of these every step)."""
     B, N = n_envs, n_agents
-    specs = Outputs(
+    specs: dict[str, tuple[tuple[int, ...], type]] = dict(
         obs=((B, N, obs_dim), np.float64), clipped=((B, N), np.int64),
         command=((B, N, 3), np.float64), torque=((B, N, 3), np.float64),
     )  # fmt: skip
-    return tuple(specs)
+    return tuple(specs[name] for name in Outputs._fields)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -286,17 +286,21 @@ class Static(NamedTuple):
 
 
 class Frame(NamedTuple):
-    """What one step writes besides the containers of :class:`Static`."""
+    """What one step writes besides the containers of :class:`Static`. Its containers cross into the compiled
+    code as plain tuples (``tuple(container)``, one compiled signature), so that is how they are typed."""
 
-    before: State
-    after: State
-    """The state after the step (written; its ``quat_d`` is the reference at the new time, set before)."""
+    before: tuple[NDArray, ...]
+    """The :class:`State` before the step, its arrays in field order."""
+    after: tuple[NDArray, ...]
+    """The :class:`State` after the step, likewise (written; its ``quat_d`` is the reference at the new time,
+    set before)."""
     rewards: NDArray
     """(5, B, N) the :class:`Rewards`, one row per field in field order (one array crosses into the
     compiled code; :func:`~quatsync_env._jit.rows` names its rows there)."""
     metrics: NDArray
     """(4, B) the :class:`Metrics`, likewise (zeroed: the leader's stay 0 without a leader)."""
-    out: Outputs
+    out: tuple[NDArray, ...]
+    """The :class:`Outputs`, their arrays in field order (written)."""
 
 
 def plain(static: Static) -> tuple:
