@@ -26,7 +26,7 @@ equal step by step).
 from __future__ import annotations
 
 import functools
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium
 import numpy as np
@@ -40,6 +40,9 @@ from .config import SyncConfig
 from .core import TERMINATION_REASON, ResetNeededError
 from .front_end import check_state_dtype, global_states, json_spec
 from .gym_env import QuatSyncEnv
+
+if TYPE_CHECKING:  # matplotlib (render.py's) is imported only when rendering
+    from .render import Renderer
 
 AUTORESET_MODES = tuple(m.value for m in AutoresetMode)
 
@@ -79,6 +82,7 @@ class InfoBatcher:
         if len(info) != len(self._keys) or fused != self._fused or tuple(info) != self._keys:
             self._make_plan(info, fused)
         if fused:
+            assert base is not None  # fused says so
             k_, b_, n_ = base.shape
             total = (base.reshape(k_ * b_, n_) @ _ones(n_)).reshape(k_, b_)
         masks = np.ones((len(info), reward.shape[0]), dtype=bool)  # one allocation, a row per key
@@ -172,7 +176,7 @@ class QuatSyncVectorEnv(VectorEnv):
         self._needs_reset = np.zeros(self.num_envs, dtype=bool)
         self._any_pending = False
         self._batch_infos = InfoBatcher()
-        self._renderer = None
+        self._renderer: Renderer | None = None
         self._has_reset = False
 
     @property
@@ -200,10 +204,11 @@ class QuatSyncVectorEnv(VectorEnv):
                     f"got {mask!r}"
                 )
             idx = np.flatnonzero(mask)
+        seeds: list[int | None]
         if seed is None or isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
             seeds = [None] * len(idx) if seed is None else [int(seed) + int(b) for b in idx]
         else:
-            seeds = list(seed)
+            seeds = list(seed)  # type: ignore[arg-type]  # a bool seed (an int to mypy) lands here: TypeError
             if len(seeds) != self.num_envs:
                 raise ValueError(f"a list of seeds must have num_envs={self.num_envs} entries, got {len(seeds)}")
             seeds = [seeds[b] for b in idx]
@@ -212,7 +217,7 @@ class QuatSyncVectorEnv(VectorEnv):
             obs = self.sim.reset(seed=seed, options=opts)  # copy b seeded seed + b, as Gymnasium does
         else:
             for b, s in zip(idx, seeds, strict=True):
-                obs = self.sim.reset(seed=s, env_indices=[b], options=opts)
+                obs = self.sim.reset(seed=s, env_indices=[int(b)], options=opts)
         self._needs_reset[idx] = False
         self._any_pending = bool(self._needs_reset.any())
         self._has_reset = True
