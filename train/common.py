@@ -250,6 +250,10 @@ WHICH = ("best", "final", "pretrained")
 SPEC_SEP = "::"
 RLLIB_ALGO = "rllib_ppo"
 """The ``algo`` of a :mod:`train.rllib` run's ``config.json`` (:data:`train.rllib_policy.ALGO`)."""
+APG_ALGO = "apg"
+"""The ``algo`` of a :mod:`train.apg` run's ``config.json`` (:data:`train.apg.ALGO`); its one model is ``final``."""
+APG_POLICY = "policy.npz"
+"""An APG run's policy file (:data:`train.apg.POLICY_FILE`)."""
 MODEL_FILES: dict[str, tuple[str, str | None]] = {
     "best": ("best_model.zip", "best_vecnormalize.pkl"),
     "final": ("final_model.zip", "vecnormalize.pkl"),
@@ -281,7 +285,18 @@ def model_files(run_dir: str | os.PathLike, which: str | None = None) -> tuple[P
     has), never another model in its place; a model zip that cannot be loaded (:func:`checkpoint_problem`) is a
     ``ValueError`` naming the file and the problem."""
     d = Path(run_dir)
-    if read_config_json(d)["algo"] == RLLIB_ALGO:  # its model is an RLModule state, not a zip
+    algo = read_config_json(d)["algo"]
+    if algo == APG_ALGO:  # one model: the policy's weights
+        if which not in (None, "final"):
+            raise ValueError(
+                f"model {str(d) + SPEC_SEP + str(which)!r}: an APG run has one model, its final policy "
+                f"{APG_POLICY} (name it {str(d)!r} or {str(d) + SPEC_SEP + 'final'!r})"
+            )
+        policy = d / APG_POLICY
+        if not policy.is_file():
+            raise ValueError(f"model {str(d)!r}: the APG run has no {APG_POLICY} (interrupted in its first phase?)")
+        return policy, None
+    if algo == RLLIB_ALGO:  # its model is an RLModule state, not a zip
         from .rllib_policy import checkpoint_of, load_module_state, module_state_file
 
         state = module_state_file(checkpoint_of(d, which))

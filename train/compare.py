@@ -127,8 +127,10 @@ def _defaults(algo: str) -> Any:
     """The ``Args()`` of ``train.<algo>`` (None for another algorithm), its budget the one a new run gets."""
     import dataclasses
 
-    from . import ppo, sac
+    from . import apg, ppo, sac
 
+    if algo == apg.ALGO:
+        return apg.Args()
     mod = {"ppo": ppo, "sac": sac}.get(algo)
     if mod is None:
         return None
@@ -307,9 +309,15 @@ def evaluate_scenario(
 
 
 def load_trained(path: str, which: str | None, n_envs: int, n_agents: int) -> Any:
-    """The trained policy of run folder ``path``: :class:`train.rllib_policy.RLlibPolicy` for an RLlib run
-    (loaded without Ray), else :class:`train.policy.LoadedPolicy` (SB3)."""
-    if common.read_config_json(path)["algo"] == common.RLLIB_ALGO:
+    """The trained policy of run folder ``path``: :class:`train.apg.APGPolicy` for an APG run,
+    :class:`train.rllib_policy.RLlibPolicy` for an RLlib run (loaded without Ray), else
+    :class:`train.policy.LoadedPolicy` (SB3)."""
+    algo = common.read_config_json(path)["algo"]
+    if algo == common.APG_ALGO:
+        from .apg import APGPolicy
+
+        return APGPolicy(path, n_envs=n_envs, n_agents=n_agents)
+    if algo == common.RLLIB_ALGO:
         from .rllib_policy import RLlibPolicy
 
         return RLlibPolicy(path, which=which, n_envs=n_envs, n_agents=n_agents)

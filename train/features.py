@@ -100,21 +100,23 @@ def _check_layout(layout: ObsLayout) -> None:
         )
 
 
-def error_scaled(aug: NDArray, layout: ObsLayout, p: ErrorScaling) -> tuple[NDArray, NDArray]:
+def error_scaled(aug: NDArray, layout: ObsLayout, p: ErrorScaling, xp: Any = np) -> tuple[NDArray, NDArray]:
     """Features and scales from frame-difference-augmented observations.
 
     Args:
         aug: ``[o, delta]`` rows as :class:`train.vec_env.VecFrameDelta` builds them, shape (..., 2 * dim).
         layout: the observation layout of ``o`` (velocity-free).
         p: the parameters.
+        xp: the array namespace, ``numpy`` (the default) or ``jax.numpy`` (:mod:`train.apg` trains through the
+            same formula; it keeps the input's dtype and returns the features unconverted).
     Returns:
-        ``(features (..., feature_dim) float32, scale (...,) float64)``.
+        ``(features (..., feature_dim) float32, scale (...,) float64)`` with numpy.
     """
     _check_layout(layout)
     dim = layout.dim
     if aug.shape[-1] != 2 * dim:
         raise ValueError(f"error scaling expects [obs, frame difference] rows of size {2 * dim}, got {aug.shape[-1]}")
-    x = np.asarray(aug, dtype=np.float64)
+    x = np.asarray(aug, dtype=np.float64) if xp is np else aug
     o, dl = x[..., :dim], x[..., dim:]
     m, D = layout.n_vectors, layout.max_degree
     lead = x.shape[:-1]
@@ -128,15 +130,15 @@ def error_scaled(aug: NDArray, layout: ObsLayout, p: ErrorScaling) -> tuple[NDAr
     rel = (nbr - own[..., None, :]) * mask[..., None]
     rel_d = (ref - own) * flag
     sq = (
-        np.sum(rel * rel, axis=(-1, -2))
-        + np.sum(rel_d * rel_d, axis=-1)
-        + np.sum(d_own * d_own, axis=-1)
-        + np.sum(d_nbr * d_nbr, axis=(-1, -2))
+        xp.sum(rel * rel, axis=(-1, -2))
+        + xp.sum(rel_d * rel_d, axis=-1)
+        + xp.sum(d_own * d_own, axis=-1)
+        + xp.sum(d_nbr * d_nbr, axis=(-1, -2))
     )
-    scale = np.maximum(np.sqrt(sq), p.floor)
+    scale = xp.sqrt(xp.maximum(sq, p.floor * p.floor))  # = max(|.|, floor), with a finite gradient at 0
     inv = (1.0 / scale)[..., None]
-    level = (np.clip(np.log10(scale), p.level_low, p.level_high) - p.level_low) / (p.level_high - p.level_low)
-    feats = np.concatenate(
+    level = (xp.clip(xp.log10(scale), p.level_low, p.level_high) - p.level_low) / (p.level_high - p.level_low)
+    feats = xp.concatenate(
         (
             own,
             (rel * inv[..., None]).reshape(*lead, -1),
@@ -149,7 +151,7 @@ def error_scaled(aug: NDArray, layout: ObsLayout, p: ErrorScaling) -> tuple[NDAr
         ),
         axis=-1,
     )
-    return feats.astype(np.float32), scale
+    return (feats.astype(np.float32) if xp is np else feats), scale
 
 
 def scaled_action(a: NDArray, scale: NDArray, p: ErrorScaling) -> NDArray:

@@ -1,0 +1,154 @@
+"""Analytic policy gradients through the JAX twin (train.apg): the policy's formula, training, the run folder."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+jax = pytest.importorskip("jax")
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp  # noqa: E402
+
+from quatsync_env import SyncConfig  # noqa: E402
+from quatsync_env.core import Simulator  # noqa: E402
+from quatsync_env.layout import ObsLayout  # noqa: E402
+from train import apg, common  # noqa: E402
+from train import evaluate as ev  # noqa: E402
+from train.features import ErrorScaling, error_scaled, feature_dim  # noqa: E402
+
+
+def _obs_pair(config: SyncConfig, n: int = 4):
+    sim = Simulator(config, n_envs=n)
+    prev = sim.reset(seed=3).copy()
+    obs, *_ = sim.step(np.random.default_rng(0).uniform(-1, 1, (n, config.n_agents, 3)))
+    return obs, prev
+
+
+def _weights(layout: ObsLayout, seed: int = 0, hidden=(16, 16)):
+    sizes = [feature_dim(layout), *hidden, 3]
+    return [
+        (np.asarray(W, np.float64), np.asarray(b, np.float64) + 0.01)
+        for W, b in apg.init_weights(jax.random.PRNGKey(seed), sizes)
+    ]
+
+
+@pytest.mark.parametrize("mode", ["leaderless", "leader_follower"])
+def test_numpy_and_jax_policies_are_one_formula(mode):
+    config = SyncConfig(n_agents=5, mode=mode)
+    layout = ObsLayout.from_config(config)
+    obs, prev = _obs_pair(config)
+    p = ErrorScaling(gain=5.0)
+    aug = np.concatenate((obs, (obs - prev) / config.dt), axis=-1)
+    f_np, s_np = error_scaled(aug, layout, p)
+    f_j, s_j = error_scaled(jnp.asarray(aug), layout, p, xp=jnp)
+    np.testing.assert_allclose(np.asarray(f_j), f_np, rtol=1e-6, atol=1e-6)  # numpy's features are float32
+    np.testing.assert_allclose(np.asarray(s_j), s_np, rtol=1e-12)
+    w = _weights(layout)
+    u_np = apg.act(w, obs, prev, layout, p, config.dt)
+    u_j = apg.act(
+        [(jnp.asarray(W), jnp.asarray(b)) for W, b in w], jnp.asarray(obs), jnp.asarray(prev), layout, p, config.dt, jnp
+    )
+    np.testing.assert_allclose(np.asarray(u_j), u_np, rtol=1e-6, atol=1e-9)  # float32 features in numpy
+    assert u_np.shape == (4, 5, 3) and np.all(np.abs(u_np) < 1.0) and np.abs(u_np).max() > 1e-4
+
+
+def test_the_scale_has_a_finite_gradient_at_synchronisation():
+    config = SyncConfig(n_agents=3)
+    layout = ObsLayout.from_config(config)
+    sim = Simulator(config, n_envs=1)
+    sim.reset(seed=0, options={"quat": np.tile([0.0, 0.0, 0.0, 1.0], (3, 1)), "omega": np.zeros((3, 3))})
+    obs = jnp.asarray(sim.obs)
+    w = [(jnp.asarray(W), jnp.asarray(b)) for W, b in _weights(layout)]
+
+    def f(x):
+        return jnp.sum(apg.act(w, x, x, layout, ErrorScaling(), config.dt, jnp))
+
+    g = jax.grad(f)(obs)
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_config_and_args_refuse_bad_values():
+    with pytest.raises(ValueError, match="episode_steps .* multiple of window"):
+        apg.APGConfig(episode_steps=100, window=30)
+    with pytest.raises(ValueError, match="n_envs"):
+        apg.APGConfig(n_envs=0)
+    with pytest.raises(ValueError, match="gamma"):
+        apg.APGConfig(gamma=1.5)
+    with pytest.raises(ValueError, match="hidden"):
+        apg.APGConfig(hidden=())
+    with pytest.raises(ValueError, match="--hidden"):
+        apg.phase_configs(apg.Args(hidden="64,x"))
+    with pytest.raises(ValueError, match="seed"):
+        apg.check_args(apg.Args(seed=10**8))
+    with pytest.raises(ValueError, match="velocity-free"):
+        apg.check_args(apg.Args(override=["include_angular_velocity=true"]))
+
+
+@pytest.mark.slow
+def test_training_improves_a_small_formation_and_the_run_loads_everywhere(tmp_path):
+    """A short APG run on 3 bodies (path graph, 1.5 s episodes): the policy it saves synchronises the numba
+    environment's held-out episodes far better than no torque, through every loader of a run folder."""
+    run = tmp_path / "apg_run"
+    argv = [
+        "--override", "n_agents=3", "max_steps=300",
+        "--n-envs", "16", "--episode-steps", "150", "--window", "50",
+        "--iterations", "150", "--fine-tune-iterations", "20", "--substep-bound", "1",
+        "--hidden", "32,32", "--eval-episodes", "16", "--run-dir", str(run),
+    ]  # fmt: skip
+    out = apg.main(argv)
+    assert out == run
+    meta = json.loads((run / "config.json").read_text())
+    assert meta["algo"] == apg.ALGO and len(meta["phases"]) == 2 and meta["agent_steps"] == 170 * 16 * 50 * 3
+    summary = json.loads((run / "eval.json").read_text())
+    assert summary["episodes"] == 16 and [e["phase"] for e in summary["phases"]] == [1, 2]
+    history = json.loads((run / "history.json").read_text())
+    assert [h["phase"] for h in history] == [1] * 150 + [2] * 20
+
+    config = common.make_config("default", ["n_agents=3", "max_steps=300"])
+    pol = apg.APGPolicy(run)
+    trained = ev.rollout(pol, config, 16)
+    zero = ev.rollout(_Zero(), config, 16)
+    assert np.median(trained["final_error_deg"]) < 0.1 * np.median(zero["final_error_deg"])
+    assert summary["success_1deg"] == pytest.approx(trained["success_1deg"].mean())
+
+    # the comparison's loaders: one model, RUN or RUN::final
+    from train.compare import load_trained
+
+    assert common.model_files(run) == (run / apg.POLICY_FILE, None)
+    assert common.resolve_model(f"{run}::final")[1:] == ("final", run / apg.POLICY_FILE)
+    with pytest.raises(ValueError, match="one model"):
+        common.model_files(run, "best")
+    loaded = load_trained(str(run), None, 4, 3)
+    assert isinstance(loaded, apg.APGPolicy)
+    with pytest.raises(ValueError, match="trained for 3 agents"):
+        apg.APGPolicy(run, n_agents=4)
+
+    # called like a baseline: a dict of observations in, a dict of actions out, the same as act_batch
+    sim = Simulator(config, n_envs=1)
+    obs = sim.reset(seed=7)
+    loaded.reset()
+    d = loaded({f"agent_{i}": obs[0, i] for i in range(3)})
+    pol.reset()
+    np.testing.assert_allclose(np.stack([d[f"agent_{i}"] for i in range(3)]), pol.act_batch(obs)[0])
+    with pytest.raises(ValueError, match="finite"):
+        pol.act_batch(np.full_like(obs, np.nan))
+    with pytest.raises(ValueError, match="observations must be"):
+        pol.act_batch(obs[0])
+    with pytest.raises(FileExistsError, match="exists"):
+        apg.main(argv)  # never overwrites a run folder
+
+
+def test_a_run_folder_of_another_algorithm_is_refused(tmp_path):
+    (tmp_path / "config.json").write_text(json.dumps({"algo": "ppo"}))
+    with pytest.raises(ValueError, match="not an APG run"):
+        apg.APGPolicy(tmp_path)
+
+
+class _Zero:
+    def reset(self, env_indices=None):
+        pass
+
+    def act_batch(self, obs):
+        return np.zeros(obs.shape[:-1] + (3,))

@@ -1,0 +1,591 @@
+"""Analytic policy gradients through the JAX twin: back-propagation of the episode cost through the step.
+
+A policy of the SB3 recipe's error-scaled form (:mod:`train.features`: the agent's own observation row and its
+frame difference, velocity-free, decentralised, one network shared by every agent) is trained by gradient
+ascent on the return of episodes simulated by the twin (:mod:`quatsync_env.jax`), the gradient taken through
+the dynamics (RK4), the measurements, the observation and the reward, exactly (``jax.grad``), as in APG and
+SHAC (Xu et al., 2022):
+
+- **Policy.** ``x = error_scaled([o_t, (o_t - o_{t-1}) / dt])`` (scale ``s``, :func:`train.features.error_scaled`),
+  ``a = MLP(x)`` (tanh hidden layers, linear output) and the action ``u = tanh(gain * min(s, scale_cap) * a)``
+  per component: smooth (a per-component clip would pass no gradient where it saturates), in (-1, 1), and
+  linear in the error near synchronisation, so that what is learnt at 1 deg holds at 0.01 deg.
+- **Objective.** The environment's reward (``eq:cost``: attitude, kinetic and effort terms, per agent) plus the
+  precision term ``-dt w_precision log10(1 + e_i / eps)`` (:mod:`quatsync_env.rewards`), which pays for every
+  decade of error and so for the last tenth of a degree; summed over ``episode_steps`` steps of ``n_envs``
+  copies from the scenario's random initial conditions, averaged over copies and agents.
+- **Windows and critic (SHAC).** With ``window < episode_steps`` the episode is cut into windows of
+  ``window`` steps: the gradient of each window's return plus a learned value of the state it ends in,
+  ``gamma**window V(x_T)`` (per agent, on the agent's features, fitted to the windows' discounted returns by
+  TD(lambda)), flows back through that window only, and the state is carried on to the next window without
+  gradient. ``window = episode_steps`` is back-propagation through the whole episode (no critic).
+
+The twin runs with ``substep_bound`` fixed RK4 substeps (differentiable; exact below about 7.4 rad/s per
+substep in the default scenario). The trained policy is a :class:`APGPolicy`: numpy inference, called like the
+controllers of :mod:`baselines` (``act_batch``, a dict form), evaluated in the numba environment by
+:mod:`train.evaluate` and loadable by ``train.compare --models RUN``. Its training copies are drawn from JAX keys
+(``jax.random.PRNGKey(seed)``), a different generator from the held-out numpy streams of the comparisons.
+
+``python -m train.apg --iterations 300`` trains on the default scenario and evaluates on 100 held-out episodes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from quatsync_env.config import SyncConfig
+from quatsync_env.layout import ObsLayout
+
+from . import cli
+from .atomic import write_atomic
+from .features import ErrorScaling, error_scaled, feature_dim
+
+ALGO = "apg"
+"""The ``algo`` of an APG run's ``config.json``."""
+POLICY_FILE = "policy.npz"
+"""The trained weights of a run folder (``final`` model; ``best`` is the same file)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class APGConfig:
+    """Settings of :func:`train` (defaults for the default scenario on 2 CPU cores)."""
+
+    n_envs: int = 32  # copies per gradient step
+    episode_steps: int = 300  # steps per training episode (3 s at dt = 0.01 s)
+    window: int = 300  # steps per back-propagation window (= episode_steps: the whole episode, no critic)
+    iterations: int = 300  # updates: one window of every copy and one gradient step each
+    lr: float = 1e-3
+    lr_end: float = 1e-4  # cosine decay to this rate
+    max_grad_norm: float = 1.0
+    hidden: tuple[int, ...] = (64, 64)
+    gain: float = 5.0  # u = tanh(gain * min(s, scale_cap) * a)
+    w_precision: float = 0.1
+    gamma: float = 0.99  # discount of the windows' returns and the critic (window < episode_steps)
+    critic: bool = True  # the value bootstrap at a window's end (window < episode_steps)
+    td_lambda: float = 0.95
+    critic_lr: float = 1e-3
+    critic_iters: int = 8
+    substep_bound: int = 1
+    x64: bool = False
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("n_envs", "episode_steps", "window", "iterations", "critic_iters", "substep_bound"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if self.episode_steps % self.window:
+            raise ValueError(f"episode_steps ({self.episode_steps}) must be a multiple of window ({self.window})")
+        for name in ("lr", "lr_end", "max_grad_norm", "gain", "critic_lr"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+        if not (
+            isinstance(self.w_precision, (int, float)) and math.isfinite(self.w_precision) and self.w_precision >= 0
+        ):
+            raise ValueError(f"w_precision must be a finite number >= 0, got {self.w_precision!r}")
+        for name in ("gamma", "td_lambda"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0 < v <= 1):
+                raise ValueError(f"{name} must be in (0, 1], got {v!r}")
+        if not self.hidden or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in self.hidden):
+            raise ValueError(f"hidden must be a non-empty tuple of positive integers, got {self.hidden!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed < 2**31:
+            raise ValueError(f"seed must be an integer in [0, 2**31), got {self.seed!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+
+# ----------------------------------------------------------------------------------------------
+# the policy (one formula, numpy or jax.numpy)
+
+
+def mlp(weights: list[tuple[Any, Any]], x: Any, xp: Any = np) -> Any:
+    """The network: tanh hidden layers, linear output; ``weights`` [(W (in, out), b (out,))] per layer."""
+    for W, b in weights[:-1]:
+        x = xp.tanh(x @ W + b)
+    W, b = weights[-1]
+    return x @ W + b
+
+
+def act(
+    weights: list[tuple[Any, Any]],
+    obs: Any,
+    prev: Any,
+    layout: ObsLayout,
+    scaling: ErrorScaling,
+    dt: float,
+    xp: Any = np,
+) -> Any:
+    """The policy's action (..., 3) in (-1, 1) from observation rows ``obs`` and the previous ones ``prev``
+    (..., dim): ``tanh(gain * min(s, scale_cap) * MLP(error_scaled([obs, (obs - prev) / dt])))``."""
+    aug = xp.concatenate((obs, (obs - prev) / dt), axis=-1)
+    feats, scale = error_scaled(aug, layout, scaling, xp=xp)
+    a = mlp(weights, feats, xp)
+    return xp.tanh(scaling.gain * xp.minimum(scale, scaling.scale_cap)[..., None] * a)
+
+
+def init_weights(key: Any, sizes: list[int]) -> list[tuple[Any, Any]]:
+    """Glorot-uniform layers, the last one scaled by 0.01 (small initial actions), zero biases."""
+    import jax
+
+    weights = []
+    keys = jax.random.split(key, len(sizes) - 1)
+    for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+        lim = math.sqrt(6.0 / (n_in + n_out)) * (0.01 if i == len(sizes) - 2 else 1.0)
+        W = jax.random.uniform(keys[i], (n_in, n_out), minval=-lim, maxval=lim)
+        weights.append((W, jax.numpy.zeros((n_out,))))
+    return weights
+
+
+class APGPolicy:
+    """A trained APG policy (numpy inference), called like :mod:`baselines`'s controllers.
+
+    ``act_batch(obs (B, N, dim)) -> (B, N, 3)`` keeps each copy's previous observation (the frame difference);
+    ``reset(env_indices=None)`` forgets it (the first step of an episode has a zero difference);
+    ``policy(obs_dict) -> {agent: action}`` for one copy.
+    """
+
+    action_bound = 1.0
+
+    def __init__(self, run_dir: str | Path, n_envs: int | None = None, n_agents: int | None = None) -> None:
+        self.run_dir = Path(run_dir)
+        cfg = json.loads((self.run_dir / "config.json").read_text())
+        if cfg.get("algo") != ALGO:
+            raise ValueError(f"{str(self.run_dir)!r} is not an APG run (config.json algo {cfg.get('algo')!r})")
+        self.meta = cfg
+        self.which = "final"
+        self.config = SyncConfig.from_dict(cfg["sync_config"])
+        if n_agents is not None and n_agents != self.config.n_agents:
+            raise ValueError(
+                f"the policy of {str(self.run_dir)!r} was trained for {self.config.n_agents} agents, got {n_agents}"
+            )
+        self.layout = ObsLayout.from_config(self.config)
+        self.scaling = ErrorScaling.from_dict(cfg["scaling"])
+        with np.load(self.run_dir / POLICY_FILE) as z:
+            n = len(z.files) // 2
+            self.weights = [(np.asarray(z[f"W{i}"], np.float64), np.asarray(z[f"b{i}"], np.float64)) for i in range(n)]
+        if self.weights[0][0].shape[0] != feature_dim(self.layout):
+            raise ValueError(
+                f"{self.run_dir / POLICY_FILE}: first layer takes {self.weights[0][0].shape[0]} features, the layout "
+                f"gives {feature_dim(self.layout)}"
+            )
+        self.dt = self.config.dt
+        self._prev: NDArray | None = None
+        self.agents = [f"agent_{i}" for i in range(self.config.n_agents)]
+
+    def __repr__(self) -> str:
+        return f"APGPolicy({str(self.run_dir)!r})"
+
+    def reset(self, env_indices: NDArray | None = None) -> None:
+        if env_indices is None or self._prev is None:
+            self._prev = None
+        else:
+            self._prev[np.asarray(env_indices)] = np.nan  # marks: use the next observation as its own previous
+
+    def act_batch(self, obs: NDArray) -> NDArray:
+        obs = np.asarray(obs, dtype=np.float64)
+        if obs.ndim != 3 or obs.shape[1:] != (self.config.n_agents, self.layout.dim):
+            raise ValueError(
+                f"observations must be (B, {self.config.n_agents}, {self.layout.dim}), got shape {obs.shape}"
+            )
+        if not np.all(np.isfinite(obs)):
+            raise ValueError("observations must be finite")
+        prev = obs if self._prev is None or self._prev.shape != obs.shape else self._prev
+        fresh = np.isnan(prev[..., 0])
+        prev = np.where(fresh[..., None], obs, prev)
+        out = act(self.weights, obs, prev, self.layout, self.scaling, self.dt)
+        self._prev = obs.copy()
+        return out
+
+    def __call__(self, observations: dict[str, Any]) -> dict[str, NDArray]:
+        """Dict form, as a baseline's: ``{agent_name: obs (obs_dim,)}`` -> ``{agent_name: action (3,)}`` for one
+        environment copy; every agent's observation is needed (the frame difference is per agent)."""
+        from baselines.controllers import check_observation_dict
+
+        check_observation_dict(observations, 1, self.agents)
+        missing = [a for a in self.agents if a not in observations]
+        if missing:
+            raise ValueError(f"observations of every agent are needed (the policy steps them all); missing {missing}")
+        rows = []
+        for a in self.agents:
+            o = np.asarray(observations[a], dtype=np.float64)
+            if o.shape != (self.layout.dim,):
+                raise ValueError(f"observation of {a} must have shape ({self.layout.dim},), got {o.shape}")
+            rows.append(o)
+        act = self.act_batch(np.stack(rows)[None])
+        return {a: act[0, k] for k, a in enumerate(self.agents)}
+
+
+# ----------------------------------------------------------------------------------------------
+# training
+
+
+def make_train(config: SyncConfig, cfg: APGConfig, scaling: ErrorScaling):
+    """``(init, update, sizes)``: ``init(key) -> carry`` and ``update(carry) -> (carry, metrics)``, pure.
+
+    SHAC's loop: ``n_envs`` copies run on across updates; each update simulates one window of ``window`` steps
+    from where the copies stand (a copy whose episode has lasted ``episode_steps`` steps starts a new one at the
+    window's start; the episodes are staggered), takes one gradient step of the policy on the window's
+    discounted return plus ``gamma**window V`` at its end, and fits the critic to TD(lambda) targets of every
+    step of the window. With ``window = episode_steps`` every update is one whole episode from a reset and the
+    critic is not used (back-propagation through the episode)."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    from quatsync_env.jax import TwinParams, reset_batch, step_batch
+
+    dtype = jnp.float64 if cfg.x64 else jnp.float32
+    tp = TwinParams.from_config(
+        config.replace(w_precision=cfg.w_precision), dtype=dtype, substep_bound=cfg.substep_bound
+    )
+    layout = tp.layout
+    dt = config.dt
+    B, H, W = cfg.n_envs, cfg.episode_steps, cfg.window
+    n_windows = H // W
+    sizes = [feature_dim(layout), *cfg.hidden, 3]
+    sched = optax.cosine_decay_schedule(cfg.lr, cfg.iterations, alpha=cfg.lr_end / cfg.lr)
+    tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(sched))
+    ctx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.critic_lr))
+    use_critic = n_windows > 1 and cfg.critic
+    gamma = cfg.gamma
+    disc = gamma ** jnp.arange(W, dtype=dtype)
+
+    def features(obs, prev):
+        aug = jnp.concatenate((obs, (obs - prev) / dt), axis=-1)
+        return error_scaled(aug, layout, scaling, xp=jnp)[0]
+
+    def value(cw, feats):
+        return mlp(cw, feats, jnp)[..., 0]
+
+    def window_loss(weights, cw, state, obs, prev, key):
+        def body(c, k):
+            state, obs, prev = c
+            u = act(weights, obs, prev, layout, scaling, dt, jnp)
+            state, nobs, r, _done, info = step_batch(k, state, u, tp)
+            f = jax.lax.stop_gradient(features(obs, prev))
+            return (state, nobs, obs), (r, f, info["max_edge_angle_deg"], jnp.abs(u).mean())
+
+        (state, obs, prev), (r, f, err, mean_u) = jax.lax.scan(body, (state, obs, prev), jax.random.split(key, W))
+        ret = jnp.tensordot(disc, r, axes=1)  # (B, N)
+        f_end = features(obs, prev)
+        tail = gamma**W * value(cw, f_end) if use_critic else 0.0
+        loss = -jnp.mean(ret + tail)
+        return loss, (state, obs, prev, r, f, jax.lax.stop_gradient(f_end), err, mean_u)
+
+    grad_fn = jax.value_and_grad(window_loss, has_aux=True)
+
+    def init(key, start=None):
+        k_w, k_c, k_r, key = jax.random.split(key, 4)
+        weights = (
+            init_weights(k_w, sizes)
+            if start is None
+            else [(jnp.asarray(W, dtype), jnp.asarray(b, dtype)) for W, b in start]
+        )
+        cw = init_weights(k_c, [feature_dim(layout), *cfg.hidden, 1])
+        state, obs = reset_batch(k_r, tp, B)
+        age = (jnp.arange(B) % n_windows) * W  # staggered episodes
+        return (weights, tx.init(weights), cw, ctx.init(cw), state, obs, obs, age, key)
+
+    def update(carry):
+        weights, opt, cw, copt, state, obs, prev, age, key = carry
+        key, k_reset, k_win = jax.random.split(key, 3)
+        # copies whose episode is over start a new one
+        fresh_state, fresh_obs = reset_batch(k_reset, tp, B)
+        new = age >= H
+
+        def pick(a, b):
+            return jnp.where(new.reshape((B,) + (1,) * (a.ndim - 1)), a, b)
+
+        state = jax.tree_util.tree_map(pick, fresh_state, state)
+        obs = pick(fresh_obs, obs)
+        prev = pick(fresh_obs, prev)
+        age = jnp.where(new, 0, age)
+        (loss, (state, obs, prev, r, f, f_end, err, mean_u)), g = grad_fn(weights, cw, state, obs, prev, k_win)
+        upd, opt = tx.update(g, opt, weights)
+        weights = optax.apply_updates(weights, upd)
+        state, obs, prev = jax.lax.stop_gradient((state, obs, prev))
+        age = age + W
+        if use_critic:
+            v = value(cw, f)  # (W, B, N)
+            v_next = jnp.concatenate((v[1:], value(cw, f_end)[None]), axis=0)
+            # a copy whose episode ends with this window has no value beyond it
+            last = (age >= H)[None, :, None] & (jnp.arange(W) == W - 1)[:, None, None]
+            v_next = jnp.where(last, 0.0, v_next)
+
+            def lam(nxt, t):
+                r_t, vn_t = t
+                g_t = r_t + gamma * ((1 - cfg.td_lambda) * vn_t + cfg.td_lambda * nxt)
+                return g_t, g_t
+
+            _, targets = jax.lax.scan(lam, v_next[-1], (r, v_next), reverse=True)
+            targets = jax.lax.stop_gradient(targets)
+
+            def closs(cw):
+                return jnp.mean((value(cw, f) - targets) ** 2)
+
+            def cstep(c, _):
+                cw, copt = c
+                cl, cg = jax.value_and_grad(closs)(cw)
+                cu, copt = ctx.update(cg, copt, cw)
+                return (optax.apply_updates(cw, cu), copt), cl
+
+            (cw, copt), cls = jax.lax.scan(cstep, (cw, copt), None, cfg.critic_iters)
+            cl = cls[-1]
+        else:
+            cl = jnp.zeros((), dtype)
+        metrics = {
+            "loss": loss,
+            "critic_loss": cl,
+            "final_error_deg": jnp.median(err[-1]),
+            "frac_below_1deg": jnp.mean(err[-1] < 1.0),
+            "frac_below_0.1deg": jnp.mean(err[-1] < 0.1),
+            "mean_abs_action": jnp.mean(mean_u),
+            "mean_age_s": jnp.mean(age) * dt,
+        }
+        return (weights, opt, cw, copt, state, obs, prev, age, key), metrics
+
+    return init, update, sizes
+
+
+def save_run(
+    run_dir: Path,
+    weights: list[tuple[Any, Any]],
+    config: SyncConfig,
+    cfg: APGConfig,
+    scaling: ErrorScaling,
+    extra: dict,
+) -> None:
+    """Write ``policy.npz`` and ``config.json`` atomically (a run folder :class:`APGPolicy` loads)."""
+    arrays = {f"W{i}": np.asarray(W) for i, (W, _) in enumerate(weights)}
+    arrays.update({f"b{i}": np.asarray(b) for i, (_, b) in enumerate(weights)})
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_atomic(run_dir / POLICY_FILE, lambda fh: np.savez(fh, **arrays), mode="wb")
+    meta = {"algo": ALGO, "sync_config": config.to_dict(), "apg": cfg.to_dict(), "scaling": scaling.to_dict(), **extra}
+    write_atomic(run_dir / "config.json", lambda fh: json.dump(meta, fh, indent=1))
+
+
+def train(
+    config: SyncConfig,
+    cfg: APGConfig,
+    scaling: ErrorScaling,
+    run_dir: Path | None = None,
+    log_every: int = 10,
+    start: list[tuple[NDArray, NDArray]] | None = None,
+) -> tuple[list, list[dict]]:
+    """Train; returns the final weights (numpy) and the metrics per iteration. Saves the run when ``run_dir``.
+    ``start``: the policy's initial weights (an earlier run's :attr:`APGPolicy.weights`), else random."""
+    import jax
+
+    if cfg.x64:
+        jax.config.update("jax_enable_x64", True)
+    init, update, _ = make_train(config, cfg, scaling)
+    update = jax.jit(update)
+    carry = init(jax.random.PRNGKey(cfg.seed), start)
+    history = []
+    t0 = time.perf_counter()
+    for it in range(cfg.iterations):
+        carry, m = update(carry)
+        m = {k: float(v) for k, v in m.items()}
+        m["iteration"] = it + 1
+        m["wall_s"] = time.perf_counter() - t0
+        history.append(m)
+        if not all(math.isfinite(v) for v in m.values()):
+            raise FloatingPointError(f"iteration {it + 1}: non-finite metrics {m}")
+        if log_every and ((it + 1) % log_every == 0 or it == 0):
+            print(
+                f"[apg] it {it + 1:4d} loss {m['loss']:.4f} median final error {m['final_error_deg']:.3g} deg "
+                f"<1deg {m['frac_below_1deg']:.2f} <0.1deg {m['frac_below_0.1deg']:.2f} |u| {m['mean_abs_action']:.3f} "
+                f"critic {m['critic_loss']:.3g} ({m['wall_s']:.0f} s)",
+                flush=True,
+            )
+    weights = [(np.asarray(W), np.asarray(b)) for W, b in carry[0]]
+    if run_dir is not None:
+        steps = cfg.iterations * cfg.n_envs * cfg.window * config.n_agents
+        save_run(run_dir, weights, config, cfg, scaling, {"agent_steps": steps, "wall_s": history[-1]["wall_s"]})
+    return weights, history
+
+
+# ----------------------------------------------------------------------------------------------
+# the command line
+
+
+@dataclasses.dataclass
+class Args:
+    """``python -m train.apg``: two phases of :func:`train`, then an evaluation on held-out episodes."""
+
+    scenario: str = dataclasses.field(default="default", metadata={"help": "scenario to train on (--list-scenarios)"})
+    override: list[str] = dataclasses.field(default_factory=list, metadata={"help": "SyncConfig key=value overrides"})
+    seed: int = dataclasses.field(default=0, metadata={"help": "training seed (JAX key); below 10**8"})
+    n_envs: int = dataclasses.field(default=32, metadata={"help": "copies per gradient step"})
+    episode_steps: int = dataclasses.field(default=1000, metadata={"help": "steps per training episode"})
+    window: int = dataclasses.field(default=100, metadata={"help": "steps per back-propagation window"})
+    iterations: int = dataclasses.field(default=1500, metadata={"help": "updates of phase 1 (one window each)"})
+    lr: float = dataclasses.field(default=1e-3, metadata={"help": "phase 1 learning rate (cosine decay to 1/10)"})
+    w_precision: float = dataclasses.field(default=0.1, metadata={"help": "phase 1 weight of the precision term"})
+    fine_tune_iterations: int = dataclasses.field(default=1000, metadata={"help": "updates of phase 2 (0: none)"})
+    fine_tune_lr: float = dataclasses.field(default=3e-4, metadata={"help": "phase 2 learning rate"})
+    fine_tune_w_precision: float = dataclasses.field(
+        default=0.3, metadata={"help": "phase 2 weight of the precision term (pays per decade of error)"}
+    )
+    gain: float = dataclasses.field(default=5.0, metadata={"help": "action gain: u = tanh(gain * s * MLP(x))"})
+    hidden: str = dataclasses.field(default="64,64", metadata={"help": "hidden layer sizes, comma-separated"})
+    critic: bool = dataclasses.field(default=False, metadata={"help": "SHAC's value bootstrap at each window's end"})
+    substep_bound: int = dataclasses.field(default=1, metadata={"help": "RK4 substeps of the twin per step"})
+    x64: bool = dataclasses.field(default=False, metadata={"help": "train in float64"})
+    init: str | None = dataclasses.field(default=None, metadata={"help": "start from this APG run's policy"})
+    eval_episodes: int = dataclasses.field(default=100, metadata={"help": "held-out episodes evaluated at the end"})
+    runs_root: str = dataclasses.field(default="runs", metadata={"help": "folder of the run folders"})
+    run_dir: str | None = dataclasses.field(default=None, metadata={"help": "explicit run folder (must not exist)"})
+
+
+def phase_configs(args: Args) -> list[APGConfig]:
+    """The phases' settings (``ValueError`` naming the bad one)."""
+    try:
+        hidden = tuple(int(h) for h in str(args.hidden).split(",") if h.strip())
+    except ValueError:
+        raise ValueError(f"--hidden must be comma-separated integers, got {args.hidden!r}") from None
+    common_kw = dict(
+        n_envs=args.n_envs,
+        episode_steps=args.episode_steps,
+        window=args.window,
+        gain=args.gain,
+        hidden=hidden,
+        critic=args.critic,
+        substep_bound=args.substep_bound,
+        x64=args.x64,
+        seed=args.seed,
+    )
+    out = [
+        APGConfig(
+            iterations=args.iterations, lr=args.lr, lr_end=args.lr / 10, w_precision=args.w_precision, **common_kw
+        )
+    ]
+    if args.fine_tune_iterations:
+        out.append(
+            APGConfig(
+                iterations=args.fine_tune_iterations,
+                lr=args.fine_tune_lr,
+                lr_end=args.fine_tune_lr / 10,
+                w_precision=args.fine_tune_w_precision,
+                **{**common_kw, "seed": args.seed + 1},
+            )
+        )
+    return out
+
+
+def check_args(args: Args) -> None:
+    """``ValueError`` naming the flag for a bad argument."""
+    from .evaluate import check_training_seed
+
+    check_training_seed(args.seed)
+    if args.iterations < 1:
+        raise ValueError(f"--iterations must be >= 1, got {args.iterations}")
+    if args.fine_tune_iterations < 0:
+        raise ValueError(f"--fine-tune-iterations must be >= 0, got {args.fine_tune_iterations}")
+    if args.eval_episodes < 0:
+        raise ValueError(f"--eval-episodes must be >= 0, got {args.eval_episodes}")
+    config = common_config(args)
+    if config.include_angular_velocity:
+        raise ValueError("train.apg trains velocity-free policies: the scenario has include_angular_velocity=True")
+    phase_configs(args)
+    if args.init is not None:
+        APGPolicy(args.init, n_agents=config.n_agents)
+
+
+def common_config(args: Args) -> SyncConfig:
+    from .common import make_config
+
+    return make_config(args.scenario, args.override)
+
+
+def evaluate_run(run_dir: Path, config: SyncConfig, episodes: int) -> dict[str, Any]:
+    """The run's policy on ``episodes`` held-out episodes (:mod:`train.evaluate`'s seeds and metrics), printed."""
+    from . import evaluate as ev
+
+    res = ev.rollout(APGPolicy(run_dir), config, episodes)
+    agg = ev.aggregate(ev.pool([res]))
+    keep = ("success_1deg", "success_0.1deg", "median_time_to_1deg_s", "median_time_to_0.1deg_s")
+    summary: dict[str, Any] = {k: agg[k] for k in keep} | {k + "_ci": list(agg[k + "_ci"]) for k in keep}
+    summary |= {"episodes": episodes, "seed": ev.EVAL_SEED, "mean_return": agg["mean_return"]}
+    print(
+        f"[apg] {episodes} held-out episodes (seeds {ev.EVAL_SEED}+b): success at 1 deg {agg['success_1deg']:.0%}, "
+        f"at 0.1 deg {agg['success_0.1deg']:.0%}; median time to 1 deg {agg['median_time_to_1deg_s']:.2f} s, "
+        f"to 0.1 deg {agg['median_time_to_0.1deg_s']:.2f} s",
+        flush=True,
+    )
+    return summary
+
+
+def main(argv: list[str] | None = None) -> Path:
+    from . import common
+
+    args = cli.parse_args(Args, argv, __doc__.splitlines()[0], validate=check_args)
+    config = common_config(args)
+    phases = phase_configs(args)
+    start = APGPolicy(args.init, n_agents=config.n_agents) if args.init else None
+    scaling = start.scaling if start is not None else ErrorScaling(gain=args.gain)
+    weights = start.weights if start is not None else None
+    run_dir = common.new_run_dir(args.runs_root, ALGO, args.scenario, args.seed, args.run_dir, args.override)
+    print(f"[apg] run folder {run_dir}", flush=True)
+    import jax
+
+    history: list[dict] = []
+    evals: list[dict] = []
+    wall = 0.0
+    steps = 0
+    for k, cfg in enumerate(phases, 1):
+        print(f"[apg] phase {k}: {cfg.iterations} updates, w_precision {cfg.w_precision}, lr {cfg.lr}", flush=True)
+        try:
+            weights, h = train(config, cfg, scaling, start=weights)
+        except KeyboardInterrupt:
+            raise cli.Interrupted(
+                f"interrupted in phase {k}; "
+                + (
+                    f"{run_dir} keeps the policy of phase {k - 1} (python -m train.apg --init {run_dir} ...)"
+                    if k > 1
+                    else "nothing saved"
+                )
+            ) from None
+        for m in h:
+            m["phase"] = k
+        history += h
+        wall += h[-1]["wall_s"]
+        steps += cfg.iterations * cfg.n_envs * cfg.window * config.n_agents
+        extra = {
+            "args": dataclasses.asdict(args),
+            "phases": [p.to_dict() for p in phases[:k]],
+            "agent_steps": steps,
+            "wall_s": wall,
+            "versions": {"jax": jax.__version__},
+        }
+        save_run(run_dir, weights, config, cfg, scaling, extra)
+        write_atomic(run_dir / "history.json", lambda fh, h=history: json.dump(h, fh))
+        print(
+            f"[apg] phase {k}: {steps:,} agent-steps in {wall:.0f} s ({steps / max(wall, 1e-9):,.0f} agent-steps/s)",
+            flush=True,
+        )
+        if args.eval_episodes:
+            evals.append(
+                evaluate_run(run_dir, config, args.eval_episodes) | {"phase": k, "agent_steps": steps, "wall_s": wall}
+            )
+            write_atomic(
+                run_dir / "eval.json", lambda fh: json.dump({**evals[-1], "phases": evals}, fh, indent=1, default=float)
+            )
+    return run_dir
+
+
+if __name__ == "__main__":
+    cli.run(main)
