@@ -207,11 +207,15 @@ class QuatSyncVectorEnv(VectorEnv):
         seeds: list[int | None]
         if seed is None or isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
             seeds = [None] * len(idx) if seed is None else [int(seed) + int(b) for b in idx]
-        else:
-            seeds = list(seed)  # type: ignore[arg-type]  # a bool seed (an int to mypy) lands here: TypeError
+        elif isinstance(seed, (list, tuple, np.ndarray)):
+            seeds = list(seed)
             if len(seeds) != self.num_envs:
                 raise ValueError(f"a list of seeds must have num_envs={self.num_envs} entries, got {len(seeds)}")
             seeds = [seeds[b] for b in idx]
+        else:
+            raise ValueError(
+                f"seed must be None, a non-negative integer or a list of num_envs={self.num_envs} of them, got {seed!r}"
+            )
         opts = options or None
         if mask is None and (seed is None or isinstance(seed, (int, np.integer))):
             obs = self.sim.reset(seed=seed, options=opts)  # copy b seeded seed + b, as Gymnasium does

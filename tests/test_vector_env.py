@@ -129,6 +129,9 @@ def test_vector_env_bad_input_and_disabled_autoreset():
         venv.step(np.zeros((2, 6)))
     venv.reset(options={"reset_mask": np.array([True, True])})
     venv.step(np.zeros((2, 6)))
+    for bad in (True, 3.5, "ab", {0: 1}):  # refused by name, never split or truncated into seeds
+        with pytest.raises(ValueError, match="seed must be None, a non-negative integer or a list"):
+            venv.reset(seed=bad)
 
 
 def test_vector_env_renders_one_frame_per_copy():
