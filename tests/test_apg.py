@@ -96,6 +96,7 @@ def test_training_improves_a_small_formation_and_the_run_loads_everywhere(tmp_pa
         "--n-envs", "16", "--episode-steps", "150", "--window", "50",
         "--iterations", "150", "--fine-tune-iterations", "20", "--substep-bound", "1",
         "--hidden", "32,32", "--eval-episodes", "16", "--run-dir", str(run),
+        "--select-every", "75", "--select-episodes", "4",
     ]  # fmt: skip
     out = apg.main(argv)
     assert out == run
@@ -104,7 +105,12 @@ def test_training_improves_a_small_formation_and_the_run_loads_everywhere(tmp_pa
     summary = json.loads((run / "eval.json").read_text())
     assert summary["episodes"] == 16 and [e["phase"] for e in summary["phases"]] == [1, 2]
     history = json.loads((run / "history.json").read_text())
-    assert [h["phase"] for h in history] == [1] * 150 + [2] * 20
+    assert [h["phase"] for h in history["updates"]] == [1] * 150 + [2] * 20
+    # scored at updates 75 and 150 of phase 1, then at its start and its end in phase 2; the kept policy is the
+    # best by the ranking, and phase 2 never ends below its start
+    sel = history["selections"]
+    assert [(x["phase"], x["iteration"]) for x in sel] == [(1, 75), (1, 150), (2, 0), (2, 20)]
+    assert sel[2]["kept"] and (sel[3]["kept"] == (ev.rank_key(sel[3]) < ev.rank_key(sel[2])))
 
     config = common.make_config("default", ["n_agents=3", "max_steps=300"])
     pol = apg.APGPolicy(run)
@@ -113,13 +119,15 @@ def test_training_improves_a_small_formation_and_the_run_loads_everywhere(tmp_pa
     assert np.median(trained["final_error_deg"]) < 0.1 * np.median(zero["final_error_deg"])
     assert summary["success_1deg"] == pytest.approx(trained["success_1deg"].mean())
 
-    # the comparison's loaders: one model, RUN or RUN::final
+    # the comparison's loaders: RUN (= RUN::best, the selected policy) and RUN::final (the last update)
     from train.compare import load_trained
 
     assert common.model_files(run) == (run / apg.POLICY_FILE, None)
-    assert common.resolve_model(f"{run}::final")[1:] == ("final", run / apg.POLICY_FILE)
-    with pytest.raises(ValueError, match="one model"):
-        common.model_files(run, "best")
+    assert common.resolve_model(str(run))[1:] == ("best", run / apg.POLICY_FILE)
+    assert common.resolve_model(f"{run}::final")[1:] == ("final", run / apg.FINAL_POLICY_FILE)
+    with pytest.raises(ValueError, match="models best .* and final"):
+        common.model_files(run, "pretrained")
+    assert apg.APGPolicy(run, which="final").which == "final"
     loaded = load_trained(str(run), None, 4, 3)
     assert isinstance(loaded, apg.APGPolicy)
     with pytest.raises(ValueError, match="trained for 3 agents"):

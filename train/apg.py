@@ -51,7 +51,10 @@ from .features import ErrorScaling, error_scaled, feature_dim
 ALGO = "apg"
 """The ``algo`` of an APG run's ``config.json``."""
 POLICY_FILE = "policy.npz"
-"""The trained weights of a run folder (``final`` model; ``best`` is the same file)."""
+"""The run's policy: the best by the periodic selection on training seeds (model ``best``, the default)."""
+FINAL_POLICY_FILE = "final_policy.npz"
+"""The weights after the last update (model ``final``)."""
+POLICY_FILES = {"best": POLICY_FILE, "final": FINAL_POLICY_FILE}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -159,13 +162,18 @@ class APGPolicy:
 
     action_bound = 1.0
 
-    def __init__(self, run_dir: str | Path, n_envs: int | None = None, n_agents: int | None = None) -> None:
+    def __init__(
+        self, run_dir: str | Path, which: str | None = None, n_envs: int | None = None, n_agents: int | None = None
+    ) -> None:
+        which = "best" if which is None else which
+        if which not in POLICY_FILES:
+            raise ValueError(f"an APG run's models are {sorted(POLICY_FILES)}, got {which!r}")
         self.run_dir = Path(run_dir)
         cfg = json.loads((self.run_dir / "config.json").read_text())
         if cfg.get("algo") != ALGO:
             raise ValueError(f"{str(self.run_dir)!r} is not an APG run (config.json algo {cfg.get('algo')!r})")
         self.meta = cfg
-        self.which = "final"
+        self.which = which
         self.config = SyncConfig.from_dict(cfg["sync_config"])
         if n_agents is not None and n_agents != self.config.n_agents:
             raise ValueError(
@@ -173,17 +181,35 @@ class APGPolicy:
             )
         self.layout = ObsLayout.from_config(self.config)
         self.scaling = ErrorScaling.from_dict(cfg["scaling"])
-        with np.load(self.run_dir / POLICY_FILE) as z:
+        with np.load(self.run_dir / POLICY_FILES[which]) as z:
             n = len(z.files) // 2
             self.weights = [(np.asarray(z[f"W{i}"], np.float64), np.asarray(z[f"b{i}"], np.float64)) for i in range(n)]
         if self.weights[0][0].shape[0] != feature_dim(self.layout):
             raise ValueError(
-                f"{self.run_dir / POLICY_FILE}: first layer takes {self.weights[0][0].shape[0]} features, the layout "
-                f"gives {feature_dim(self.layout)}"
+                f"{self.run_dir / POLICY_FILES[which]}: first layer takes {self.weights[0][0].shape[0]} features, "
+                f"the layout gives {feature_dim(self.layout)}"
             )
         self.dt = self.config.dt
         self._prev: NDArray | None = None
         self.agents = [f"agent_{i}" for i in range(self.config.n_agents)]
+
+    @classmethod
+    def from_weights(
+        cls, weights: list[tuple[NDArray, NDArray]], config: SyncConfig, scaling: ErrorScaling
+    ) -> APGPolicy:
+        """A policy from weights in memory (no run folder), for scoring during training."""
+        self = cls.__new__(cls)
+        self.run_dir = Path("<memory>")
+        self.meta = {"algo": ALGO, "sync_config": config.to_dict()}
+        self.which = "final"
+        self.config = config
+        self.layout = ObsLayout.from_config(config)
+        self.scaling = scaling
+        self.weights = [(np.asarray(W, np.float64), np.asarray(b, np.float64)) for W, b in weights]
+        self.dt = config.dt
+        self._prev = None
+        self.agents = [f"agent_{i}" for i in range(config.n_agents)]
+        return self
 
     def __repr__(self) -> str:
         return f"APGPolicy({str(self.run_dir)!r})"
@@ -367,14 +393,35 @@ def save_run(
     cfg: APGConfig,
     scaling: ErrorScaling,
     extra: dict,
+    best: list[tuple[Any, Any]] | None = None,
 ) -> None:
-    """Write ``policy.npz`` and ``config.json`` atomically (a run folder :class:`APGPolicy` loads)."""
-    arrays = {f"W{i}": np.asarray(W) for i, (W, _) in enumerate(weights)}
-    arrays.update({f"b{i}": np.asarray(b) for i, (_, b) in enumerate(weights)})
+    """Write ``final_policy.npz`` (``weights``), ``policy.npz`` (``best``, default ``weights``) and ``config.json``,
+    each atomically (a run folder :class:`APGPolicy` loads)."""
     run_dir.mkdir(parents=True, exist_ok=True)
-    write_atomic(run_dir / POLICY_FILE, lambda fh: np.savez(fh, **arrays), mode="wb")
+    for name, w in ((FINAL_POLICY_FILE, weights), (POLICY_FILE, weights if best is None else best)):
+        arrays = {f"W{i}": np.asarray(W) for i, (W, _) in enumerate(w)}
+        arrays.update({f"b{i}": np.asarray(b) for i, (_, b) in enumerate(w)})
+        write_atomic(run_dir / name, lambda fh, a=arrays: np.savez(fh, **a), mode="wb")
     meta = {"algo": ALGO, "sync_config": config.to_dict(), "apg": cfg.to_dict(), "scaling": scaling.to_dict(), **extra}
     write_atomic(run_dir / "config.json", lambda fh: json.dump(meta, fh, indent=1))
+
+
+def selection_score(
+    weights: list[tuple[NDArray, NDArray]], config: SyncConfig, scaling: ErrorScaling, episodes: int, seed: int
+) -> dict[str, float]:
+    """The policy ``weights`` on ``episodes`` numba episodes seeded ``seed + b`` (training seeds, never the
+    comparisons' held-out ones): success rates, median times to 1 and 0.1 deg, mean return (point estimates,
+    the fields :func:`train.evaluate.rank_key` orders by)."""
+    from . import evaluate as ev
+
+    res = ev.rollout(APGPolicy.from_weights(weights, config, scaling), config, episodes, seed)
+    return {
+        "success_1deg": float(res["success_1deg"].mean()),
+        "success_0.1deg": float(res["success_0.1deg"].mean()),
+        "median_time_to_1deg_s": float(np.median(res["time_to_1deg_s"])),
+        "median_time_to_0.1deg_s": float(np.median(res["time_to_0.1deg_s"])),
+        "mean_return": float(res["return"].mean()),
+    }
 
 
 def train(
@@ -384,17 +431,53 @@ def train(
     run_dir: Path | None = None,
     log_every: int = 10,
     start: list[tuple[NDArray, NDArray]] | None = None,
-) -> tuple[list, list[dict]]:
-    """Train; returns the final weights (numpy) and the metrics per iteration. Saves the run when ``run_dir``.
-    ``start``: the policy's initial weights (an earlier run's :attr:`APGPolicy.weights`), else random."""
+    select_every: int = 0,
+    select_episodes: int = 32,
+    select_seed: int | None = None,
+) -> tuple[list, list[dict], list, list[dict]]:
+    """Train; returns ``(final weights, metrics per update, best weights, selection evaluations)`` (numpy
+    weights). ``start``: the initial weights (an earlier run's :attr:`APGPolicy.weights`), else random.
+
+    ``select_every > 0``: every ``select_every`` updates, and at the start when ``start`` is given, the policy is
+    scored by :func:`selection_score` on ``select_episodes`` training-seed episodes (``select_seed + b``; default
+    ``seed + EVAL_CALLBACK_OFFSET``, the SB3 runs' evaluation stream), and the best by
+    :func:`train.evaluate.rank_key` is kept, as SB3's ``EvalCallback`` keeps its best model: a phase that
+    starts from a policy never ends with a worse one on those episodes. Without it the best is the final.
+    Saves the run (final weights) when ``run_dir``."""
     import jax
+
+    from .evaluate import EVAL_CALLBACK_OFFSET, rank_key
 
     if cfg.x64:
         jax.config.update("jax_enable_x64", True)
     init, update, _ = make_train(config, cfg, scaling)
     update = jax.jit(update)
     carry = init(jax.random.PRNGKey(cfg.seed), start)
-    history = []
+    seed = cfg.seed + EVAL_CALLBACK_OFFSET if select_seed is None else select_seed
+    history: list[dict] = []
+    selections: list[dict] = []
+    best: list | None = None
+    best_key: tuple | None = None
+
+    def consider(weights: list, it: int) -> None:
+        nonlocal best, best_key
+        score = selection_score(weights, config, scaling, select_episodes, seed)
+        key = rank_key(score)
+        kept = best_key is None or key < best_key
+        if kept:
+            best, best_key = weights, key
+        selections.append({"iteration": it, **score, "kept": kept})
+        print(
+            f"[apg] selection at update {it}: {score['success_1deg']:.0%} / {score['success_0.1deg']:.0%}, "
+            f"{score['median_time_to_1deg_s']:.2f} s to 1 deg" + (" (best so far)" if kept else ""),
+            flush=True,
+        )
+
+    def numpy_weights(c) -> list:
+        return [(np.asarray(W), np.asarray(b)) for W, b in c[0]]
+
+    if select_every and start is not None:
+        consider([(np.asarray(W), np.asarray(b)) for W, b in start], 0)
     t0 = time.perf_counter()
     for it in range(cfg.iterations):
         carry, m = update(carry)
@@ -411,11 +494,17 @@ def train(
                 f"critic {m['critic_loss']:.3g} ({m['wall_s']:.0f} s)",
                 flush=True,
             )
-    weights = [(np.asarray(W), np.asarray(b)) for W, b in carry[0]]
+        if select_every and ((it + 1) % select_every == 0 or it + 1 == cfg.iterations):
+            consider(numpy_weights(carry), it + 1)
+    weights = numpy_weights(carry)
+    history[-1]["wall_s"] = time.perf_counter() - t0  # the selections' rollouts included
+    if best is None:
+        best = weights
     if run_dir is not None:
         steps = cfg.iterations * cfg.n_envs * cfg.window * config.n_agents
-        save_run(run_dir, weights, config, cfg, scaling, {"agent_steps": steps, "wall_s": history[-1]["wall_s"]})
-    return weights, history
+        extra = {"agent_steps": steps, "wall_s": history[-1]["wall_s"]}
+        save_run(run_dir, weights, config, cfg, scaling, extra, best=best)
+    return weights, history, best, selections
 
 
 # ----------------------------------------------------------------------------------------------
@@ -445,7 +534,14 @@ class Args:
     critic: bool = dataclasses.field(default=False, metadata={"help": "SHAC's value bootstrap at each window's end"})
     substep_bound: int = dataclasses.field(default=1, metadata={"help": "RK4 substeps of the twin per step"})
     x64: bool = dataclasses.field(default=False, metadata={"help": "train in float64"})
-    init: str | None = dataclasses.field(default=None, metadata={"help": "start from this APG run's policy"})
+    select_every: int = dataclasses.field(
+        default=250,
+        metadata={
+            "help": "score the policy on training-seed episodes every this many updates; keep the best (0: the last)"
+        },
+    )
+    select_episodes: int = dataclasses.field(default=32, metadata={"help": "episodes of each selection score"})
+    init: str | None = dataclasses.field(default=None, metadata={"help": "start from this APG run's policy (its best)"})
     eval_episodes: int = dataclasses.field(default=100, metadata={"help": "held-out episodes evaluated at the end"})
     runs_root: str = dataclasses.field(default="runs", metadata={"help": "folder of the run folders"})
     run_dir: str | None = dataclasses.field(default=None, metadata={"help": "explicit run folder (must not exist)"})
@@ -495,6 +591,10 @@ def check_args(args: Args) -> None:
         raise ValueError(f"--iterations must be >= 1, got {args.iterations}")
     if args.fine_tune_iterations < 0:
         raise ValueError(f"--fine-tune-iterations must be >= 0, got {args.fine_tune_iterations}")
+    if args.select_every < 0 or args.select_episodes < 1:
+        raise ValueError(
+            f"--select-every must be >= 0 and --select-episodes >= 1, got {args.select_every}, {args.select_episodes}"
+        )
     if args.eval_episodes < 0:
         raise ValueError(f"--eval-episodes must be >= 0, got {args.eval_episodes}")
     config = common_config(args)
@@ -512,7 +612,8 @@ def common_config(args: Args) -> SyncConfig:
 
 
 def evaluate_run(run_dir: Path, config: SyncConfig, episodes: int) -> dict[str, Any]:
-    """The run's policy on ``episodes`` held-out episodes (:mod:`train.evaluate`'s seeds and metrics), printed."""
+    """The run's (best) policy on ``episodes`` held-out episodes (:mod:`train.evaluate`'s seeds and metrics),
+    printed."""
     from . import evaluate as ev
 
     res = ev.rollout(APGPolicy(run_dir), config, episodes)
@@ -531,6 +632,7 @@ def evaluate_run(run_dir: Path, config: SyncConfig, episodes: int) -> dict[str, 
 
 def main(argv: list[str] | None = None) -> Path:
     from . import common
+    from .evaluate import EVAL_CALLBACK_OFFSET
 
     args = cli.parse_args(Args, argv, __doc__.splitlines()[0], validate=check_args)
     config = common_config(args)
@@ -543,13 +645,22 @@ def main(argv: list[str] | None = None) -> Path:
     import jax
 
     history: list[dict] = []
+    selections: list[dict] = []
     evals: list[dict] = []
     wall = 0.0
     steps = 0
     for k, cfg in enumerate(phases, 1):
         print(f"[apg] phase {k}: {cfg.iterations} updates, w_precision {cfg.w_precision}, lr {cfg.lr}", flush=True)
         try:
-            weights, h = train(config, cfg, scaling, start=weights)
+            final, h, weights, sel = train(
+                config,
+                cfg,
+                scaling,
+                start=weights,
+                select_every=args.select_every,
+                select_episodes=args.select_episodes,
+                select_seed=args.seed + EVAL_CALLBACK_OFFSET,
+            )
         except KeyboardInterrupt:
             raise cli.Interrupted(
                 f"interrupted in phase {k}; "
@@ -559,6 +670,7 @@ def main(argv: list[str] | None = None) -> Path:
                     else "nothing saved"
                 )
             ) from None
+        selections += [{"phase": k, **x} for x in sel]
         for m in h:
             m["phase"] = k
         history += h
@@ -571,8 +683,9 @@ def main(argv: list[str] | None = None) -> Path:
             "wall_s": wall,
             "versions": {"jax": jax.__version__},
         }
-        save_run(run_dir, weights, config, cfg, scaling, extra)
-        write_atomic(run_dir / "history.json", lambda fh, h=history: json.dump(h, fh))
+        save_run(run_dir, final, config, cfg, scaling, extra, best=weights)
+        log = {"updates": history, "selections": selections}
+        write_atomic(run_dir / "history.json", lambda fh, h=log: json.dump(h, fh))
         print(
             f"[apg] phase {k}: {steps:,} agent-steps in {wall:.0f} s ({steps / max(wall, 1e-9):,.0f} agent-steps/s)",
             flush=True,

@@ -251,9 +251,11 @@ SPEC_SEP = "::"
 RLLIB_ALGO = "rllib_ppo"
 """The ``algo`` of a :mod:`train.rllib` run's ``config.json`` (:data:`train.rllib_policy.ALGO`)."""
 APG_ALGO = "apg"
-"""The ``algo`` of a :mod:`train.apg` run's ``config.json`` (:data:`train.apg.ALGO`); its one model is ``final``."""
+"""The ``algo`` of a :mod:`train.apg` run's ``config.json`` (:data:`train.apg.ALGO`)."""
 APG_POLICY = "policy.npz"
-"""An APG run's policy file (:data:`train.apg.POLICY_FILE`)."""
+"""An APG run's best policy (:data:`train.apg.POLICY_FILE`)."""
+APG_FINAL_POLICY = "final_policy.npz"
+"""An APG run's final policy (:data:`train.apg.FINAL_POLICY_FILE`)."""
 MODEL_FILES: dict[str, tuple[str, str | None]] = {
     "best": ("best_model.zip", "best_vecnormalize.pkl"),
     "final": ("final_model.zip", "vecnormalize.pkl"),
@@ -286,15 +288,16 @@ def model_files(run_dir: str | os.PathLike, which: str | None = None) -> tuple[P
     ``ValueError`` naming the file and the problem."""
     d = Path(run_dir)
     algo = read_config_json(d)["algo"]
-    if algo == APG_ALGO:  # one model: the policy's weights
-        if which not in (None, "final"):
+    if algo == APG_ALGO:  # weights files: best (by the selection on training seeds) and final
+        files = {"best": APG_POLICY, "final": APG_FINAL_POLICY}
+        if which not in (None, *files):
             raise ValueError(
-                f"model {str(d) + SPEC_SEP + str(which)!r}: an APG run has one model, its final policy "
-                f"{APG_POLICY} (name it {str(d)!r} or {str(d) + SPEC_SEP + 'final'!r})"
+                f"model {str(d) + SPEC_SEP + str(which)!r}: an APG run has the models best ({APG_POLICY}) and "
+                f"final ({APG_FINAL_POLICY}), not {which!r}"
             )
-        policy = d / APG_POLICY
+        policy = d / files[which or "best"]
         if not policy.is_file():
-            raise ValueError(f"model {str(d)!r}: the APG run has no {APG_POLICY} (interrupted in its first phase?)")
+            raise ValueError(f"model {str(d)!r}: the APG run has no {policy.name} (interrupted in its first phase?)")
         return policy, None
     if algo == RLLIB_ALGO:  # its model is an RLModule state, not a zip
         from .rllib_policy import checkpoint_of, load_module_state, module_state_file
@@ -332,7 +335,10 @@ def model_files(run_dir: str | os.PathLike, which: str | None = None) -> tuple[P
 def default_which(run_dir: str | os.PathLike) -> str:
     """The model ``RUN`` alone names: ``best``, or ``final`` when the run has no ``best_model.zip`` (an RLlib
     run always: it has no periodic evaluation)."""
-    return "best" if (Path(run_dir) / MODEL_FILES["best"][0]).is_file() else "final"
+    d = Path(run_dir)
+    if (d / "config.json").is_file() and read_config_json(d).get("algo") == APG_ALGO:
+        return "best"
+    return "best" if (d / MODEL_FILES["best"][0]).is_file() else "final"
 
 
 def resolve_model(spec: str | os.PathLike, which: str | None = None) -> tuple[str, str, Path]:

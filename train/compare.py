@@ -316,7 +316,7 @@ def load_trained(path: str, which: str | None, n_envs: int, n_agents: int) -> An
     if algo == common.APG_ALGO:
         from .apg import APGPolicy
 
-        return APGPolicy(path, n_envs=n_envs, n_agents=n_agents)
+        return APGPolicy(path, which=which, n_envs=n_envs, n_agents=n_agents)
     if algo == common.RLLIB_ALGO:
         from .rllib_policy import RLlibPolicy
 
