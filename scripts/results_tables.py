@@ -83,7 +83,10 @@ _GAMMA = (
 )
 
 TABLES: dict[str, Table] = {
-    "default": Table(("default.json",)),
+    "default": Table(
+        ("default.json",),
+        labels={"apg": "learned: analytic policy gradients through the JAX twin, reward only (3 seeds pooled)"},
+    ),
     "default_leader_follower": Table(("default_leader_follower.json",)),
     # the default row from default.json: it was measured after the slew law's 120-trial tuning
     "hard_scenarios": Table(
