@@ -10,10 +10,11 @@ SHAC (Xu et al., 2022):
   ``a = MLP(x)`` (tanh hidden layers, linear output) and the action ``u = tanh(gain * min(s, scale_cap) * a)``
   per component: smooth (a per-component clip would pass no gradient where it saturates), in (-1, 1), and
   linear in the error near synchronisation, so that what is learnt at 1 deg holds at 0.01 deg.
-- **Objective.** The environment's reward (``eq:cost``: attitude, kinetic and effort terms, per agent) plus the
-  precision term ``-dt w_precision log10(1 + e_i / eps)`` (:mod:`quatsync_env.rewards`), which pays for every
-  decade of error and so for the last tenth of a degree; summed over ``episode_steps`` steps of ``n_envs``
-  copies from the scenario's random initial conditions, averaged over copies and agents.
+- **Objective.** The environment's reward (:mod:`quatsync_env.rewards`: the attitude terms of the Lyapunov
+  function ``Lyap2`` (23), kinetic energy and effort, per agent) plus the precision term
+  ``-dt w_precision log10(1 + e_i / eps)``, which pays for every decade of error and so for the last tenth
+  of a degree; summed over each window of the ``n_envs`` copies (from the scenario's random initial
+  conditions), averaged over copies and agents.
 - **Windows and critic (SHAC).** With ``window < episode_steps`` the episode is cut into windows of
   ``window`` steps: the gradient of each window's return plus a learned value of the state it ends in,
   ``gamma**window V(x_T)`` (per agent, on the agent's features, fitted to the windows' discounted returns by
