@@ -58,6 +58,23 @@ def check_observation_dict(observations: Any, n_envs: int, agent_names: list[str
         raise ValueError(f"observations for unknown agent(s) {unknown}; agents are {agent_names}")
 
 
+def observation_rows(observations: Any, agent_names: list[str], obs_dim: int) -> NDArray:
+    """The (N, obs_dim) float64 rows of a learned policy's dict form, in ``agent_names`` order, after
+    :func:`check_observation_dict` (one copy): every agent's observation is needed (a learned policy steps them
+    all, its frame difference per agent), each of shape ``(obs_dim,)``."""
+    check_observation_dict(observations, 1, agent_names)
+    missing = [a for a in agent_names if a not in observations]
+    if missing:
+        raise ValueError(f"observations of every agent are needed (a learned policy steps them all); missing {missing}")
+    rows = []
+    for a in agent_names:
+        o = np.asarray(observations[a], dtype=np.float64)
+        if o.shape != (obs_dim,):
+            raise ValueError(f"observation of {a} must have shape ({obs_dim},), got {o.shape}")
+        rows.append(o)
+    return np.stack(rows)
+
+
 class ObservationPolicy:
     """Base class: observation checks, the dict and batched forms, torque-to-action scaling.
 

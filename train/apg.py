@@ -123,6 +123,12 @@ def mlp(weights: list[tuple[Any, Any]], x: Any, xp: Any = np) -> Any:
     return x @ W + b
 
 
+def features(obs: Any, prev: Any, layout: ObsLayout, scaling: ErrorScaling, dt: float, xp: Any = np) -> tuple[Any, Any]:
+    """``error_scaled([obs, (obs - prev) / dt])``: the features (..., feature_dim) and scales (...,) of observation
+    rows ``obs`` and the previous ones ``prev`` (..., dim)."""
+    return error_scaled(xp.concatenate((obs, (obs - prev) / dt), axis=-1), layout, scaling, xp=xp)
+
+
 def act(
     weights: list[tuple[Any, Any]],
     obs: Any,
@@ -133,9 +139,8 @@ def act(
     xp: Any = np,
 ) -> Any:
     """The policy's action (..., 3) in (-1, 1) from observation rows ``obs`` and the previous ones ``prev``
-    (..., dim): ``tanh(gain * min(s, scale_cap) * MLP(error_scaled([obs, (obs - prev) / dt])))``."""
-    aug = xp.concatenate((obs, (obs - prev) / dt), axis=-1)
-    feats, scale = error_scaled(aug, layout, scaling, xp=xp)
+    (..., dim): ``tanh(gain * min(s, scale_cap) * MLP(x))`` with ``x, s`` from :func:`features`."""
+    feats, scale = features(obs, prev, layout, scaling, dt, xp)
     a = mlp(weights, feats, xp)
     return xp.tanh(scaling.gain * xp.minimum(scale, scaling.scale_cap)[..., None] * a)
 
@@ -173,26 +178,33 @@ class APGPolicy:
         cfg = json.loads((self.run_dir / "config.json").read_text())
         if cfg.get("algo") != ALGO:
             raise ValueError(f"{str(self.run_dir)!r} is not an APG run (config.json algo {cfg.get('algo')!r})")
-        self.meta = cfg
-        self.which = which
-        self.config = SyncConfig.from_dict(cfg["sync_config"])
+        with np.load(self.run_dir / POLICY_FILES[which]) as z:
+            weights = [(z[f"W{i}"], z[f"b{i}"]) for i in range(len(z.files) // 2)]
+        self._setup(
+            SyncConfig.from_dict(cfg["sync_config"]), ErrorScaling.from_dict(cfg["scaling"]), weights, cfg, which
+        )
         if n_agents is not None and n_agents != self.config.n_agents:
             raise ValueError(
                 f"the policy of {str(self.run_dir)!r} was trained for {self.config.n_agents} agents, got {n_agents}"
             )
-        self.layout = ObsLayout.from_config(self.config)
-        self.scaling = ErrorScaling.from_dict(cfg["scaling"])
-        with np.load(self.run_dir / POLICY_FILES[which]) as z:
-            n = len(z.files) // 2
-            self.weights = [(np.asarray(z[f"W{i}"], np.float64), np.asarray(z[f"b{i}"], np.float64)) for i in range(n)]
         if self.weights[0][0].shape[0] != feature_dim(self.layout):
             raise ValueError(
                 f"{self.run_dir / POLICY_FILES[which]}: first layer takes {self.weights[0][0].shape[0]} features, "
                 f"the layout gives {feature_dim(self.layout)}"
             )
-        self.dt = self.config.dt
+
+    def _setup(
+        self, config: SyncConfig, scaling: ErrorScaling, weights: list, meta: dict[str, Any], which: str
+    ) -> None:
+        self.meta = meta
+        self.which = which
+        self.config = config
+        self.layout = ObsLayout.from_config(config)
+        self.scaling = scaling
+        self.weights = [(np.asarray(W, np.float64), np.asarray(b, np.float64)) for W, b in weights]
+        self.dt = config.dt
         self._prev: NDArray | None = None
-        self.agents = [f"agent_{i}" for i in range(self.config.n_agents)]
+        self.agents = [f"agent_{i}" for i in range(config.n_agents)]
 
     @classmethod
     def from_weights(
@@ -201,15 +213,7 @@ class APGPolicy:
         """A policy from weights in memory (no run folder), for scoring during training."""
         self = cls.__new__(cls)
         self.run_dir = Path("<memory>")
-        self.meta = {"algo": ALGO, "sync_config": config.to_dict()}
-        self.which = "final"
-        self.config = config
-        self.layout = ObsLayout.from_config(config)
-        self.scaling = scaling
-        self.weights = [(np.asarray(W, np.float64), np.asarray(b, np.float64)) for W, b in weights]
-        self.dt = config.dt
-        self._prev = None
-        self.agents = [f"agent_{i}" for i in range(config.n_agents)]
+        self._setup(config, scaling, weights, {"algo": ALGO, "sync_config": config.to_dict()}, "final")
         return self
 
     def __repr__(self) -> str:
@@ -239,19 +243,9 @@ class APGPolicy:
     def __call__(self, observations: dict[str, Any]) -> dict[str, NDArray]:
         """Dict form, as a baseline's: ``{agent_name: obs (obs_dim,)}`` -> ``{agent_name: action (3,)}`` for one
         environment copy; every agent's observation is needed (the frame difference is per agent)."""
-        from baselines.controllers import check_observation_dict
+        from baselines.controllers import observation_rows
 
-        check_observation_dict(observations, 1, self.agents)
-        missing = [a for a in self.agents if a not in observations]
-        if missing:
-            raise ValueError(f"observations of every agent are needed (the policy steps them all); missing {missing}")
-        rows = []
-        for a in self.agents:
-            o = np.asarray(observations[a], dtype=np.float64)
-            if o.shape != (self.layout.dim,):
-                raise ValueError(f"observation of {a} must have shape ({self.layout.dim},), got {o.shape}")
-            rows.append(o)
-        act = self.act_batch(np.stack(rows)[None])
+        act = self.act_batch(observation_rows(observations, self.agents, self.layout.dim)[None])
         return {a: act[0, k] for k, a in enumerate(self.agents)}
 
 
@@ -290,9 +284,8 @@ def make_train(config: SyncConfig, cfg: APGConfig, scaling: ErrorScaling):
     gamma = cfg.gamma
     disc = gamma ** jnp.arange(W, dtype=dtype)
 
-    def features(obs, prev):
-        aug = jnp.concatenate((obs, (obs - prev) / dt), axis=-1)
-        return error_scaled(aug, layout, scaling, xp=jnp)[0]
+    def feats_of(obs, prev):
+        return features(obs, prev, layout, scaling, dt, jnp)[0]
 
     def value(cw, feats):
         return mlp(cw, feats, jnp)[..., 0]
@@ -302,12 +295,12 @@ def make_train(config: SyncConfig, cfg: APGConfig, scaling: ErrorScaling):
             state, obs, prev = c
             u = act(weights, obs, prev, layout, scaling, dt, jnp)
             state, nobs, r, _done, info = step_batch(k, state, u, tp)
-            f = jax.lax.stop_gradient(features(obs, prev))
+            f = jax.lax.stop_gradient(feats_of(obs, prev))
             return (state, nobs, obs), (r, f, info["max_edge_angle_deg"], jnp.abs(u).mean())
 
         (state, obs, prev), (r, f, err, mean_u) = jax.lax.scan(body, (state, obs, prev), jax.random.split(key, W))
         ret = jnp.tensordot(disc, r, axes=1)  # (B, N)
-        f_end = features(obs, prev)
+        f_end = feats_of(obs, prev)
         tail = gamma**W * value(cw, f_end) if use_critic else 0.0
         loss = -jnp.mean(ret + tail)
         return loss, (state, obs, prev, r, f, jax.lax.stop_gradient(f_end), err, mean_u)
@@ -429,7 +422,6 @@ def train(
     config: SyncConfig,
     cfg: APGConfig,
     scaling: ErrorScaling,
-    run_dir: Path | None = None,
     log_every: int = 10,
     start: list[tuple[NDArray, NDArray]] | None = None,
     select_every: int = 0,
@@ -444,7 +436,7 @@ def train(
     ``seed + EVAL_CALLBACK_OFFSET``, the SB3 runs' evaluation stream), and the best by
     :func:`train.evaluate.rank_key` is kept, as SB3's ``EvalCallback`` keeps its best model: a phase that
     starts from a policy never ends with a worse one on those episodes. Without it the best is the final.
-    Saves the run (final weights) when ``run_dir``."""
+    :func:`main` saves the run."""
     import jax
 
     from .evaluate import EVAL_CALLBACK_OFFSET, rank_key
@@ -501,10 +493,6 @@ def train(
     history[-1]["wall_s"] = time.perf_counter() - t0  # the selections' rollouts included
     if best is None:
         best = weights
-    if run_dir is not None:
-        steps = cfg.iterations * cfg.n_envs * cfg.window * config.n_agents
-        extra = {"agent_steps": steps, "wall_s": history[-1]["wall_s"]}
-        save_run(run_dir, weights, config, cfg, scaling, extra, best=best)
     return weights, history, best, selections
 
 

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
-from baselines.controllers import check_observation_dict
+from baselines.controllers import check_observation_dict, observation_rows
 from quatsync_env.config import SyncConfig
 from quatsync_env.core import ObsLayout, agent_name
 
@@ -250,18 +250,8 @@ class LoadedPolicy:
         one control period) for the one environment copy (``n_envs == 1``); every agent's observation is needed
         (the frame difference and stack are per agent, so no agent may skip a step)."""
         check_observation_dict(observations, self.n_envs, self.agent_names)
-        missing = [a for a in self.agent_names if a not in observations]
-        if missing:
-            raise ValueError(
-                f"observations of every agent are needed (a learned policy steps them all); missing {missing}"
-            )
-        rows = []
-        for a in self.agent_names:
-            o = np.asarray(observations[a], dtype=np.float64)
-            if o.shape != (self.obs_dim,):
-                raise ValueError(f"observation of {a} must have shape ({self.obs_dim},), got {o.shape}")
-            rows.append(o)
-        act = np.asarray(self.act_batch(np.stack(rows)[None]), dtype=np.float64)
+        rows = observation_rows(observations, self.agent_names, self.obs_dim)
+        act = np.asarray(self.act_batch(rows[None]), dtype=np.float64)
         return {a: act[0, k] for k, a in enumerate(self.agent_names)}
 
     def act_batch(self, obs: NDArray) -> NDArray:
