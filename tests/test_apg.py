@@ -160,3 +160,31 @@ class _Zero:
 
     def act_batch(self, obs):
         return np.zeros(obs.shape[:-1] + (3,))
+
+
+def test_the_action_offset_learns_a_constant_disturbance_and_round_trips(tmp_path):
+    """``action_offset``: a constant body-frame disturbance torque is met by a learned constant inside the tanh
+    (its sign opposite the disturbance), saved in the run folder and applied by the loaded policy; without the
+    option the offset stays exactly zero and is not written."""
+    # one body: no attitude error to correct, only the rate the disturbance builds (the cleanest gradient)
+    config = SyncConfig(n_agents=1, max_steps=100, disturbance_torque=(0.3, -0.2, 0.0))
+    scaling = ErrorScaling(gain=5.0)
+    kw = dict(n_envs=8, episode_steps=50, window=50, iterations=40, hidden=(16, 16), critic=False, lr=1e-2)
+    on, *_ = apg.train(config, apg.APGConfig(action_offset=True, **kw), scaling, log_every=0)
+    off, *_ = apg.train(config, apg.APGConfig(**kw), scaling, log_every=0)
+    assert on[1][0] < -0.05 and on[1][1] > 0.03  # against (0.3, -0.2, 0)
+    assert np.all(off[1] == 0.0)
+
+    cfg = apg.APGConfig(action_offset=True, **kw)
+    apg.save_run(tmp_path / "run", on, config, cfg, scaling, {})
+    apg.save_run(tmp_path / "plain", off, config, apg.APGConfig(**kw), scaling, {})
+    with np.load(tmp_path / "plain" / apg.POLICY_FILE) as z:
+        assert "offset" not in z.files
+    assert apg.APGPolicy(tmp_path / "plain").offset is None
+    pol = apg.APGPolicy(tmp_path / "run")
+    np.testing.assert_allclose(pol.offset, on[1])
+    obs, prev = _obs_pair(config)
+    pol.act_batch(prev)
+    u = pol.act_batch(obs)
+    np.testing.assert_allclose(u, apg.act(on[0], obs, prev, pol.layout, scaling, config.dt, offset=on[1]))
+    assert not np.allclose(u, apg.act(on[0], obs, prev, pol.layout, scaling, config.dt))

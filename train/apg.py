@@ -57,6 +57,10 @@ FINAL_POLICY_FILE = "final_policy.npz"
 """The weights after the last update (model ``final``)."""
 POLICY_FILES = {"best": POLICY_FILE, "final": FINAL_POLICY_FILE}
 
+Params = tuple[list[tuple[Any, Any]], Any]
+"""A policy's parameters ``(weights, offset)``: the MLP's layers [(W (in, out), b (out,))] and the action offset
+(3,) or None (zero); see :func:`act`."""
+
 
 @dataclasses.dataclass(frozen=True)
 class APGConfig:
@@ -78,6 +82,7 @@ class APGConfig:
     critic_lr: float = 1e-3
     critic_iters: int = 8
     substep_bound: int = 1
+    action_offset: bool = False  # learn a constant action offset beside the error-scaled term (see act)
     x64: bool = False
     seed: int = 0
 
@@ -137,12 +142,18 @@ def act(
     scaling: ErrorScaling,
     dt: float,
     xp: Any = np,
+    offset: Any = None,
 ) -> Any:
     """The policy's action (..., 3) in (-1, 1) from observation rows ``obs`` and the previous ones ``prev``
-    (..., dim): ``tanh(gain * min(s, scale_cap) * MLP(x))`` with ``x, s`` from :func:`features`."""
+    (..., dim): ``tanh(gain * min(s, scale_cap) * MLP(x) + offset)`` with ``x, s`` from :func:`features`.
+
+    ``offset`` (3,) (None: zero) is a learned constant in the body frame (``--action-offset``): the torque a
+    constant body-frame disturbance needs at synchronisation, which the error-scaled term (zero at zero error
+    and zero rate) cannot hold."""
     feats, scale = features(obs, prev, layout, scaling, dt, xp)
     a = mlp(weights, feats, xp)
-    return xp.tanh(scaling.gain * xp.minimum(scale, scaling.scale_cap)[..., None] * a)
+    z = scaling.gain * xp.minimum(scale, scaling.scale_cap)[..., None] * a
+    return xp.tanh(z if offset is None else z + offset)
 
 
 def init_weights(key: Any, sizes: list[int]) -> list[tuple[Any, Any]]:
@@ -179,9 +190,11 @@ class APGPolicy:
         if cfg.get("algo") != ALGO:
             raise ValueError(f"{str(self.run_dir)!r} is not an APG run (config.json algo {cfg.get('algo')!r})")
         with np.load(self.run_dir / POLICY_FILES[which]) as z:
-            weights = [(z[f"W{i}"], z[f"b{i}"]) for i in range(len(z.files) // 2)]
+            weights = [(z[f"W{i}"], z[f"b{i}"]) for i in range(sum(f.startswith("W") for f in z.files))]
+            offset = z["offset"] if "offset" in z.files else None
         self._setup(
-            SyncConfig.from_dict(cfg["sync_config"]), ErrorScaling.from_dict(cfg["scaling"]), weights, cfg, which
+            SyncConfig.from_dict(cfg["sync_config"]), ErrorScaling.from_dict(cfg["scaling"]), (weights, offset), cfg,
+            which,
         )
         if n_agents is not None and n_agents != self.config.n_agents:
             raise ValueError(
@@ -194,26 +207,31 @@ class APGPolicy:
             )
 
     def _setup(
-        self, config: SyncConfig, scaling: ErrorScaling, weights: list, meta: dict[str, Any], which: str
+        self, config: SyncConfig, scaling: ErrorScaling, params: Params, meta: dict[str, Any], which: str
     ) -> None:
+        weights, offset = params
         self.meta = meta
         self.which = which
         self.config = config
         self.layout = ObsLayout.from_config(config)
         self.scaling = scaling
         self.weights = [(np.asarray(W, np.float64), np.asarray(b, np.float64)) for W, b in weights]
+        self.offset = None if offset is None else np.asarray(offset, np.float64).reshape(3)
         self.dt = config.dt
         self._prev: NDArray | None = None
         self.agents = [f"agent_{i}" for i in range(config.n_agents)]
 
+    @property
+    def params(self) -> Params:
+        """``(weights, offset)``, what :func:`train` takes as ``start``."""
+        return self.weights, self.offset
+
     @classmethod
-    def from_weights(
-        cls, weights: list[tuple[NDArray, NDArray]], config: SyncConfig, scaling: ErrorScaling
-    ) -> APGPolicy:
-        """A policy from weights in memory (no run folder), for scoring during training."""
+    def from_params(cls, params: Params, config: SyncConfig, scaling: ErrorScaling) -> APGPolicy:
+        """A policy from parameters ``(weights, offset)`` in memory (no run folder), for scoring during training."""
         self = cls.__new__(cls)
         self.run_dir = Path("<memory>")
-        self._setup(config, scaling, weights, {"algo": ALGO, "sync_config": config.to_dict()}, "final")
+        self._setup(config, scaling, params, {"algo": ALGO, "sync_config": config.to_dict()}, "final")
         return self
 
     def __repr__(self) -> str:
@@ -236,7 +254,7 @@ class APGPolicy:
         prev = obs if self._prev is None or self._prev.shape != obs.shape else self._prev
         fresh = np.isnan(prev[..., 0])
         prev = np.where(fresh[..., None], obs, prev)
-        out = act(self.weights, obs, prev, self.layout, self.scaling, self.dt)
+        out = act(self.weights, obs, prev, self.layout, self.scaling, self.dt, offset=self.offset)
         self._prev = obs.copy()
         return out
 
@@ -290,10 +308,12 @@ def make_train(config: SyncConfig, cfg: APGConfig, scaling: ErrorScaling):
     def value(cw, feats):
         return mlp(cw, feats, jnp)[..., 0]
 
-    def window_loss(weights, cw, state, obs, prev, key):
+    def window_loss(params, cw, state, obs, prev, key):
+        weights, offset = params
+
         def body(c, k):
             state, obs, prev = c
-            u = act(weights, obs, prev, layout, scaling, dt, jnp)
+            u = act(weights, obs, prev, layout, scaling, dt, jnp, offset)
             state, nobs, r, _done, info = step_batch(k, state, u, tp)
             f = jax.lax.stop_gradient(feats_of(obs, prev))
             return (state, nobs, obs), (r, f, info["max_edge_angle_deg"], jnp.abs(u).mean())
@@ -308,19 +328,24 @@ def make_train(config: SyncConfig, cfg: APGConfig, scaling: ErrorScaling):
     grad_fn = jax.value_and_grad(window_loss, has_aux=True)
 
     def init(key, start=None):
+        """The first carry; ``start``: initial policy parameters ``(weights, offset)``, else random weights and
+        a zero offset."""
         k_w, k_c, k_r, key = jax.random.split(key, 4)
-        weights = (
-            init_weights(k_w, sizes)
-            if start is None
-            else [(jnp.asarray(W, dtype), jnp.asarray(b, dtype)) for W, b in start]
-        )
+        if start is None:
+            params = (init_weights(k_w, sizes), jnp.zeros((3,), dtype))
+        else:
+            weights, offset = start
+            params = (
+                [(jnp.asarray(W, dtype), jnp.asarray(b, dtype)) for W, b in weights],
+                jnp.zeros((3,), dtype) if offset is None else jnp.asarray(offset, dtype),
+            )
         cw = init_weights(k_c, [feature_dim(layout), *cfg.hidden, 1])
         state, obs = reset_batch(k_r, tp, B)
         age = (jnp.arange(B) % n_windows) * W  # staggered episodes
-        return (weights, tx.init(weights), cw, ctx.init(cw), state, obs, obs, age, key)
+        return (params, tx.init(params), cw, ctx.init(cw), state, obs, obs, age, key)
 
     def update(carry):
-        weights, opt, cw, copt, state, obs, prev, age, key = carry
+        params, opt, cw, copt, state, obs, prev, age, key = carry
         key, k_reset, k_win = jax.random.split(key, 3)
         # copies whose episode is over start a new one
         fresh_state, fresh_obs = reset_batch(k_reset, tp, B)
@@ -333,9 +358,11 @@ def make_train(config: SyncConfig, cfg: APGConfig, scaling: ErrorScaling):
         obs = pick(fresh_obs, obs)
         prev = pick(fresh_obs, prev)
         age = jnp.where(new, 0, age)
-        (loss, (state, obs, prev, r, f, f_end, err, mean_u)), g = grad_fn(weights, cw, state, obs, prev, k_win)
-        upd, opt = tx.update(g, opt, weights)
-        weights = optax.apply_updates(weights, upd)
+        (loss, (state, obs, prev, r, f, f_end, err, mean_u)), g = grad_fn(params, cw, state, obs, prev, k_win)
+        if not cfg.action_offset:  # the offset stays where it starts (zero, or an --init run's)
+            g = (g[0], jnp.zeros_like(g[1]))
+        upd, opt = tx.update(g, opt, params)
+        params = optax.apply_updates(params, upd)
         state, obs, prev = jax.lax.stop_gradient((state, obs, prev))
         age = age + W
         if use_critic:
@@ -375,40 +402,42 @@ def make_train(config: SyncConfig, cfg: APGConfig, scaling: ErrorScaling):
             "mean_abs_action": jnp.mean(mean_u),
             "mean_age_s": jnp.mean(age) * dt,
         }
-        return (weights, opt, cw, copt, state, obs, prev, age, key), metrics
+        return (params, opt, cw, copt, state, obs, prev, age, key), metrics
 
     return init, update, sizes
 
 
 def save_run(
     run_dir: Path,
-    weights: list[tuple[Any, Any]],
+    params: Params,
     config: SyncConfig,
     cfg: APGConfig,
     scaling: ErrorScaling,
     extra: dict,
-    best: list[tuple[Any, Any]] | None = None,
+    best: Params | None = None,
 ) -> None:
-    """Write ``final_policy.npz`` (``weights``), ``policy.npz`` (``best``, default ``weights``) and ``config.json``,
-    each atomically (a run folder :class:`APGPolicy` loads)."""
+    """Write ``final_policy.npz`` (``params``), ``policy.npz`` (``best``, default ``params``) and ``config.json``,
+    each atomically (a run folder :class:`APGPolicy` loads). The offset is written where it is not zero."""
     run_dir.mkdir(parents=True, exist_ok=True)
-    for name, w in ((FINAL_POLICY_FILE, weights), (POLICY_FILE, weights if best is None else best)):
+    for name, (w, offset) in ((FINAL_POLICY_FILE, params), (POLICY_FILE, params if best is None else best)):
         arrays = {f"W{i}": np.asarray(W) for i, (W, _) in enumerate(w)}
         arrays.update({f"b{i}": np.asarray(b) for i, (_, b) in enumerate(w)})
+        if offset is not None and (cfg.action_offset or np.any(np.asarray(offset) != 0)):
+            arrays["offset"] = np.asarray(offset)
         write_atomic(run_dir / name, lambda fh, a=arrays: np.savez(fh, **a), mode="wb")
     meta = {"algo": ALGO, "sync_config": config.to_dict(), "apg": cfg.to_dict(), "scaling": scaling.to_dict(), **extra}
     write_atomic(run_dir / "config.json", lambda fh: json.dump(meta, fh, indent=1))
 
 
 def selection_score(
-    weights: list[tuple[NDArray, NDArray]], config: SyncConfig, scaling: ErrorScaling, episodes: int, seed: int
+    params: Params, config: SyncConfig, scaling: ErrorScaling, episodes: int, seed: int
 ) -> dict[str, float]:
-    """The policy ``weights`` on ``episodes`` numba episodes seeded ``seed + b`` (training seeds, never the
+    """The policy of ``params`` on ``episodes`` numba episodes seeded ``seed + b`` (training seeds, never the
     comparisons' held-out ones): success rates, median times to 1 and 0.1 deg, mean return (point estimates,
     the fields :func:`train.evaluate.rank_key` orders by)."""
     from . import evaluate as ev
 
-    res = ev.rollout(APGPolicy.from_weights(weights, config, scaling), config, episodes, seed)
+    res = ev.rollout(APGPolicy.from_params(params, config, scaling), config, episodes, seed)
     return {
         "success_1deg": float(res["success_1deg"].mean()),
         "success_0.1deg": float(res["success_0.1deg"].mean()),
@@ -423,13 +452,14 @@ def train(
     cfg: APGConfig,
     scaling: ErrorScaling,
     log_every: int = 10,
-    start: list[tuple[NDArray, NDArray]] | None = None,
+    start: Params | None = None,
     select_every: int = 0,
     select_episodes: int = 32,
     select_seed: int | None = None,
 ) -> tuple[list, list[dict], list, list[dict]]:
-    """Train; returns ``(final weights, metrics per update, best weights, selection evaluations)`` (numpy
-    weights). ``start``: the initial weights (an earlier run's :attr:`APGPolicy.weights`), else random.
+    """Train; returns ``(final params, metrics per update, best params, selection evaluations)`` (numpy
+    :data:`Params`). ``start``: the initial parameters (an earlier run's :attr:`APGPolicy.params`), else random
+    weights and a zero offset.
 
     ``select_every > 0``: every ``select_every`` updates, and at the start when ``start`` is given, the policy is
     scored by :func:`selection_score` on ``select_episodes`` training-seed episodes (``select_seed + b``; default
@@ -449,16 +479,16 @@ def train(
     seed = cfg.seed + EVAL_CALLBACK_OFFSET if select_seed is None else select_seed
     history: list[dict] = []
     selections: list[dict] = []
-    best: list | None = None
+    best: Params | None = None
     best_key: tuple | None = None
 
-    def consider(weights: list, it: int) -> None:
+    def consider(params: Params, it: int) -> None:
         nonlocal best, best_key
-        score = selection_score(weights, config, scaling, select_episodes, seed)
+        score = selection_score(params, config, scaling, select_episodes, seed)
         key = rank_key(score)
         kept = best_key is None or key < best_key
         if kept:
-            best, best_key = weights, key
+            best, best_key = params, key
         selections.append({"iteration": it, **score, "kept": kept})
         print(
             f"[apg] selection at update {it}: {score['success_1deg']:.0%} / {score['success_0.1deg']:.0%}, "
@@ -466,11 +496,12 @@ def train(
             flush=True,
         )
 
-    def numpy_weights(c) -> list:
-        return [(np.asarray(W), np.asarray(b)) for W, b in c[0]]
+    def numpy_params(p: Params) -> Params:
+        weights, offset = p
+        return [(np.asarray(W), np.asarray(b)) for W, b in weights], None if offset is None else np.asarray(offset)
 
     if select_every and start is not None:
-        consider([(np.asarray(W), np.asarray(b)) for W, b in start], 0)
+        consider(numpy_params(start), 0)
     t0 = time.perf_counter()
     for it in range(cfg.iterations):
         carry, m = update(carry)
@@ -488,12 +519,12 @@ def train(
                 flush=True,
             )
         if select_every and ((it + 1) % select_every == 0 or it + 1 == cfg.iterations):
-            consider(numpy_weights(carry), it + 1)
-    weights = numpy_weights(carry)
+            consider(numpy_params(carry[0]), it + 1)
+    params = numpy_params(carry[0])
     history[-1]["wall_s"] = time.perf_counter() - t0  # the selections' rollouts included
     if best is None:
-        best = weights
-    return weights, history, best, selections
+        best = params
+    return params, history, best, selections
 
 
 # ----------------------------------------------------------------------------------------------
@@ -522,6 +553,10 @@ class Args:
     hidden: str = dataclasses.field(default="64,64", metadata={"help": "hidden layer sizes, comma-separated"})
     critic: bool = dataclasses.field(default=False, metadata={"help": "SHAC's value bootstrap at each window's end"})
     substep_bound: int = dataclasses.field(default=1, metadata={"help": "RK4 substeps of the twin per step"})
+    action_offset: bool = dataclasses.field(
+        default=False,
+        metadata={"help": "learn a constant body-frame action offset (for a constant disturbance torque)"},
+    )
     x64: bool = dataclasses.field(default=False, metadata={"help": "train in float64"})
     select_every: int = dataclasses.field(
         default=250,
@@ -550,6 +585,7 @@ def phase_configs(args: Args) -> list[APGConfig]:
         hidden=hidden,
         critic=args.critic,
         substep_bound=args.substep_bound,
+        action_offset=args.action_offset,
         x64=args.x64,
         seed=args.seed,
     )
@@ -628,7 +664,7 @@ def main(argv: list[str] | None = None) -> Path:
     phases = phase_configs(args)
     start = APGPolicy(args.init, n_agents=config.n_agents) if args.init else None
     scaling = start.scaling if start is not None else ErrorScaling(gain=args.gain)
-    weights = start.weights if start is not None else None
+    params = start.params if start is not None else None
     run_dir = common.new_run_dir(args.runs_root, ALGO, args.scenario, args.seed, args.run_dir, args.override)
     print(f"[apg] run folder {run_dir}", flush=True)
     import jax
@@ -641,11 +677,11 @@ def main(argv: list[str] | None = None) -> Path:
     for k, cfg in enumerate(phases, 1):
         print(f"[apg] phase {k}: {cfg.iterations} updates, w_precision {cfg.w_precision}, lr {cfg.lr}", flush=True)
         try:
-            final, h, weights, sel = train(
+            final, h, params, sel = train(
                 config,
                 cfg,
                 scaling,
-                start=weights,
+                start=params,
                 select_every=args.select_every,
                 select_episodes=args.select_episodes,
                 select_seed=args.seed + EVAL_CALLBACK_OFFSET,
@@ -672,7 +708,7 @@ def main(argv: list[str] | None = None) -> Path:
             "wall_s": wall,
             "versions": {"jax": jax.__version__},
         }
-        save_run(run_dir, final, config, cfg, scaling, extra, best=weights)
+        save_run(run_dir, final, config, cfg, scaling, extra, best=params)
         log = {"updates": history, "selections": selections}
         write_atomic(run_dir / "history.json", lambda fh, h=log: json.dump(h, fh))
         print(
