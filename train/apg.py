@@ -193,7 +193,10 @@ class APGPolicy:
             weights = [(z[f"W{i}"], z[f"b{i}"]) for i in range(sum(f.startswith("W") for f in z.files))]
             offset = z["offset"] if "offset" in z.files else None
         self._setup(
-            SyncConfig.from_dict(cfg["sync_config"]), ErrorScaling.from_dict(cfg["scaling"]), (weights, offset), cfg,
+            SyncConfig.from_dict(cfg["sync_config"]),
+            ErrorScaling.from_dict(cfg["scaling"]),
+            (weights, offset),
+            cfg,
             which,
         )
         if n_agents is not None and n_agents != self.config.n_agents:
