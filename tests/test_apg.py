@@ -80,6 +80,10 @@ def test_config_and_args_refuse_bad_values():
         apg.APGConfig(hidden=())
     with pytest.raises(ValueError, match="--hidden"):
         apg.phase_configs(apg.Args(hidden="64,x"))
+    with pytest.raises(ValueError, match="multiple of window"):
+        apg.phase_configs(apg.Args(fine_tune_window=300))  # 1000-step episodes
+    p1, p2 = apg.phase_configs(apg.Args(fine_tune_window=500))
+    assert (p1.window, p2.window) == (100, 500)
     with pytest.raises(ValueError, match="seed"):
         apg.check_args(apg.Args(seed=10**8))
     with pytest.raises(ValueError, match="velocity-free"):

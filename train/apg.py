@@ -549,6 +549,9 @@ class Args:
     w_precision: float = dataclasses.field(default=0.1, metadata={"help": "phase 1 weight of the precision term"})
     fine_tune_iterations: int = dataclasses.field(default=1000, metadata={"help": "updates of phase 2 (0: none)"})
     fine_tune_lr: float = dataclasses.field(default=3e-4, metadata={"help": "phase 2 learning rate"})
+    fine_tune_window: int | None = dataclasses.field(
+        default=None, metadata={"help": "phase 2 back-propagation window (default: --window)"}
+    )
     fine_tune_w_precision: float = dataclasses.field(
         default=0.3, metadata={"help": "phase 2 weight of the precision term (pays per decade of error)"}
     )
@@ -604,7 +607,11 @@ def phase_configs(args: Args) -> list[APGConfig]:
                 lr=args.fine_tune_lr,
                 lr_end=args.fine_tune_lr / 10,
                 w_precision=args.fine_tune_w_precision,
-                **{**common_kw, "seed": args.seed + 1},
+                **{
+                    **common_kw,
+                    "seed": args.seed + 1,
+                    "window": args.window if args.fine_tune_window is None else args.fine_tune_window,
+                },
             )
         )
     return out
