@@ -86,6 +86,8 @@ def test_config_and_args_refuse_bad_values():
     assert (p1.window, p2.window) == (100, 500)
     with pytest.raises(ValueError, match="seed"):
         apg.check_args(apg.Args(seed=10**8))
+    with pytest.raises(ValueError, match="--scale-cap 0.0"):
+        apg.check_args(apg.Args(scale_cap=0.0))
     with pytest.raises(ValueError, match="velocity-free"):
         apg.check_args(apg.Args(override=["include_angular_velocity=true"]))
 

@@ -556,6 +556,9 @@ class Args:
         default=0.3, metadata={"help": "phase 2 weight of the precision term (pays per decade of error)"}
     )
     gain: float = dataclasses.field(default=5.0, metadata={"help": "action gain: u = tanh(gain * s * MLP(x))"})
+    scale_cap: float = dataclasses.field(
+        default=math.inf, metadata={"help": "largest error scale the action uses: tanh(gain * min(s, cap) * MLP(x))"}
+    )
     hidden: str = dataclasses.field(default="64,64", metadata={"help": "hidden layer sizes, comma-separated"})
     critic: bool = dataclasses.field(default=False, metadata={"help": "SHAC's value bootstrap at each window's end"})
     substep_bound: int = dataclasses.field(default=1, metadata={"help": "RK4 substeps of the twin per step"})
@@ -622,6 +625,10 @@ def check_args(args: Args) -> None:
     from .evaluate import check_training_seed
 
     check_training_seed(args.seed)
+    try:
+        ErrorScaling(gain=args.gain, scale_cap=args.scale_cap)
+    except ValueError as e:
+        raise ValueError(f"--gain {args.gain!r} / --scale-cap {args.scale_cap!r}: {e}") from None
     if args.iterations < 1:
         raise ValueError(f"--iterations must be >= 1, got {args.iterations}")
     if args.fine_tune_iterations < 0:
@@ -673,7 +680,7 @@ def main(argv: list[str] | None = None) -> Path:
     config = common_config(args)
     phases = phase_configs(args)
     start = APGPolicy(args.init, n_agents=config.n_agents) if args.init else None
-    scaling = start.scaling if start is not None else ErrorScaling(gain=args.gain)
+    scaling = start.scaling if start is not None else ErrorScaling(gain=args.gain, scale_cap=args.scale_cap)
     params = start.params if start is not None else None
     run_dir = common.new_run_dir(args.runs_root, ALGO, args.scenario, args.seed, args.run_dir, args.override)
     print(f"[apg] run folder {run_dir}", flush=True)
