@@ -52,6 +52,7 @@ SUMMARY_COLUMNS: dict[str | tuple[str, ...], str] = {
         "rate feedback (REFERENCE: measures omega)",
     )
 }
+SUMMARY_COLUMNS["learned: apg"] = "learned: APG (3 seeds pooled)"
 
 
 @dataclass(frozen=True)
@@ -90,14 +91,27 @@ TABLES: dict[str, Table] = {
     "default_leader_follower": Table(("default_leader_follower.json",)),
     # the default row from default.json: it was measured after the slew law's 120-trial tuning
     "hard_scenarios": Table(
-        ("hard_scenarios.json", "default.json", "rotating_reference.json", "disturbed_weak_actuators.json"),
+        (
+            "hard_scenarios.json",
+            "default.json",
+            "rotating_reference.json",
+            "disturbed_weak_actuators.json",
+            "lossy_links.json",
+            "delayed_links.json",
+            "ring.json",
+            "coarse_sampling.json",
+        ),
         form="summary",
         columns=SUMMARY_COLUMNS,
         roles=(
             "every scenario but default",
             "the default row",
             "rotating_reference, with the feed-forward law",
-            "disturbed_weak_actuators, with the observer law",
+            "disturbed_weak_actuators, with the observer law and the analytic-gradient policy",
+            "lossy_links, with the analytic-gradient policy",
+            "delayed_links, with the analytic-gradient policy",
+            "ring, with the analytic-gradient policy",
+            "coarse_sampling, with the analytic-gradient policy",
         ),
     ),
     "main_job": Table(
