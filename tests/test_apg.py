@@ -194,3 +194,16 @@ def test_the_action_offset_learns_a_constant_disturbance_and_round_trips(tmp_pat
     u = pol.act_batch(obs)
     np.testing.assert_allclose(u, apg.act(on[0], obs, prev, pol.layout, scaling, config.dt, offset=on[1]))
     assert not np.allclose(u, apg.act(on[0], obs, prev, pol.layout, scaling, config.dt))
+
+
+def test_leader_follower_training_logs_the_angle_to_the_reference():
+    """In leader-follower mode the logged error is train.evaluate's, the larger of the edge angle and the angle to
+    ``Q_d``: a formation synchronised at rest but 90 deg from ``Q_d`` logs about 90 deg, not its edges' 0."""
+    ident = np.tile([0.0, 0.0, 0.0, 1.0], (3, 1))
+    quat_d = np.array([0.0, 0.0, np.sin(np.pi / 4), np.cos(np.pi / 4)])  # 90 deg about z
+    config = SyncConfig(
+        n_agents=3, mode="leader_follower", max_steps=100, init_quat=ident, init_omega=np.zeros((3, 3)), quat_d=quat_d
+    )
+    kw = dict(n_envs=2, episode_steps=10, window=10, iterations=2, hidden=(8,), critic=False)
+    _, h, *_ = apg.train(config, apg.APGConfig(**kw), ErrorScaling(gain=5.0), log_every=0)
+    assert 80.0 < h[-1]["final_error_deg"] < 91.0

@@ -319,7 +319,10 @@ def make_train(config: SyncConfig, cfg: APGConfig, scaling: ErrorScaling):
             u = act(weights, obs, prev, layout, scaling, dt, jnp, offset)
             state, nobs, r, _done, info = step_batch(k, state, u, tp)
             f = jax.lax.stop_gradient(feats_of(obs, prev))
-            return (state, nobs, obs), (r, f, info["max_edge_angle_deg"], jnp.abs(u).mean())
+            err = info["max_edge_angle_deg"]  # the synchronisation error, as train.evaluate.step_error_deg
+            if config.leader_follower:
+                err = jnp.maximum(err, info["max_angle_to_ref_deg"])
+            return (state, nobs, obs), (r, f, err, jnp.abs(u).mean())
 
         (state, obs, prev), (r, f, err, mean_u) = jax.lax.scan(body, (state, obs, prev), jax.random.split(key, W))
         ret = jnp.tensordot(disc, r, axes=1)  # (B, N)
