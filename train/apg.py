@@ -9,7 +9,8 @@ SHAC (Xu et al., 2022):
 - **Policy.** ``x = error_scaled([o_t, (o_t - o_{t-1}) / dt])`` (scale ``s``, :func:`train.features.error_scaled`),
   ``a = MLP(x)`` (tanh hidden layers, linear output) and the action ``u = tanh(gain * min(s, scale_cap) * a)``
   per component: smooth (a per-component clip would pass no gradient where it saturates), in (-1, 1), and
-  linear in the error near synchronisation, so that what is learnt at 1 deg holds at 0.01 deg.
+  linear in the error near synchronisation, so that what is learnt at 1 deg holds at 0.01 deg. With
+  ``action_offset`` a learned constant (3,) is added inside the tanh (the torque a constant disturbance needs).
 - **Objective.** The environment's reward (:mod:`quatsync_env.rewards`: the attitude terms of the Lyapunov
   function ``Lyap2`` (23), kinetic energy and effort, per agent) plus the precision term
   ``-dt w_precision log10(1 + e_i / eps)``, which pays for every decade of error and so for the last tenth
@@ -462,7 +463,7 @@ def train(
     select_every: int = 0,
     select_episodes: int = 32,
     select_seed: int | None = None,
-) -> tuple[list, list[dict], list, list[dict]]:
+) -> tuple[Params, list[dict], Params, list[dict]]:
     """Train; returns ``(final params, metrics per update, best params, selection evaluations)`` (numpy
     :data:`Params`). ``start``: the initial parameters (an earlier run's :attr:`APGPolicy.params`), else random
     weights and a zero offset.
