@@ -630,7 +630,7 @@ def check_args(args: Args) -> None:
 
     check_training_seed(args.seed)
     try:
-        ErrorScaling(gain=args.gain, scale_cap=args.scale_cap)
+        args_scaling(args)
     except ValueError as e:
         raise ValueError(f"--gain {args.gain!r} / --scale-cap {args.scale_cap!r}: {e}") from None
     if args.iterations < 1:
@@ -649,6 +649,11 @@ def check_args(args: Args) -> None:
     phase_configs(args)
     if args.init is not None:
         APGPolicy(args.init, n_agents=config.n_agents)
+
+
+def args_scaling(args: Args) -> ErrorScaling:
+    """The error scaling of a new run (``--gain``, ``--scale-cap``)."""
+    return ErrorScaling(gain=args.gain, scale_cap=args.scale_cap)
 
 
 def common_config(args: Args) -> SyncConfig:
@@ -684,7 +689,7 @@ def main(argv: list[str] | None = None) -> Path:
     config = common_config(args)
     phases = phase_configs(args)
     start = APGPolicy(args.init, n_agents=config.n_agents) if args.init else None
-    scaling = start.scaling if start is not None else ErrorScaling(gain=args.gain, scale_cap=args.scale_cap)
+    scaling = start.scaling if start is not None else args_scaling(args)
     params = start.params if start is not None else None
     run_dir = common.new_run_dir(args.runs_root, ALGO, args.scenario, args.seed, args.run_dir, args.override)
     print(f"[apg] run folder {run_dir}", flush=True)
