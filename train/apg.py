@@ -11,6 +11,8 @@ SHAC (Xu et al., 2022):
   per component: smooth (a per-component clip would pass no gradient where it saturates), in (-1, 1), and
   linear in the error near synchronisation, so that what is learnt at 1 deg holds at 0.01 deg. With
   ``action_offset`` a learned constant (3,) is added inside the tanh (the torque a constant disturbance needs).
+  With ``filter_time > 0`` the policy has a memory: it acts on low-passed rows ``f_t`` and their frame
+  difference ``(f_t - f_{t-1}) / dt`` (:func:`filter_obs`, :func:`policy_step`), for noisy measurements.
 - **Objective.** The environment's reward (:mod:`quatsync_env.rewards`: the attitude terms of the Lyapunov
   function ``Lyap2`` (23), kinetic energy and effort, per agent) plus the precision term
   ``-dt w_precision log10(1 + e_i / eps)``, which pays for every decade of error and so for the last tenth
@@ -84,6 +86,7 @@ class APGConfig:
     critic_iters: int = 8
     substep_bound: int = 1
     action_offset: bool = False  # learn a constant action offset beside the error-scaled term (see act)
+    filter_time: float = 0.0  # [s] time constant of the policy's observation filter (filter_obs; 0: none)
     x64: bool = False
     seed: int = 0
 
@@ -102,6 +105,13 @@ class APGConfig:
             isinstance(self.w_precision, (int, float)) and math.isfinite(self.w_precision) and self.w_precision >= 0
         ):
             raise ValueError(f"w_precision must be a finite number >= 0, got {self.w_precision!r}")
+        if not (
+            isinstance(self.filter_time, (int, float))
+            and not isinstance(self.filter_time, bool)
+            and math.isfinite(self.filter_time)
+            and self.filter_time >= 0
+        ):
+            raise ValueError(f"filter_time must be a finite number >= 0 [s], got {self.filter_time!r}")
         for name in ("gamma", "td_lambda"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 < v <= 1):
@@ -135,6 +145,25 @@ def features(obs: Any, prev: Any, layout: ObsLayout, scaling: ErrorScaling, dt: 
     return error_scaled(xp.concatenate((obs, (obs - prev) / dt), axis=-1), layout, scaling, xp=xp)
 
 
+def filter_beta(filter_time: float, dt: float) -> float:
+    """The observation filter's coefficient ``beta = 1 - exp(-dt / filter_time)`` (1: no filter, at
+    ``filter_time = 0``), the exact discretisation of a first-order low-pass of time constant ``filter_time`` [s]
+    sampled every ``dt`` [s]."""
+    return 1.0 if filter_time == 0 else -math.expm1(-dt / filter_time)
+
+
+def filter_obs(obs: Any, prev: Any, beta: float) -> Any:
+    """One step of the policy's observation filter (its memory): ``prev + beta (obs - prev)``, where ``prev`` is
+    the filter's previous output (..., dim), ``obs`` the new observation rows; ``obs`` itself at ``beta = 1``.
+
+    The policy acts on the filtered rows and their frame difference (:func:`act` with ``(filter_obs(o_t,
+    f_{t-1}), f_{t-1})``): the difference ``beta (o_t - f_{t-1}) / dt`` is a "dirty derivative", the rate
+    estimate of a first-order filter, which with noisy measurements (``noisy_biased_sensors``: noise 0.01 per
+    sample, a frame-difference noise near 1 rad/s) keeps the torque from chattering. Velocity-free: a function
+    of the measurements only."""
+    return obs if beta == 1.0 else prev + beta * (obs - prev)
+
+
 def act(
     weights: list[tuple[Any, Any]],
     obs: Any,
@@ -157,6 +186,18 @@ def act(
     return xp.tanh(z if offset is None else z + offset)
 
 
+def policy_step(
+    params: Params, obs: Any, prev: Any, layout: ObsLayout, scaling: ErrorScaling, dt: float, beta: float, xp: Any = np
+) -> tuple[Any, Any]:
+    """One step of the policy with its memory, as trained and as evaluated: ``(u, filt)``, the action (..., 3) of
+    :func:`act` on the filtered rows ``filt = filter_obs(obs, prev, beta)`` and their difference from ``prev``
+    (the filter's previous output, or the previous observation at ``beta = 1``), and ``filt``, the next step's
+    ``prev``."""
+    weights, offset = params
+    filt = filter_obs(obs, prev, beta)
+    return act(weights, filt, prev, layout, scaling, dt, xp, offset), filt
+
+
 def init_weights(key: Any, sizes: list[int]) -> list[tuple[Any, Any]]:
     """Glorot-uniform layers, the last one scaled by 0.01 (small initial actions), zero biases."""
     import jax
@@ -173,7 +214,8 @@ def init_weights(key: Any, sizes: list[int]) -> list[tuple[Any, Any]]:
 class APGPolicy:
     """A trained APG policy (numpy inference), called like :mod:`baselines`'s controllers.
 
-    ``act_batch(obs (B, N, dim)) -> (B, N, 3)`` keeps each copy's previous observation (the frame difference);
+    ``act_batch(obs (B, N, dim)) -> (B, N, 3)`` keeps each copy's previous observation (the frame difference),
+    or with an observation filter (``filter_time`` > 0, :func:`filter_obs`) the filter's previous output;
     ``reset(env_indices=None)`` forgets it (the first step of an episode has a zero difference);
     ``policy(obs_dict) -> {agent: action}`` for one copy.
     """
@@ -199,6 +241,7 @@ class APGPolicy:
             (weights, offset),
             cfg,
             which,
+            float(cfg.get("apg", {}).get("filter_time", 0.0)),
         )
         if n_agents is not None and n_agents != self.config.n_agents:
             raise ValueError(
@@ -211,9 +254,17 @@ class APGPolicy:
             )
 
     def _setup(
-        self, config: SyncConfig, scaling: ErrorScaling, params: Params, meta: dict[str, Any], which: str
+        self,
+        config: SyncConfig,
+        scaling: ErrorScaling,
+        params: Params,
+        meta: dict[str, Any],
+        which: str,
+        filter_time: float,
     ) -> None:
         weights, offset = params
+        self.filter_time = filter_time
+        self.beta = filter_beta(filter_time, config.dt)
         self.meta = meta
         self.which = which
         self.config = config
@@ -231,11 +282,13 @@ class APGPolicy:
         return self.weights, self.offset
 
     @classmethod
-    def from_params(cls, params: Params, config: SyncConfig, scaling: ErrorScaling) -> APGPolicy:
+    def from_params(
+        cls, params: Params, config: SyncConfig, scaling: ErrorScaling, filter_time: float = 0.0
+    ) -> APGPolicy:
         """A policy from parameters ``(weights, offset)`` in memory (no run folder), for scoring during training."""
         self = cls.__new__(cls)
         self.run_dir = Path("<memory>")
-        self._setup(config, scaling, params, {"algo": ALGO, "sync_config": config.to_dict()}, "final")
+        self._setup(config, scaling, params, {"algo": ALGO, "sync_config": config.to_dict()}, "final", filter_time)
         return self
 
     def __repr__(self) -> str:
@@ -258,8 +311,8 @@ class APGPolicy:
         prev = obs if self._prev is None or self._prev.shape != obs.shape else self._prev
         fresh = np.isnan(prev[..., 0])
         prev = np.where(fresh[..., None], obs, prev)
-        out = act(self.weights, obs, prev, self.layout, self.scaling, self.dt, offset=self.offset)
-        self._prev = obs.copy()
+        out, filt = policy_step(self.params, obs, prev, self.layout, self.scaling, self.dt, self.beta)
+        self._prev = filt.copy()
         return out
 
     def __call__(self, observations: dict[str, Any]) -> dict[str, NDArray]:
@@ -296,6 +349,7 @@ def make_train(config: SyncConfig, cfg: APGConfig, scaling: ErrorScaling):
     )
     layout = tp.layout
     dt = config.dt
+    beta = filter_beta(cfg.filter_time, dt)
     B, H, W = cfg.n_envs, cfg.episode_steps, cfg.window
     n_windows = H // W
     sizes = [feature_dim(layout), *cfg.hidden, 3]
@@ -313,11 +367,9 @@ def make_train(config: SyncConfig, cfg: APGConfig, scaling: ErrorScaling):
         return mlp(cw, feats, jnp)[..., 0]
 
     def window_loss(params, cw, state, obs, prev, key):
-        weights, offset = params
-
         def body(c, k):
-            state, obs, prev = c
-            u = act(weights, obs, prev, layout, scaling, dt, jnp, offset)
+            state, obs, prev = c  # prev: the filter's previous output (the last observation without a filter)
+            u, obs = policy_step(params, obs, prev, layout, scaling, dt, beta, jnp)
             state, nobs, r, _done, info = step_batch(k, state, u, tp)
             f = jax.lax.stop_gradient(feats_of(obs, prev))
             err = info["max_edge_angle_deg"]  # the synchronisation error, as train.evaluate.step_error_deg
@@ -327,7 +379,7 @@ def make_train(config: SyncConfig, cfg: APGConfig, scaling: ErrorScaling):
 
         (state, obs, prev), (r, f, err, mean_u) = jax.lax.scan(body, (state, obs, prev), jax.random.split(key, W))
         ret = jnp.tensordot(disc, r, axes=1)  # (B, N)
-        f_end = feats_of(obs, prev)
+        f_end = feats_of(filter_obs(obs, prev, beta), prev)
         tail = gamma**W * value(cw, f_end) if use_critic else 0.0
         loss = -jnp.mean(ret + tail)
         return loss, (state, obs, prev, r, f, jax.lax.stop_gradient(f_end), err, mean_u)
@@ -437,14 +489,14 @@ def save_run(
 
 
 def selection_score(
-    params: Params, config: SyncConfig, scaling: ErrorScaling, episodes: int, seed: int
+    params: Params, config: SyncConfig, scaling: ErrorScaling, episodes: int, seed: int, filter_time: float = 0.0
 ) -> dict[str, float]:
     """The policy of ``params`` on ``episodes`` numba episodes seeded ``seed + b`` (training seeds, never the
     comparisons' held-out ones): success rates, median times to 1 and 0.1 deg, mean return (point estimates,
     the fields :func:`train.evaluate.rank_key` orders by)."""
     from . import evaluate as ev
 
-    res = ev.rollout(APGPolicy.from_params(params, config, scaling), config, episodes, seed)
+    res = ev.rollout(APGPolicy.from_params(params, config, scaling, filter_time), config, episodes, seed)
     return {
         "success_1deg": float(res["success_1deg"].mean()),
         "success_0.1deg": float(res["success_0.1deg"].mean()),
@@ -491,7 +543,7 @@ def train(
 
     def consider(params: Params, it: int) -> None:
         nonlocal best, best_key
-        score = selection_score(params, config, scaling, select_episodes, seed)
+        score = selection_score(params, config, scaling, select_episodes, seed, cfg.filter_time)
         key = rank_key(score)
         kept = best_key is None or key < best_key
         if kept:
@@ -570,6 +622,13 @@ class Args:
         default=False,
         metadata={"help": "learn a constant body-frame action offset (for a constant disturbance torque)"},
     )
+    filter_time: float | None = dataclasses.field(
+        default=None,
+        metadata={
+            "help": "time constant [s] of the policy's observation filter, a first-order low-pass whose frame "
+            "difference is the rate estimate (for noisy sensors); default 0 (none), or --init's"
+        },
+    )
     x64: bool = dataclasses.field(default=False, metadata={"help": "train in float64"})
     select_every: int = dataclasses.field(
         default=250,
@@ -584,8 +643,9 @@ class Args:
     run_dir: str | None = dataclasses.field(default=None, metadata={"help": "explicit run folder (must not exist)"})
 
 
-def phase_configs(args: Args) -> list[APGConfig]:
-    """The phases' settings (``ValueError`` naming the bad one)."""
+def phase_configs(args: Args, filter_time: float | None = None) -> list[APGConfig]:
+    """The phases' settings (``ValueError`` naming the bad one); ``filter_time``: the observation filter's
+    (default ``--filter-time``, else 0)."""
     try:
         hidden = tuple(int(h) for h in str(args.hidden).split(",") if h.strip())
     except ValueError:
@@ -599,6 +659,7 @@ def phase_configs(args: Args) -> list[APGConfig]:
         critic=args.critic,
         substep_bound=args.substep_bound,
         action_offset=args.action_offset,
+        filter_time=(args.filter_time or 0.0) if filter_time is None else filter_time,
         x64=args.x64,
         seed=args.seed,
     )
@@ -643,12 +704,28 @@ def check_args(args: Args) -> None:
         )
     if args.eval_episodes < 0:
         raise ValueError(f"--eval-episodes must be >= 0, got {args.eval_episodes}")
+    if args.filter_time is not None and not (math.isfinite(args.filter_time) and args.filter_time >= 0):
+        raise ValueError(f"--filter-time must be a finite number >= 0 [s], got {args.filter_time}")
     config = common_config(args)
     if config.include_angular_velocity:
         raise ValueError("train.apg trains velocity-free policies: the scenario has include_angular_velocity=True")
     phase_configs(args)
     if args.init is not None:
-        APGPolicy(args.init, n_agents=config.n_agents)
+        run_filter_time(args, APGPolicy(args.init, n_agents=config.n_agents))
+
+
+def run_filter_time(args: Args, start: APGPolicy | None) -> float:
+    """The new run's observation filter time: ``--filter-time``, else the ``--init`` run's, else 0
+    (``ValueError`` where ``--filter-time`` contradicts the ``--init`` run's: its weights were trained on the
+    filter they have)."""
+    if start is None:
+        return args.filter_time or 0.0
+    if args.filter_time is not None and args.filter_time != start.filter_time:
+        raise ValueError(
+            f"--filter-time {args.filter_time} differs from the --init run's ({start.filter_time} s, "
+            f"{str(start.run_dir)!r}); leave it out to keep that run's filter"
+        )
+    return start.filter_time
 
 
 def args_scaling(args: Args) -> ErrorScaling:
@@ -687,8 +764,8 @@ def main(argv: list[str] | None = None) -> Path:
 
     args = cli.parse_args(Args, argv, __doc__.splitlines()[0], validate=check_args)
     config = common_config(args)
-    phases = phase_configs(args)
     start = APGPolicy(args.init, n_agents=config.n_agents) if args.init else None
+    phases = phase_configs(args, run_filter_time(args, start))
     scaling = start.scaling if start is not None else args_scaling(args)
     params = start.params if start is not None else None
     run_dir = common.new_run_dir(args.runs_root, ALGO, args.scenario, args.seed, args.run_dir, args.override)

@@ -170,6 +170,8 @@ def build_parser(args_cls: type, description: str) -> argparse.ArgumentParser:
             p.add_argument(flag, type=str, default=default, help=help_)
         elif kind in ("int | None", "Optional[int]"):
             p.add_argument(flag, type=_parse_int, default=default, help=help_)
+        elif kind in ("float | None", "Optional[float]"):
+            p.add_argument(flag, type=float, default=default, help=help_)
         else:
             p.add_argument(flag, type=str, default=default, help=help_)
     return p
