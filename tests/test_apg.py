@@ -91,6 +91,10 @@ def test_config_and_args_refuse_bad_values():
         apg.check_args(apg.Args(scale_cap=0.0))
     with pytest.raises(ValueError, match="velocity-free"):
         apg.check_args(apg.Args(override=["include_angular_velocity=true"]))
+    with pytest.raises(ValueError, match="--w-follow 1.0 is for leader-follower"):
+        apg.check_args(apg.Args(w_follow=1.0))
+    with pytest.raises(ValueError, match="w_follow must be"):
+        apg.APGConfig(w_follow=-1.0)
 
 
 @pytest.mark.slow
@@ -208,6 +212,17 @@ def test_leader_follower_training_logs_the_angle_to_the_reference():
     kw = dict(n_envs=2, episode_steps=10, window=10, iterations=2, hidden=(8,), critic=False)
     _, h, *_ = apg.train(config, apg.APGConfig(**kw), ErrorScaling(gain=5.0), log_every=0)
     assert 80.0 < h[-1]["final_error_deg"] < 91.0
+    # w_follow charges every agent the leader's term: on the first update's (same) trajectory, about 90 deg from
+    # Q_d at rest, the loss grows by dt w_follow sum_t gamma^t mean_i reference_error_i
+    _, hf, *_ = apg.train(config, apg.APGConfig(w_follow=2.0, **kw), ErrorScaling(gain=5.0), log_every=0)
+    from quatsync_env.jax import TwinParams, reference_error
+
+    tp = TwinParams.from_config(config)
+    err = float(jnp.mean(reference_error(jnp.asarray(ident), jnp.asarray(quat_d), tp)))
+    extra = config.dt * 2.0 * sum(0.99**t for t in range(10)) * err
+    assert hf[0]["loss"] - h[0]["loss"] == pytest.approx(extra, rel=1e-3)
+    with pytest.raises(ValueError, match="w_follow .* leaderless"):
+        apg.train(SyncConfig(n_agents=3, max_steps=100), apg.APGConfig(w_follow=1.0, **kw), ErrorScaling())
 
 
 def test_the_observation_filter_is_the_policys_memory_in_training_and_inference(tmp_path):

@@ -418,3 +418,28 @@ def test_analytic_gradients_improve_a_linear_policy():
         W = optax.apply_updates(W, updates)
     last = float(value_and_grad(W)[0])
     assert first < 0 and last > 0.6 * first, (first, last)
+
+
+def test_reference_error_is_the_leaders_reward_term_for_every_agent():
+    """``reference_error``: ``sum_l w_l |R_i^T a_l - R_d^T a_l|^2`` per agent (SciPy's rotations as the oracle),
+    batched, and for the leader exactly what the reward charges it (its leader term over ``k``)."""
+    from scipy.spatial.transform import Rotation
+
+    config = SyncConfig(mode="leader_follower", n_agents=4, reward_vector_weights=(1.0, 2.0))
+    p = twin.TwinParams.from_config(config)
+    rng = np.random.default_rng(4)
+    quat = Rotation.random(2 * 4, random_state=rng).as_quat().reshape(2, 4, 4)  # scalar-last, as the paper
+    quat_d = Rotation.random(2, random_state=rng).as_quat()
+    got = np.asarray(twin.reference_error(jnp.asarray(quat), jnp.asarray(quat_d), p))
+    a = np.array(config.ref_vectors)  # a writable copy (SciPy refuses read-only buffers)
+    w = np.asarray(config.reward_vector_weights)
+    for b in range(2):
+        b_d = Rotation.from_quat(quat_d[b]).inv().apply(a)
+        for i in range(4):
+            b_i = Rotation.from_quat(quat[b, i]).inv().apply(a)
+            assert got[b, i] == pytest.approx(float(np.sum(w * np.sum((b_i - b_d) ** 2, axis=-1))), rel=1e-12)
+    exact = twin._body_vectors(jnp.asarray(quat[0]), p.ref_vectors)
+    ref_b = twin._body_vectors(jnp.asarray(quat_d[0]), p.ref_vectors)
+    _, terms = twin.reward_stage(exact, ref_b, jnp.zeros((4, 3)), jnp.zeros((4, 3)), p)
+    assert float(terms["leader"][0]) == pytest.approx(float(p.k[1]) * got[0, 0], rel=1e-12)
+    assert np.all(np.asarray(terms["leader"][1:]) == 0.0) and np.all(got[0, 1:] > 0.0)

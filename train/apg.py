@@ -17,7 +17,10 @@ SHAC (Xu et al., 2022):
   function ``Lyap2`` (23), kinetic energy and effort, per agent) plus the precision term
   ``-dt w_precision log10(1 + e_i / eps)``, which pays for every decade of error and so for the last tenth
   of a degree; summed over each window of the ``n_envs`` copies (from the scenario's random initial
-  conditions), averaged over copies and agents.
+  conditions), averaged over copies and agents. In leader-follower mode ``w_follow > 0`` charges every agent
+  the leader's reward term, ``-dt w_follow sum_l w_l |b_i - b_d|^2`` (:func:`quatsync_env.jax.reference_error`):
+  a cost of training only (centralised training, decentralised execution: the followers still observe no
+  ``Q_d``), which aligns the objective with success (every agent at ``Q_d``).
 - **Windows and critic (SHAC).** With ``window < episode_steps`` the episode is cut into windows of
   ``window`` steps: the gradient of each window's return plus a learned value of the state it ends in,
   ``gamma**window V(x_T)`` (per agent, on the agent's features, fitted to the windows' discounted returns by
@@ -87,6 +90,7 @@ class APGConfig:
     substep_bound: int = 1
     action_offset: bool = False  # learn a constant action offset beside the error-scaled term (see act)
     filter_time: float = 0.0  # [s] time constant of the policy's observation filter (filter_obs; 0: none)
+    w_follow: float = 0.0  # leader-follower: weight of every agent's error to Q_d in the objective (0: the reward's)
     x64: bool = False
     seed: int = 0
 
@@ -112,6 +116,8 @@ class APGConfig:
             and self.filter_time >= 0
         ):
             raise ValueError(f"filter_time must be a finite number >= 0 [s], got {self.filter_time!r}")
+        if not (isinstance(self.w_follow, (int, float)) and math.isfinite(self.w_follow) and self.w_follow >= 0):
+            raise ValueError(f"w_follow must be a finite number >= 0, got {self.w_follow!r}")
         for name in ("gamma", "td_lambda"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 < v <= 1):
@@ -341,7 +347,10 @@ def make_train(config: SyncConfig, cfg: APGConfig, scaling: ErrorScaling):
     import jax.numpy as jnp
     import optax
 
-    from quatsync_env.jax import TwinParams, reset_batch, step_batch
+    from quatsync_env.jax import TwinParams, reference_error, reset_batch, step_batch
+
+    if cfg.w_follow and not config.leader_follower:
+        raise ValueError(f"w_follow ({cfg.w_follow}) is for leader-follower scenarios; this one is leaderless")
 
     dtype = jnp.float64 if cfg.x64 else jnp.float32
     tp = TwinParams.from_config(
@@ -371,6 +380,8 @@ def make_train(config: SyncConfig, cfg: APGConfig, scaling: ErrorScaling):
             state, obs, prev = c  # prev: the filter's previous output (the last observation without a filter)
             u, obs = policy_step(params, obs, prev, layout, scaling, dt, beta, jnp)
             state, nobs, r, _done, info = step_batch(k, state, u, tp)
+            if cfg.w_follow:  # every agent charged its error to Q_d, as the reward charges the leader's
+                r = r - dt * cfg.w_follow * reference_error(state.quat, state.quat_d, tp)
             f = jax.lax.stop_gradient(feats_of(obs, prev))
             err = info["max_edge_angle_deg"]  # the synchronisation error, as train.evaluate.step_error_deg
             if config.leader_follower:
@@ -622,6 +633,13 @@ class Args:
         default=False,
         metadata={"help": "learn a constant body-frame action offset (for a constant disturbance torque)"},
     )
+    w_follow: float = dataclasses.field(
+        default=0.0,
+        metadata={
+            "help": "leader-follower: weight of every agent's error to Q_d in the training objective (the "
+            "reward charges the leader alone; 0: the reward's)"
+        },
+    )
     filter_time: float | None = dataclasses.field(
         default=None,
         metadata={
@@ -660,6 +678,7 @@ def phase_configs(args: Args, filter_time: float | None = None) -> list[APGConfi
         substep_bound=args.substep_bound,
         action_offset=args.action_offset,
         filter_time=(args.filter_time or 0.0) if filter_time is None else filter_time,
+        w_follow=args.w_follow,
         x64=args.x64,
         seed=args.seed,
     )
@@ -707,6 +726,10 @@ def check_args(args: Args) -> None:
     if args.filter_time is not None and not (math.isfinite(args.filter_time) and args.filter_time >= 0):
         raise ValueError(f"--filter-time must be a finite number >= 0 [s], got {args.filter_time}")
     config = common_config(args)
+    if args.w_follow and not config.leader_follower:
+        raise ValueError(
+            f"--w-follow {args.w_follow} is for leader-follower scenarios; {args.scenario!r} is leaderless"
+        )
     if config.include_angular_velocity:
         raise ValueError("train.apg trains velocity-free policies: the scenario has include_angular_velocity=True")
     phase_configs(args)

@@ -543,6 +543,17 @@ def reward_stage(exact, ref_b, omega, torque_ctrl, params: TwinParams):
     return reward, terms
 
 
+def reference_error(quat, quat_d, params: TwinParams):
+    """Every agent's error to the reference, in the form of the leader's reward term:
+    ``sum_l w_l |b_i^l - b_d^l|^2`` with ``b_i^l = R(Q_i)^T a_l`` and ``b_d^l = R(Q_d)^T a_l`` (eq. (3)) and the
+    reward's vector weights ``w_l``; quat (..., N, 4), quat_d (..., 4) -> (..., N). The reward charges it to the
+    leader alone (the followers do not observe ``Q_d``); :mod:`train.apg`'s ``w_follow`` adds it for every agent
+    to the training objective."""
+    exact = _body_vectors(quat, params.ref_vectors)
+    ref_b = _body_vectors(quat_d, params.ref_vectors)[..., None, :, :]
+    return _weighted_sq(exact - ref_b, params.weights)
+
+
 def _relative_angle(a, b):
     """Sign-invariant angle [rad] of ``Q_a (x) Q_b^-1`` (so3.relative_parts)."""
     r = _mul(a, _conj(b))
