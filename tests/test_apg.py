@@ -226,9 +226,10 @@ def test_leader_follower_training_logs_the_angle_to_the_reference():
 
 
 def test_the_observation_filter_is_the_policys_memory_in_training_and_inference(tmp_path):
-    """``filter_time > 0``: the policy acts on first-order low-passed observations and their frame difference (a
-    dirty derivative), the same recursion in numpy inference and in the JAX training step; it shrinks the
-    rate noise of noisy measurements; a run folder keeps it, ``--init`` inherits it and refuses a contradiction."""
+    """``ObsFilter``: the policy acts on low-passed observations (stages in cascade) and their frame difference,
+    the same recursion in numpy inference and in the JAX training step; it shrinks the rate noise of noisy
+    measurements, more with a second stage; a run folder keeps it, ``--init`` inherits it and refuses a
+    contradiction; without a filter the policy is the plain frame difference's."""
     config = SyncConfig(n_agents=3, max_steps=50)
     layout = ObsLayout.from_config(config)
     scaling = ErrorScaling(gain=5.0)
@@ -238,18 +239,22 @@ def test_the_observation_filter_is_the_policys_memory_in_training_and_inference(
     o = [sim.reset(seed=5).copy()]
     for _ in range(2):
         o.append(sim.step(rng.uniform(-1, 1, (2, 3, 3)))[0].copy())
-    beta = apg.filter_beta(0.05, config.dt)
-    assert beta == pytest.approx(1 - np.exp(-0.2)) and apg.filter_beta(0.0, config.dt) == 1.0
-    pol = apg.APGPolicy.from_params(params, config, scaling, filter_time=0.05)
+    two = apg.ObsFilter(0.05, 2)
+    beta = two.beta(config.dt)
+    assert beta == pytest.approx(1 - np.exp(-0.2)) and apg.ObsFilter().beta(config.dt) == 1.0
+    pol = apg.APGPolicy.from_params(params, config, scaling, two)
     u = [pol.act_batch(x) for x in o]
-    f0 = o[0]
-    f1 = f0 + beta * (o[1] - f0)
-    f2 = f1 + beta * (o[2] - f1)
-    np.testing.assert_allclose(u[1], apg.act(params[0], f1, f0, layout, scaling, config.dt), rtol=1e-12)
-    np.testing.assert_allclose(u[2], apg.act(params[0], f2, f1, layout, scaling, config.dt), rtol=1e-12)
+    g0 = h0 = o[0]  # the two stages, by hand
+    g1 = g0 + beta * (o[1] - g0)
+    h1 = h0 + beta * (g1 - h0)
+    g2 = g1 + beta * (o[2] - g1)
+    h2 = h1 + beta * (g2 - h1)
+    np.testing.assert_allclose(u[1], apg.act(params[0], h1, h0, layout, scaling, config.dt), rtol=1e-12)
+    np.testing.assert_allclose(u[2], apg.act(params[0], h2, h1, layout, scaling, config.dt), rtol=1e-12)
     jparams = ([(jnp.asarray(W), jnp.asarray(b)) for W, b in params[0]], None)
-    uj, fj = apg.policy_step(jparams, jnp.asarray(o[2]), jnp.asarray(f1), layout, scaling, config.dt, beta, jnp)
-    np.testing.assert_allclose(np.asarray(fj), f2, rtol=1e-12)
+    mem = jnp.concatenate((jnp.asarray(g1), jnp.asarray(h1)), axis=-1)
+    uj, new = apg.policy_step(jparams, jnp.asarray(o[2]), mem, layout, scaling, config.dt, two, jnp)
+    np.testing.assert_allclose(np.asarray(new), np.concatenate((g2, h2), axis=-1), rtol=1e-12)
     np.testing.assert_allclose(np.asarray(uj), u[2], rtol=1e-6, atol=1e-9)
     plain = apg.APGPolicy.from_params(params, config, scaling)
     plain.act_batch(o[1])
@@ -257,31 +262,39 @@ def test_the_observation_filter_is_the_policys_memory_in_training_and_inference(
 
     # noisy samples of a still formation: the filtered frame difference is a fraction of the raw one
     noisy = o[0][None] + 0.01 * rng.standard_normal((400, *o[0].shape))
-    raw, filt = noisy[0], noisy[0]
-    d_raw, d_filt = [], []
-    for x in noisy[1:]:
-        d_raw.append((x - raw) / config.dt)
-        nf = apg.filter_obs(x, filt, beta)
-        d_filt.append((nf - filt) / config.dt)
-        raw, filt = x, nf
-    ratio = np.std(d_filt[50:]) / np.std(d_raw[50:])
-    assert 0.1 < ratio < 0.4  # sqrt(beta / (2 (2 - beta))) = 0.23 for white noise
 
-    # the run folder, --init and the flag's checks
-    cfg = apg.APGConfig(filter_time=0.05, n_envs=2, episode_steps=10, window=10, iterations=2, hidden=(16, 16))
+    def rate_noise(f: apg.ObsFilter) -> float:
+        mem, d = f.init(noisy[0]), []
+        for x in noisy[1:]:
+            new = f.step(x, mem, config.dt)
+            d.append((new[..., -x.shape[-1] :] - mem[..., -x.shape[-1] :]) / config.dt)
+            mem = new
+        return float(np.std(d[50:]))
+
+    raw, one, second = rate_noise(apg.ObsFilter()), rate_noise(apg.ObsFilter(0.05)), rate_noise(two)
+    assert 0.1 < one / raw < 0.4  # sqrt(beta / (2 (2 - beta))) = 0.23 for white noise
+    assert second / one < 0.5  # about sqrt(beta / 2) = 0.3 more
+
+    # the run folder, --init and the flags' checks
+    cfg = apg.APGConfig(filter_time=0.05, filter_order=2, n_envs=2, episode_steps=10, window=10, iterations=2)
     apg.save_run(tmp_path / "run", params, config, cfg, scaling, {})
     loaded = apg.APGPolicy(tmp_path / "run")
-    assert loaded.filter_time == 0.05
+    assert loaded.obs_filter == two
     np.testing.assert_allclose(np.stack([loaded.act_batch(x) for x in o]), np.stack(u))
     args = apg.Args(init=str(tmp_path / "run"))
-    assert apg.run_filter_time(args, loaded) == 0.05
-    assert apg.phase_configs(args, apg.run_filter_time(args, loaded))[0].filter_time == 0.05
+    assert apg.run_obs_filter(args, loaded) == two
+    p1 = apg.phase_configs(args, apg.run_obs_filter(args, loaded))[0]
+    assert (p1.filter_time, p1.filter_order) == (0.05, 2)
     with pytest.raises(ValueError, match="--filter-time 0.1 differs from the --init run's"):
-        apg.run_filter_time(apg.Args(init=str(tmp_path / "run"), filter_time=0.1), loaded)
-    assert apg.run_filter_time(apg.Args(), None) == 0.0
-    with pytest.raises(ValueError, match="--filter-time must be"):
+        apg.run_obs_filter(apg.Args(init=str(tmp_path / "run"), filter_time=0.1), loaded)
+    with pytest.raises(ValueError, match="--filter-order 1 differs from the --init run's"):
+        apg.run_obs_filter(apg.Args(init=str(tmp_path / "run"), filter_order=1), loaded)
+    assert apg.run_obs_filter(apg.Args(), None) == apg.ObsFilter()
+    with pytest.raises(ValueError, match="--filter-time -1.0 .*filter time must be"):
         apg.check_args(apg.Args(filter_time=-1.0))
-    with pytest.raises(ValueError, match="filter_time must be"):
+    with pytest.raises(ValueError, match="--filter-order 2: a filter of order 2 needs a filter time"):
+        apg.check_args(apg.Args(filter_order=2))
+    with pytest.raises(ValueError, match="filter time must be"):
         apg.APGConfig(filter_time=math.inf)
     # and the JAX training step runs with it
     _, h, *_ = apg.train(config, cfg, scaling, log_every=0)

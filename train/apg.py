@@ -12,7 +12,7 @@ SHAC (Xu et al., 2022):
   linear in the error near synchronisation, so that what is learnt at 1 deg holds at 0.01 deg. With
   ``action_offset`` a learned constant (3,) is added inside the tanh (the torque a constant disturbance needs).
   With ``filter_time > 0`` the policy has a memory: it acts on low-passed rows ``f_t`` and their frame
-  difference ``(f_t - f_{t-1}) / dt`` (:func:`filter_obs`, :func:`policy_step`), for noisy measurements.
+  difference ``(f_t - f_{t-1}) / dt`` (:class:`ObsFilter`, :func:`policy_step`), for noisy measurements.
 - **Objective.** The environment's reward (:mod:`quatsync_env.rewards`: the attitude terms of the Lyapunov
   function ``Lyap2`` (23), kinetic energy and effort, per agent) plus the precision term
   ``-dt w_precision log10(1 + e_i / eps)``, which pays for every decade of error and so for the last tenth
@@ -89,7 +89,8 @@ class APGConfig:
     critic_iters: int = 8
     substep_bound: int = 1
     action_offset: bool = False  # learn a constant action offset beside the error-scaled term (see act)
-    filter_time: float = 0.0  # [s] time constant of the policy's observation filter (filter_obs; 0: none)
+    filter_time: float = 0.0  # [s] time constant of the policy's observation filter (ObsFilter; 0: none)
+    filter_order: int = 1  # first-order stages of the filter in cascade
     w_follow: float = 0.0  # leader-follower: weight of every agent's error to Q_d in the objective (0: the reward's)
     x64: bool = False
     seed: int = 0
@@ -109,13 +110,7 @@ class APGConfig:
             isinstance(self.w_precision, (int, float)) and math.isfinite(self.w_precision) and self.w_precision >= 0
         ):
             raise ValueError(f"w_precision must be a finite number >= 0, got {self.w_precision!r}")
-        if not (
-            isinstance(self.filter_time, (int, float))
-            and not isinstance(self.filter_time, bool)
-            and math.isfinite(self.filter_time)
-            and self.filter_time >= 0
-        ):
-            raise ValueError(f"filter_time must be a finite number >= 0 [s], got {self.filter_time!r}")
+        self.obs_filter  # noqa: B018 (validates filter_time and filter_order)
         if not (isinstance(self.w_follow, (int, float)) and math.isfinite(self.w_follow) and self.w_follow >= 0):
             raise ValueError(f"w_follow must be a finite number >= 0, got {self.w_follow!r}")
         for name in ("gamma", "td_lambda"):
@@ -126,6 +121,11 @@ class APGConfig:
             raise ValueError(f"hidden must be a non-empty tuple of positive integers, got {self.hidden!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed < 2**31:
             raise ValueError(f"seed must be an integer in [0, 2**31), got {self.seed!r}")
+
+    @property
+    def obs_filter(self) -> ObsFilter:
+        """The policy's observation filter (``filter_time``, ``filter_order``)."""
+        return ObsFilter(self.filter_time, self.filter_order)
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -151,23 +151,52 @@ def features(obs: Any, prev: Any, layout: ObsLayout, scaling: ErrorScaling, dt: 
     return error_scaled(xp.concatenate((obs, (obs - prev) / dt), axis=-1), layout, scaling, xp=xp)
 
 
-def filter_beta(filter_time: float, dt: float) -> float:
-    """The observation filter's coefficient ``beta = 1 - exp(-dt / filter_time)`` (1: no filter, at
-    ``filter_time = 0``), the exact discretisation of a first-order low-pass of time constant ``filter_time`` [s]
-    sampled every ``dt`` [s]."""
-    return 1.0 if filter_time == 0 else -math.expm1(-dt / filter_time)
+@dataclasses.dataclass(frozen=True)
+class ObsFilter:
+    """The policy's memory: ``order`` first-order low-passes of its observation rows in cascade, time constant
+    ``time`` [s] each (``time = 0``: none, the policy of the plain frame difference).
 
+    Sampled every ``dt``: ``f^k_t = f^k_{t-1} + beta (f^{k-1}_t - f^k_{t-1})``, ``f^0_t = o_t``,
+    ``beta = 1 - exp(-dt / time)`` (the exact discretisation). The policy acts on the last stage's rows and
+    their frame difference ``(f_t - f_{t-1}) / dt``, a rate estimate (:func:`policy_step`). With one stage its
+    noise is about ``sigma / time`` for measurement noise ``sigma`` (the newest sample enters undamped); each
+    further stage divides it by about ``sqrt(2 / beta)``, for a lag of one more ``time``. With noisy
+    measurements (``noisy_biased_sensors``: noise 0.01 per sample; the plain frame difference's noise is near
+    1 rad/s) it keeps the torque from chattering. Velocity-free: a function of the measurements only."""
 
-def filter_obs(obs: Any, prev: Any, beta: float) -> Any:
-    """One step of the policy's observation filter (its memory): ``prev + beta (obs - prev)``, where ``prev`` is
-    the filter's previous output (..., dim), ``obs`` the new observation rows; ``obs`` itself at ``beta = 1``.
+    time: float = 0.0
+    order: int = 1
 
-    The policy acts on the filtered rows and their frame difference (:func:`act` with ``(filter_obs(o_t,
-    f_{t-1}), f_{t-1})``): the difference ``beta (o_t - f_{t-1}) / dt`` is a "dirty derivative", the rate
-    estimate of a first-order filter, which with noisy measurements (``noisy_biased_sensors``: noise 0.01 per
-    sample, a frame-difference noise near 1 rad/s) keeps the torque from chattering. Velocity-free: a function
-    of the measurements only."""
-    return obs if beta == 1.0 else prev + beta * (obs - prev)
+    def __post_init__(self) -> None:
+        t = self.time
+        if isinstance(t, bool) or not (isinstance(t, (int, float)) and math.isfinite(t) and t >= 0):
+            raise ValueError(f"filter time must be a finite number >= 0 [s], got {t!r}")
+        if isinstance(self.order, bool) or not isinstance(self.order, (int, np.integer)) or self.order < 1:
+            raise ValueError(f"filter order must be a positive integer, got {self.order!r}")
+        if self.order > 1 and t == 0:
+            raise ValueError(f"a filter of order {self.order} needs a filter time > 0")
+
+    def beta(self, dt: float) -> float:
+        """The stages' coefficient, 1 without a filter."""
+        return 1.0 if self.time == 0 else -math.expm1(-dt / self.time)
+
+    def init(self, obs: Any, xp: Any = np) -> Any:
+        """The memory at an episode's start: every stage at the first observation, (..., order * dim)."""
+        return obs if self.order == 1 else xp.concatenate([obs] * self.order, axis=-1)
+
+    def step(self, obs: Any, mem: Any, dt: float, xp: Any = np) -> Any:
+        """The stages' new outputs (..., order * dim) from the observation rows ``obs`` (..., dim) and their
+        previous ones ``mem``; ``obs`` itself without a filter."""
+        if self.time == 0:
+            return obs
+        beta = self.beta(dt)
+        dim = obs.shape[-1]
+        out, x = [], obs
+        for k in range(self.order):
+            f = mem[..., k * dim : (k + 1) * dim]
+            x = f + beta * (x - f)
+            out.append(x)
+        return out[0] if self.order == 1 else xp.concatenate(out, axis=-1)
 
 
 def act(
@@ -193,15 +222,23 @@ def act(
 
 
 def policy_step(
-    params: Params, obs: Any, prev: Any, layout: ObsLayout, scaling: ErrorScaling, dt: float, beta: float, xp: Any = np
+    params: Params,
+    obs: Any,
+    mem: Any,
+    layout: ObsLayout,
+    scaling: ErrorScaling,
+    dt: float,
+    obs_filter: ObsFilter,
+    xp: Any = np,
 ) -> tuple[Any, Any]:
-    """One step of the policy with its memory, as trained and as evaluated: ``(u, filt)``, the action (..., 3) of
-    :func:`act` on the filtered rows ``filt = filter_obs(obs, prev, beta)`` and their difference from ``prev``
-    (the filter's previous output, or the previous observation at ``beta = 1``), and ``filt``, the next step's
-    ``prev``."""
+    """One step of the policy with its memory, as trained and as evaluated: ``(u, new)``, the action (..., 3) of
+    :func:`act` on the last filter stage's new rows and their difference from its previous ones (the previous
+    observation without a filter), and ``new = obs_filter.step(obs, mem)``, the next step's ``mem``
+    (:class:`ObsFilter`; ``mem`` starts at ``obs_filter.init(o_0)``)."""
     weights, offset = params
-    filt = filter_obs(obs, prev, beta)
-    return act(weights, filt, prev, layout, scaling, dt, xp, offset), filt
+    new = obs_filter.step(obs, mem, dt, xp)
+    dim = obs.shape[-1]
+    return act(weights, new[..., -dim:], mem[..., -dim:], layout, scaling, dt, xp, offset), new
 
 
 def init_weights(key: Any, sizes: list[int]) -> list[tuple[Any, Any]]:
@@ -221,7 +258,7 @@ class APGPolicy:
     """A trained APG policy (numpy inference), called like :mod:`baselines`'s controllers.
 
     ``act_batch(obs (B, N, dim)) -> (B, N, 3)`` keeps each copy's previous observation (the frame difference),
-    or with an observation filter (``filter_time`` > 0, :func:`filter_obs`) the filter's previous output;
+    or with an observation filter (:class:`ObsFilter`, :attr:`obs_filter`) the filter's previous outputs;
     ``reset(env_indices=None)`` forgets it (the first step of an episode has a zero difference);
     ``policy(obs_dict) -> {agent: action}`` for one copy.
     """
@@ -247,7 +284,9 @@ class APGPolicy:
             (weights, offset),
             cfg,
             which,
-            float(cfg.get("apg", {}).get("filter_time", 0.0)),
+            ObsFilter(
+                float(cfg.get("apg", {}).get("filter_time", 0.0)), int(cfg.get("apg", {}).get("filter_order", 1))
+            ),
         )
         if n_agents is not None and n_agents != self.config.n_agents:
             raise ValueError(
@@ -266,11 +305,10 @@ class APGPolicy:
         params: Params,
         meta: dict[str, Any],
         which: str,
-        filter_time: float,
+        obs_filter: ObsFilter,
     ) -> None:
         weights, offset = params
-        self.filter_time = filter_time
-        self.beta = filter_beta(filter_time, config.dt)
+        self.obs_filter = obs_filter
         self.meta = meta
         self.which = which
         self.config = config
@@ -289,12 +327,13 @@ class APGPolicy:
 
     @classmethod
     def from_params(
-        cls, params: Params, config: SyncConfig, scaling: ErrorScaling, filter_time: float = 0.0
+        cls, params: Params, config: SyncConfig, scaling: ErrorScaling, obs_filter: ObsFilter | None = None
     ) -> APGPolicy:
         """A policy from parameters ``(weights, offset)`` in memory (no run folder), for scoring during training."""
         self = cls.__new__(cls)
         self.run_dir = Path("<memory>")
-        self._setup(config, scaling, params, {"algo": ALGO, "sync_config": config.to_dict()}, "final", filter_time)
+        meta = {"algo": ALGO, "sync_config": config.to_dict()}
+        self._setup(config, scaling, params, meta, "final", ObsFilter() if obs_filter is None else obs_filter)
         return self
 
     def __repr__(self) -> str:
@@ -314,11 +353,12 @@ class APGPolicy:
             )
         if not np.all(np.isfinite(obs)):
             raise ValueError("observations must be finite")
-        prev = obs if self._prev is None or self._prev.shape != obs.shape else self._prev
-        fresh = np.isnan(prev[..., 0])
-        prev = np.where(fresh[..., None], obs, prev)
-        out, filt = policy_step(self.params, obs, prev, self.layout, self.scaling, self.dt, self.beta)
-        self._prev = filt.copy()
+        start = self.obs_filter.init(obs)
+        mem = start if self._prev is None or self._prev.shape != start.shape else self._prev
+        fresh = np.isnan(mem[..., 0])
+        mem = np.where(fresh[..., None], start, mem)
+        out, new = policy_step(self.params, obs, mem, self.layout, self.scaling, self.dt, self.obs_filter)
+        self._prev = new.copy()
         return out
 
     def __call__(self, observations: dict[str, Any]) -> dict[str, NDArray]:
@@ -358,7 +398,7 @@ def make_train(config: SyncConfig, cfg: APGConfig, scaling: ErrorScaling):
     )
     layout = tp.layout
     dt = config.dt
-    beta = filter_beta(cfg.filter_time, dt)
+    filt = cfg.obs_filter
     B, H, W = cfg.n_envs, cfg.episode_steps, cfg.window
     n_windows = H // W
     sizes = [feature_dim(layout), *cfg.hidden, 3]
@@ -375,25 +415,27 @@ def make_train(config: SyncConfig, cfg: APGConfig, scaling: ErrorScaling):
     def value(cw, feats):
         return mlp(cw, feats, jnp)[..., 0]
 
-    def window_loss(params, cw, state, obs, prev, key):
+    dim = layout.dim
+
+    def window_loss(params, cw, state, obs, mem, key):
         def body(c, k):
-            state, obs, prev = c  # prev: the filter's previous output (the last observation without a filter)
-            u, obs = policy_step(params, obs, prev, layout, scaling, dt, beta, jnp)
+            state, obs, mem = c  # mem: the filter's previous outputs (the previous observation without a filter)
+            u, new = policy_step(params, obs, mem, layout, scaling, dt, filt, jnp)
             state, nobs, r, _done, info = step_batch(k, state, u, tp)
             if cfg.w_follow:  # every agent charged its error to Q_d, as the reward charges the leader's
                 r = r - dt * cfg.w_follow * reference_error(state.quat, state.quat_d, tp)
-            f = jax.lax.stop_gradient(feats_of(obs, prev))
+            f = jax.lax.stop_gradient(feats_of(new[..., -dim:], mem[..., -dim:]))
             err = info["max_edge_angle_deg"]  # the synchronisation error, as train.evaluate.step_error_deg
             if config.leader_follower:
                 err = jnp.maximum(err, info["max_angle_to_ref_deg"])
-            return (state, nobs, obs), (r, f, err, jnp.abs(u).mean())
+            return (state, nobs, new), (r, f, err, jnp.abs(u).mean())
 
-        (state, obs, prev), (r, f, err, mean_u) = jax.lax.scan(body, (state, obs, prev), jax.random.split(key, W))
+        (state, obs, mem), (r, f, err, mean_u) = jax.lax.scan(body, (state, obs, mem), jax.random.split(key, W))
         ret = jnp.tensordot(disc, r, axes=1)  # (B, N)
-        f_end = feats_of(filter_obs(obs, prev, beta), prev)
+        f_end = feats_of(filt.step(obs, mem, dt, jnp)[..., -dim:], mem[..., -dim:])
         tail = gamma**W * value(cw, f_end) if use_critic else 0.0
         loss = -jnp.mean(ret + tail)
-        return loss, (state, obs, prev, r, f, jax.lax.stop_gradient(f_end), err, mean_u)
+        return loss, (state, obs, mem, r, f, jax.lax.stop_gradient(f_end), err, mean_u)
 
     grad_fn = jax.value_and_grad(window_loss, has_aux=True)
 
@@ -412,7 +454,7 @@ def make_train(config: SyncConfig, cfg: APGConfig, scaling: ErrorScaling):
         cw = init_weights(k_c, [feature_dim(layout), *cfg.hidden, 1])
         state, obs = reset_batch(k_r, tp, B)
         age = (jnp.arange(B) % n_windows) * W  # staggered episodes
-        return (params, tx.init(params), cw, ctx.init(cw), state, obs, obs, age, key)
+        return (params, tx.init(params), cw, ctx.init(cw), state, obs, filt.init(obs, jnp), age, key)
 
     def update(carry):
         params, opt, cw, copt, state, obs, prev, age, key = carry
@@ -426,7 +468,7 @@ def make_train(config: SyncConfig, cfg: APGConfig, scaling: ErrorScaling):
 
         state = jax.tree_util.tree_map(pick, fresh_state, state)
         obs = pick(fresh_obs, obs)
-        prev = pick(fresh_obs, prev)
+        prev = pick(filt.init(fresh_obs, jnp), prev)
         age = jnp.where(new, 0, age)
         (loss, (state, obs, prev, r, f, f_end, err, mean_u)), g = grad_fn(params, cw, state, obs, prev, k_win)
         if not cfg.action_offset:  # the offset stays where it starts (zero, or an --init run's)
@@ -500,14 +542,19 @@ def save_run(
 
 
 def selection_score(
-    params: Params, config: SyncConfig, scaling: ErrorScaling, episodes: int, seed: int, filter_time: float = 0.0
+    params: Params,
+    config: SyncConfig,
+    scaling: ErrorScaling,
+    episodes: int,
+    seed: int,
+    obs_filter: ObsFilter | None = None,
 ) -> dict[str, float]:
     """The policy of ``params`` on ``episodes`` numba episodes seeded ``seed + b`` (training seeds, never the
     comparisons' held-out ones): success rates, median times to 1 and 0.1 deg, mean return (point estimates,
     the fields :func:`train.evaluate.rank_key` orders by)."""
     from . import evaluate as ev
 
-    res = ev.rollout(APGPolicy.from_params(params, config, scaling, filter_time), config, episodes, seed)
+    res = ev.rollout(APGPolicy.from_params(params, config, scaling, obs_filter), config, episodes, seed)
     return {
         "success_1deg": float(res["success_1deg"].mean()),
         "success_0.1deg": float(res["success_0.1deg"].mean()),
@@ -554,7 +601,7 @@ def train(
 
     def consider(params: Params, it: int) -> None:
         nonlocal best, best_key
-        score = selection_score(params, config, scaling, select_episodes, seed, cfg.filter_time)
+        score = selection_score(params, config, scaling, select_episodes, seed, cfg.obs_filter)
         key = rank_key(score)
         kept = best_key is None or key < best_key
         if kept:
@@ -643,9 +690,13 @@ class Args:
     filter_time: float | None = dataclasses.field(
         default=None,
         metadata={
-            "help": "time constant [s] of the policy's observation filter, a first-order low-pass whose frame "
+            "help": "time constant [s] of the policy's observation filter, first-order low-passes whose frame "
             "difference is the rate estimate (for noisy sensors); default 0 (none), or --init's"
         },
+    )
+    filter_order: int | None = dataclasses.field(
+        default=None,
+        metadata={"help": "first-order stages of the observation filter in cascade; default 1, or --init's"},
     )
     x64: bool = dataclasses.field(default=False, metadata={"help": "train in float64"})
     select_every: int = dataclasses.field(
@@ -661,9 +712,11 @@ class Args:
     run_dir: str | None = dataclasses.field(default=None, metadata={"help": "explicit run folder (must not exist)"})
 
 
-def phase_configs(args: Args, filter_time: float | None = None) -> list[APGConfig]:
-    """The phases' settings (``ValueError`` naming the bad one); ``filter_time``: the observation filter's
-    (default ``--filter-time``, else 0)."""
+def phase_configs(args: Args, obs_filter: ObsFilter | None = None) -> list[APGConfig]:
+    """The phases' settings (``ValueError`` naming the bad one); ``obs_filter``: the policy's observation filter
+    (default :func:`run_obs_filter` without an ``--init`` run)."""
+    if obs_filter is None:
+        obs_filter = run_obs_filter(args, None)
     try:
         hidden = tuple(int(h) for h in str(args.hidden).split(",") if h.strip())
     except ValueError:
@@ -677,7 +730,8 @@ def phase_configs(args: Args, filter_time: float | None = None) -> list[APGConfi
         critic=args.critic,
         substep_bound=args.substep_bound,
         action_offset=args.action_offset,
-        filter_time=(args.filter_time or 0.0) if filter_time is None else filter_time,
+        filter_time=obs_filter.time,
+        filter_order=obs_filter.order,
         w_follow=args.w_follow,
         x64=args.x64,
         seed=args.seed,
@@ -723,8 +777,6 @@ def check_args(args: Args) -> None:
         )
     if args.eval_episodes < 0:
         raise ValueError(f"--eval-episodes must be >= 0, got {args.eval_episodes}")
-    if args.filter_time is not None and not (math.isfinite(args.filter_time) and args.filter_time >= 0):
-        raise ValueError(f"--filter-time must be a finite number >= 0 [s], got {args.filter_time}")
     config = common_config(args)
     if args.w_follow and not config.leader_follower:
         raise ValueError(
@@ -732,23 +784,31 @@ def check_args(args: Args) -> None:
         )
     if config.include_angular_velocity:
         raise ValueError("train.apg trains velocity-free policies: the scenario has include_angular_velocity=True")
-    phase_configs(args)
-    if args.init is not None:
-        run_filter_time(args, APGPolicy(args.init, n_agents=config.n_agents))
+    start = None if args.init is None else APGPolicy(args.init, n_agents=config.n_agents)
+    phase_configs(args, run_obs_filter(args, start))
 
 
-def run_filter_time(args: Args, start: APGPolicy | None) -> float:
-    """The new run's observation filter time: ``--filter-time``, else the ``--init`` run's, else 0
-    (``ValueError`` where ``--filter-time`` contradicts the ``--init`` run's: its weights were trained on the
-    filter they have)."""
+def run_obs_filter(args: Args, start: APGPolicy | None) -> ObsFilter:
+    """The new run's observation filter: ``--filter-time`` and ``--filter-order``, each else the ``--init``
+    run's, else none (``ValueError`` naming the flag where one is bad or contradicts the ``--init`` run's: its
+    weights were trained on the filter they have)."""
     if start is None:
-        return args.filter_time or 0.0
-    if args.filter_time is not None and args.filter_time != start.filter_time:
-        raise ValueError(
-            f"--filter-time {args.filter_time} differs from the --init run's ({start.filter_time} s, "
-            f"{str(start.run_dir)!r}); leave it out to keep that run's filter"
-        )
-    return start.filter_time
+        time, order = args.filter_time or 0.0, 1 if args.filter_order is None else args.filter_order
+        try:
+            return ObsFilter(time, order)
+        except ValueError as e:
+            raise ValueError(f"--filter-time {time} / --filter-order {order}: {e}") from None
+    have = start.obs_filter
+    for flag, given, kept in (
+        ("--filter-time", args.filter_time, have.time),
+        ("--filter-order", args.filter_order, have.order),
+    ):
+        if given is not None and given != kept:
+            raise ValueError(
+                f"{flag} {given} differs from the --init run's ({kept}, {str(start.run_dir)!r}); leave it out to "
+                "keep that run's filter"
+            )
+    return have
 
 
 def args_scaling(args: Args) -> ErrorScaling:
@@ -788,7 +848,7 @@ def main(argv: list[str] | None = None) -> Path:
     args = cli.parse_args(Args, argv, __doc__.splitlines()[0], validate=check_args)
     config = common_config(args)
     start = APGPolicy(args.init, n_agents=config.n_agents) if args.init else None
-    phases = phase_configs(args, run_filter_time(args, start))
+    phases = phase_configs(args, run_obs_filter(args, start))
     scaling = start.scaling if start is not None else args_scaling(args)
     params = start.params if start is not None else None
     run_dir = common.new_run_dir(args.runs_root, ALGO, args.scenario, args.seed, args.run_dir, args.override)
