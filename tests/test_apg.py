@@ -91,6 +91,9 @@ def test_config_and_args_refuse_bad_values():
         apg.check_args(apg.Args(scale_cap=0.0))
     with pytest.raises(ValueError, match="velocity-free"):
         apg.check_args(apg.Args(override=["include_angular_velocity=true"]))
+    assert apg.args_scaling(apg.Args(rate_time=0.05)).rate_time == 0.05
+    with pytest.raises(ValueError, match="--rate-time 0.0: error scaling rate_time must be"):
+        apg.check_args(apg.Args(rate_time=0.0))
     with pytest.raises(ValueError, match="--w-follow 1.0 is for leader-follower"):
         apg.check_args(apg.Args(w_follow=1.0))
     with pytest.raises(ValueError, match="w_follow must be"):

@@ -670,6 +670,10 @@ class Args:
         default=0.3, metadata={"help": "phase 2 weight of the precision term (pays per decade of error)"}
     )
     gain: float = dataclasses.field(default=5.0, metadata={"help": "action gain: u = tanh(gain * s * MLP(x))"})
+    rate_time: float = dataclasses.field(
+        default=1.0,
+        metadata={"help": "weight T [s] of the frame differences in the error scale (ErrorScaling.rate_time)"},
+    )
     scale_cap: float = dataclasses.field(
         default=math.inf, metadata={"help": "largest error scale the action uses: tanh(gain * min(s, cap) * MLP(x))"}
     )
@@ -766,7 +770,9 @@ def check_args(args: Args) -> None:
     try:
         args_scaling(args)
     except ValueError as e:
-        raise ValueError(f"--gain {args.gain!r} / --scale-cap {args.scale_cap!r}: {e}") from None
+        raise ValueError(
+            f"--gain {args.gain!r} / --scale-cap {args.scale_cap!r} / --rate-time {args.rate_time!r}: {e}"
+        ) from None
     if args.iterations < 1:
         raise ValueError(f"--iterations must be >= 1, got {args.iterations}")
     if args.fine_tune_iterations < 0:
@@ -812,8 +818,8 @@ def run_obs_filter(args: Args, start: APGPolicy | None) -> ObsFilter:
 
 
 def args_scaling(args: Args) -> ErrorScaling:
-    """The error scaling of a new run (``--gain``, ``--scale-cap``)."""
-    return ErrorScaling(gain=args.gain, scale_cap=args.scale_cap)
+    """The error scaling of a new run (``--gain``, ``--scale-cap``, ``--rate-time``)."""
+    return ErrorScaling(gain=args.gain, scale_cap=args.scale_cap, rate_time=args.rate_time)
 
 
 def common_config(args: Args) -> SyncConfig:
