@@ -1,0 +1,76 @@
+"""baselines.regulation: every body turns to R = I from its own measurements, with no neighbour's."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from baselines.regulation import IndependentRegulationController
+from quatsync_env import SyncConfig
+from quatsync_env.core import Simulator
+from train import common
+from train import evaluate as ev
+
+
+def test_it_synchronises_without_reading_a_neighbour():
+    config = common.make_config("default", ["max_steps=600"])
+    res = ev.rollout(IndependentRegulationController(config, n_envs=8), config, 8, seed=123)
+    assert res["success_0.1deg"].mean() == 1.0 and np.median(res["time_to_1deg_s"]) < 2.0
+
+    # the neighbour slots do not enter: scrambled, the action is the same
+    sim = Simulator(config, n_envs=2)
+    obs = sim.reset(seed=4).copy()
+    nxt, *_ = sim.step(np.zeros((2, config.n_agents, 3)))
+    law = IndependentRegulationController(config, n_envs=2)
+    law.act_batch(obs)
+    u = law.act_batch(nxt)
+    scrambled = nxt.copy()
+    scrambled[..., law.layout.neighbors] = np.random.default_rng(0).uniform(
+        -1, 1, scrambled[..., law.layout.neighbors].shape
+    )
+    law.reset()
+    law.act_batch(obs)
+    np.testing.assert_array_equal(law.act_batch(scrambled), u)
+    assert np.all(np.abs(u) <= 1.0) and np.abs(u).max() > 0.01
+
+
+def test_the_torque_turns_a_body_back_to_the_inertial_frame():
+    """At rest at R = I the torque is zero; a small rotation theta about x, at rest, gives a torque along -x
+    (``-k_q (sum_l (I - a_l a_l^T)) theta``), and a rate gives its damping ``-k_w J omega``."""
+    config = SyncConfig(n_agents=1, edges=(), ref_vectors=((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)))
+    law = IndependentRegulationController(config, k_q=2.0, k_w=5.0)
+    a = np.array(config.ref_vectors)
+    theta = np.array([1e-3, 0.0, 0.0])
+    b = Rotation.from_rotvec(theta).inv().apply(a)  # b = R^T a
+    row = np.zeros((1, 1, law.obs_dim))
+    row[..., law.layout.own] = b.reshape(-1)
+    law.act_batch(row)  # first period: no rate
+    tau = law.last_torque[0, 0]
+    m_a = 2 * np.eye(3) - a.T @ a
+    np.testing.assert_allclose(tau, -2.0 * m_a @ theta, rtol=1e-5, atol=1e-12)
+    law.reset()
+    ident = np.zeros_like(row)
+    ident[..., law.layout.own] = a.reshape(-1)
+    law.act_batch(ident)
+    assert np.all(law.act_batch(ident) == 0.0)
+    # a rate omega about z over one period: b(t + dt) = exp(-dt omega)^x b(t)
+    omega = np.array([0.0, 0.0, 0.2])
+    turned = np.zeros_like(row)
+    turned[..., law.layout.own] = Rotation.from_rotvec(omega * config.dt).inv().apply(a).reshape(-1)
+    law.act_batch(turned)
+    J = np.asarray(config.inertia)[0]
+    np.testing.assert_allclose(
+        law.last_torque[0, 0][2], -5.0 * (J @ omega)[2] - 2.0 * (m_a @ omega * config.dt)[2], rtol=2e-2
+    )
+
+
+def test_bad_inputs_are_refused():
+    with pytest.raises(ValueError, match="leader-follower"):
+        IndependentRegulationController(SyncConfig(mode="leader_follower"))
+    with pytest.raises(ValueError, match="k_q must be"):
+        IndependentRegulationController(SyncConfig(), k_q=0.0)
+    with pytest.raises(ValueError, match="k_w must be"):
+        IndependentRegulationController(SyncConfig(), k_w=float("nan"))
+    with pytest.raises(ValueError, match="c must be 2 positive"):
+        IndependentRegulationController(SyncConfig(), c=np.array([1.0, -1.0]))
