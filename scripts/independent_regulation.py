@@ -30,6 +30,7 @@ from baselines.regulation import IndependentRegulationController  # noqa: E402
 from train import common  # noqa: E402
 from train import evaluate as ev  # noqa: E402
 from train.atomic import write_atomic  # noqa: E402
+from train.compare_report import provenance  # noqa: E402
 from train.tune_gains import TUNE_SEED  # noqa: E402
 
 K_Q = (2.0, 4.0, 6.0, 10.0, 16.0, 25.0)
@@ -119,6 +120,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     if a.out is not None:
         out = {
+            "provenance": provenance(),
             "grid_k_q": list(K_Q),
             "grid_k_w": list(K_W),
             "rows": rows,
