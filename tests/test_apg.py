@@ -302,3 +302,18 @@ def test_the_observation_filter_is_the_policys_memory_in_training_and_inference(
     # and the JAX training step runs with it
     _, h, *_ = apg.train(config, cfg, scaling, log_every=0)
     assert len(h) == 2 and all(np.isfinite(x["loss"]) for x in h)
+
+
+def test_the_rate_precision_term_charges_each_decade_of_rate():
+    """``w_rest``: on the first update's (same) trajectory of a synchronised pair turning at 0.02 rad/s, the loss
+    grows by ``dt w_rest sum_t gamma^t log10(1 + |omega|^2 / REST_RATE^2)``."""
+    omega = np.tile([0.0, 0.0, 0.02], (2, 1))
+    config = SyncConfig(n_agents=2, max_steps=100, init_quat=np.tile([0.0, 0.0, 0.0, 1.0], (2, 1)), init_omega=omega)
+    kw = dict(n_envs=2, episode_steps=10, window=10, iterations=1, hidden=(8,), critic=False)
+    _, h, *_ = apg.train(config, apg.APGConfig(**kw), ErrorScaling(gain=5.0), log_every=0)
+    _, hr, *_ = apg.train(config, apg.APGConfig(w_rest=0.5, **kw), ErrorScaling(gain=5.0), log_every=0)
+    term = np.log10(1.0 + 0.02**2 / apg.REST_RATE**2)
+    extra = config.dt * 0.5 * sum(0.99**t for t in range(10)) * term
+    assert hr[0]["loss"] - h[0]["loss"] == pytest.approx(extra, rel=1e-2)
+    with pytest.raises(ValueError, match="w_rest must be"):
+        apg.APGConfig(w_rest=-0.1)

@@ -20,7 +20,11 @@ SHAC (Xu et al., 2022):
   conditions), averaged over copies and agents. In leader-follower mode ``w_follow > 0`` charges every agent
   the leader's reward term, ``-dt w_follow sum_l w_l |b_i - b_d|^2`` (:func:`quatsync_env.jax.reference_error`):
   a cost of training only (centralised training, decentralised execution: the followers still observe no
-  ``Q_d``), which aligns the objective with success (every agent at ``Q_d``).
+  ``Q_d``), which aligns the objective with success (every agent at ``Q_d``). ``w_rest > 0`` adds the
+  rate-precision term ``-dt w_rest log10(1 + |omega_i - omega_d|^2 / REST_RATE^2)``: the success criterion asks
+  rates below ``theta`` per second as it asks angles below ``theta``, but the reward's kinetic energy makes a
+  rate of 1 deg/s some 400 times cheaper than an angle of 1 deg; like the precision term it pays per decade
+  (gently at large rates, so it does not freeze the transient as a large ``w_kinetic`` does).
 - **Windows and critic (SHAC).** With ``window < episode_steps`` the episode is cut into windows of
   ``window`` steps: the gradient of each window's return plus a learned value of the state it ends in,
   ``gamma**window V(x_T)`` (per agent, on the agent's features, fitted to the windows' discounted returns by
@@ -55,6 +59,8 @@ from . import cli
 from .atomic import write_atomic
 from .features import ErrorScaling, error_scaled, feature_dim
 
+REST_RATE = math.radians(0.1)
+"""[rad/s] The rate scale of the rate-precision term (``w_rest``): the rate bound of the 0.1 deg desired set."""
 ALGO = "apg"
 """The ``algo`` of an APG run's ``config.json``."""
 POLICY_FILE = "policy.npz"
@@ -92,6 +98,7 @@ class APGConfig:
     filter_time: float = 0.0  # [s] time constant of the policy's observation filter (ObsFilter; 0: none)
     filter_order: int = 1  # first-order stages of the filter in cascade
     w_follow: float = 0.0  # leader-follower: weight of every agent's error to Q_d in the objective (0: the reward's)
+    w_rest: float = 0.0  # weight of the rate-precision term -dt w_rest log10(1 + |w_i - w_d|^2 / REST_RATE^2)
     x64: bool = False
     seed: int = 0
 
@@ -111,8 +118,10 @@ class APGConfig:
         ):
             raise ValueError(f"w_precision must be a finite number >= 0, got {self.w_precision!r}")
         self.obs_filter  # noqa: B018 (validates filter_time and filter_order)
-        if not (isinstance(self.w_follow, (int, float)) and math.isfinite(self.w_follow) and self.w_follow >= 0):
-            raise ValueError(f"w_follow must be a finite number >= 0, got {self.w_follow!r}")
+        for name in ("w_follow", "w_rest"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
         for name in ("gamma", "td_lambda"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 < v <= 1):
@@ -416,6 +425,7 @@ def make_train(config: SyncConfig, cfg: APGConfig, scaling: ErrorScaling):
         return mlp(cw, feats, jnp)[..., 0]
 
     dim = layout.dim
+    rate_d = jnp.asarray(config.quat_d_rate, dtype)  # the rate error of train.evaluate is w_i - w_d
 
     def window_loss(params, cw, state, obs, mem, key):
         def body(c, k):
@@ -424,6 +434,9 @@ def make_train(config: SyncConfig, cfg: APGConfig, scaling: ErrorScaling):
             state, nobs, r, _done, info = step_batch(k, state, u, tp)
             if cfg.w_follow:  # every agent charged its error to Q_d, as the reward charges the leader's
                 r = r - dt * cfg.w_follow * reference_error(state.quat, state.quat_d, tp)
+            if cfg.w_rest:  # a decade of rate error pays as much at 1e-3 rad/s as at 1 rad/s
+                w_err = state.omega - rate_d if config.leader_follower else state.omega
+                r = r - dt * cfg.w_rest * jnp.log10(1.0 + jnp.sum(w_err * w_err, axis=-1) / REST_RATE**2)
             f = jax.lax.stop_gradient(feats_of(new[..., -dim:], mem[..., -dim:]))
             err = info["max_edge_angle_deg"]  # the synchronisation error, as train.evaluate.step_error_deg
             if config.leader_follower:
@@ -691,6 +704,10 @@ class Args:
             "reward charges the leader alone; 0: the reward's)"
         },
     )
+    w_rest: float = dataclasses.field(
+        default=0.0,
+        metadata={"help": "weight of the rate-precision term -dt w log10(1 + |omega_i|^2 / (0.1 deg/s)^2) (0: none)"},
+    )
     filter_time: float | None = dataclasses.field(
         default=None,
         metadata={
@@ -737,6 +754,7 @@ def phase_configs(args: Args, obs_filter: ObsFilter | None = None) -> list[APGCo
         filter_time=obs_filter.time,
         filter_order=obs_filter.order,
         w_follow=args.w_follow,
+        w_rest=args.w_rest,
         x64=args.x64,
         seed=args.seed,
     )
