@@ -9,10 +9,12 @@ A table in the Markdown sits between ``<!-- results:NAME -->`` and ``<!-- /resul
 :data:`TABLES`, which says which results files (``results.json`` as ``python -m train.compare``,
 ``python -m train.hard_scenarios`` and ``python -m train.main`` write it, copied into docs/results/) and
 which form it takes: ``compact`` (the ranked rows with success at 1 and 0.1 deg and their 95% intervals,
-the median times to 1 and 0.1 deg, the median steady error, the return and the saturation) or ``summary``
-(one row per scenario, :func:`train.hard_scenarios.summary`). Under each table a line names its source: the
-file, the command, the commit, the machine and the date the command recorded. ``tests/test_results_tables.py``
-fails when a table in the Markdown differs from what this script generates.
+the median times to 1 and 0.1 deg, the median steady error, the return and the saturation), ``summary``
+(one row per scenario, :func:`train.hard_scenarios.summary`) or ``regulation`` (the file of
+``scripts/independent_regulation.py``: the regulator that reads no neighbour beside the tuned slew law, per
+scenario). Under each table a line names its source: the file, the command, the commit, the machine and the
+date the command recorded. ``tests/test_results_tables.py`` fails when a table in the Markdown differs from
+what this script generates.
 """
 
 from __future__ import annotations
@@ -114,6 +116,7 @@ TABLES: dict[str, Table] = {
             "coarse_sampling, with the analytic-gradient policy",
         ),
     ),
+    "independent_regulation": Table(("independent_regulation.json",), form="regulation"),
     "main_job": Table(
         ("main_job.json",),
         policies=("plant limit", "velocity-free slew law (saturation-aware), tuned", "ppo"),
@@ -215,6 +218,32 @@ def runs_table(spec: Table) -> str:
     return "\n".join(out)
 
 
+def regulation_table(spec: Table) -> str:
+    """``scripts/independent_regulation.py``'s results: per scenario the regulator's grid-tuned gains and its
+    success at 1 / 0.1 deg and median time to 1 deg beside the tuned slew law's, with 95% intervals."""
+    (name,) = spec.files
+    out = [
+        "| scenario | regulator's gains k_q [N m], k_w [1/s] | independent regulation (reads no neighbour) "
+        "| slew law, tuned |",
+        "|---|---|---|---|",
+    ]
+
+    def cell(r: dict[str, Any]) -> str:
+        lo, hi = r["median_time_to_1deg_s_ci"]
+        t = (
+            "-"
+            if not math.isfinite(r["median_time_to_1deg_s"])
+            else f"{r['median_time_to_1deg_s']:.2f} s [{lo:.2f}, {_t(hi)}]"
+        )
+        return f"{_pct(r, 'success_1deg')} / {_pct(r, 'success_0.1deg')} / {t}"
+
+    for row in load(name)["rows"]:
+        g = row["gains"]
+        cells = [row["scenario"], f"{g['k_q']:g}, {g['k_w']:g}", cell(row["regulation"]), cell(row["slew_tuned"])]
+        out.append("| " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
 def _summary(tables: dict[str, list[dict[str, Any]]], columns: dict[str, str]) -> str:
     from train.hard_scenarios import summary
 
@@ -273,9 +302,11 @@ def render(key: str, page: Path) -> str:
     spec = TABLES[key]
     tables: dict[str, list[dict[str, Any]]] = {}
     for name in spec.files:
-        if spec.form != "runs":
+        if spec.form not in ("runs", "regulation"):
             tables.update(load(name)["tables"])
-    if spec.form == "summary":
+    if spec.form == "regulation":
+        body = regulation_table(spec)
+    elif spec.form == "summary":
         body = _summary(tables, spec.columns)
     elif spec.form == "runs":
         body = runs_table(spec)
