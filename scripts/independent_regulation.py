@@ -21,9 +21,10 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
+HERE = Path(__file__).resolve().parent
+sys.path[:0] = [str(HERE.parent), str(HERE)]  # this checkout's packages, and scripts/ for results_tables
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from results_tables import regulation_markdown  # noqa: E402
 
 from baselines import tuned  # noqa: E402
 from baselines.regulation import IndependentRegulationController  # noqa: E402
@@ -45,26 +46,6 @@ def summary(res: dict) -> dict:
     return {k: agg[k] for k in keys} | {k + "_ci": list(agg[k + "_ci"]) for k in keys[:4]}
 
 
-def point(res: dict) -> dict:
-    return {
-        "success_1deg": float(res["success_1deg"].mean()),
-        "success_0.1deg": float(res["success_0.1deg"].mean()),
-        "median_time_to_1deg_s": float(np.median(res["time_to_1deg_s"])),
-        "median_time_to_0.1deg_s": float(np.median(res["time_to_0.1deg_s"])),
-        "mean_return": float(res["return"].mean()),
-    }
-
-
-def cell(s: dict) -> str:
-    lo, hi = s["median_time_to_1deg_s_ci"]
-    t = (
-        "-"
-        if not np.isfinite(s["median_time_to_1deg_s"])
-        else f"{s['median_time_to_1deg_s']:.2f} s [{lo:.2f}, {hi:.2f}]"
-    )
-    return f"{s['success_1deg']:.0%} / {s['success_0.1deg']:.0%} / {t}"
-
-
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=100, help="held-out episodes per scenario")
@@ -81,12 +62,14 @@ def main(argv: list[str] | None = None) -> None:
         if config.leader_follower:
             p.error(f"scenario {name!r} is leader-follower: the regulator is for leaderless ones")
     t0 = time.perf_counter()
-    rows, lines = [], []
+    rows = []
     for name, config in configs.items():
         grid = []
         for k_q, k_w in itertools.product(K_Q, K_W):
             law = IndependentRegulationController(config, k_q=k_q, k_w=k_w, n_envs=a.tune_episodes)
-            grid.append(({"k_q": k_q, "k_w": k_w}, point(ev.rollout(law, config, a.tune_episodes, TUNE_SEED))))
+            grid.append(
+                ({"k_q": k_q, "k_w": k_w}, ev.point_estimates(ev.rollout(law, config, a.tune_episodes, TUNE_SEED)))
+            )
         gains, best = min(grid, key=lambda g: ev.rank_key(g[1]))
         print(
             f"{name}: grid {len(K_Q)} x {len(K_W)} on {a.tune_episodes} training episodes: k_q {gains['k_q']:g} N m, "
@@ -108,11 +91,8 @@ def main(argv: list[str] | None = None) -> None:
                 "slew_params": slew_params,
             }
         )
-        lines.append(f"| {name} | {gains['k_q']:g}, {gains['k_w']:g} | {cell(reg)} | {cell(sl)} |")
     wall = time.perf_counter() - t0
-    print("\n| scenario | k_q [N m], k_w [1/s] | independent regulation (no graph) | slew law, tuned |")
-    print("|---|---|---|---|")
-    print("\n".join(lines))
+    print("\n" + regulation_markdown(rows))
     print(
         f"({a.episodes} held-out episodes per scenario; success at 1 deg / 0.1 deg / median time to 1 deg "
         f"[95% interval]; {wall:.0f} s)",

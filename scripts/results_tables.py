@@ -219,9 +219,14 @@ def runs_table(spec: Table) -> str:
 
 
 def regulation_table(spec: Table) -> str:
-    """``scripts/independent_regulation.py``'s results: per scenario the regulator's grid-tuned gains and its
-    success at 1 / 0.1 deg and median time to 1 deg beside the tuned slew law's, with 95% intervals."""
+    """``scripts/independent_regulation.py``'s results file as :func:`regulation_markdown` shows it."""
     (name,) = spec.files
+    return regulation_markdown(load(name)["rows"])
+
+
+def regulation_markdown(rows: list[dict[str, Any]]) -> str:
+    """Per scenario the regulator's grid-tuned gains and its success at 1 / 0.1 deg and median time to 1 deg
+    beside the tuned slew law's, with 95% intervals (the ``rows`` of ``scripts/independent_regulation.py``)."""
     out = [
         "| scenario | regulator's gains k_q [N m], k_w [1/s] | independent regulation (reads no neighbour) "
         "| slew law, tuned |",
@@ -237,7 +242,7 @@ def regulation_table(spec: Table) -> str:
         )
         return f"{_pct(r, 'success_1deg')} / {_pct(r, 'success_0.1deg')} / {t}"
 
-    for row in load(name)["rows"]:
+    for row in rows:
         g = row["gains"]
         cells = [row["scenario"], f"{g['k_q']:g}, {g['k_w']:g}", cell(row["regulation"]), cell(row["slew_tuned"])]
         out.append("| " + " | ".join(cells) + " |")

@@ -74,3 +74,28 @@ def test_bad_inputs_are_refused():
         IndependentRegulationController(SyncConfig(), k_w=float("nan"))
     with pytest.raises(ValueError, match="c must be 2 positive"):
         IndependentRegulationController(SyncConfig(), c=np.array([1.0, -1.0]))
+
+
+def test_the_comparison_script_tunes_per_scenario_and_keeps_its_results(tmp_path, capsys):
+    """scripts/independent_regulation.py: a grid per scenario on training episodes, the regulator and the tuned
+    slew law on held-out ones, one table printed and the results file written once (never overwritten)."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "independent_regulation.py"
+    spec = importlib.util.spec_from_file_location("independent_regulation", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "reg.json"
+    argv = ["--episodes", "2", "--tune-episodes", "1", "--scenarios", "default", "--out", str(out)]
+    mod.main(argv)
+    data = json.loads(out.read_text())
+    (row,) = data["rows"]
+    assert row["scenario"] == "default" and len(row["grid"]) == len(mod.K_Q) * len(mod.K_W)
+    assert row["gains"]["k_q"] in mod.K_Q and row["regulation"]["success_1deg"] == 1.0
+    assert data["provenance"]["command"] and data["eval_seed"] == ev.EVAL_SEED
+    assert "| default |" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        mod.main(argv)  # the results file exists: refused, not overwritten
+    assert json.loads(out.read_text()) == data

@@ -567,14 +567,9 @@ def selection_score(
     the fields :func:`train.evaluate.rank_key` orders by)."""
     from . import evaluate as ev
 
-    res = ev.rollout(APGPolicy.from_params(params, config, scaling, obs_filter), config, episodes, seed)
-    return {
-        "success_1deg": float(res["success_1deg"].mean()),
-        "success_0.1deg": float(res["success_0.1deg"].mean()),
-        "median_time_to_1deg_s": float(np.median(res["time_to_1deg_s"])),
-        "median_time_to_0.1deg_s": float(np.median(res["time_to_0.1deg_s"])),
-        "mean_return": float(res["return"].mean()),
-    }
+    return ev.point_estimates(
+        ev.rollout(APGPolicy.from_params(params, config, scaling, obs_filter), config, episodes, seed)
+    )
 
 
 def train(

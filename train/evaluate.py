@@ -362,6 +362,18 @@ def aggregate(pooled: dict[str, NDArray], reps: int = 2000, seed: int = 0) -> di
     return out
 
 
+def point_estimates(res: dict[str, NDArray]) -> dict[str, float]:
+    """The fields :func:`rank_key` orders by, as point estimates over the episodes of :func:`rollout`'s ``res``:
+    success rates at 1 and 0.1 deg, median times to them [s], mean return."""
+    return {
+        "success_1deg": float(np.mean(res["success_1deg"])),
+        "success_0.1deg": float(np.mean(res["success_0.1deg"])),
+        "median_time_to_1deg_s": float(np.median(res["time_to_1deg_s"])),
+        "median_time_to_0.1deg_s": float(np.median(res["time_to_0.1deg_s"])),
+        "mean_return": float(np.mean(res["return"])),
+    }
+
+
 def rank_key(row: dict[str, Any]) -> tuple[float, float, float, float, float]:
     """Sort key of :func:`rank` (smaller is better)."""
     return (
