@@ -11,7 +11,9 @@ search (``python -m train.tune_gains``) and every comparison make them the same 
 - ``slew_dob``: the slew law with its disturbance observer (a constant torque cancelled; item 5 of
   :mod:`baselines.saturated`): ``k_e``, ``a_c``, ``k_w``, ``l_w``, ``t_d``;
 - ``slew_ff``: the slew law with the rate feed-forward of a turning reference (leader-follower mode only;
-  item 6): ``k_e``, ``a_c``, ``k_w``, ``filter_time``, ``ff_max`` (a bound the designer knows, not tuned).
+  item 6): ``k_e``, ``a_c``, ``k_w``, ``filter_time``, ``ff_max`` (a bound the designer knows, not tuned);
+- ``regulation``: :class:`~baselines.regulation.IndependentRegulationController`, every body to the inertial
+  frame from its own measurements, reading no neighbour (leaderless mode only): ``k_q`` [N m], ``k_w`` [1/s].
 
 The leader's gain ``k_1`` (``k_d`` for the slew laws) is added in leader-follower mode; the per-vector
 weights stay the paper's. The tuned values are data, in ``tuned_gains.json`` beside this module, with the
@@ -46,6 +48,8 @@ class Law:
     """Built with the slew law's disturbance observer."""
     leader_follower_only: bool = False
     """Defined in leader-follower mode only (:func:`applies`)."""
+    leaderless_only: bool = False
+    """Defined in leaderless mode only (:func:`applies`)."""
 
 
 LAWS: dict[str, Law] = {
@@ -63,9 +67,17 @@ LAWS: dict[str, Law] = {
         ("k_e", "a_c", "k_w", "filter_time", "ff_max"),
         leader_follower_only=True,
     ),
+    "regulation": Law(
+        "regulation", "independent regulation (reads no neighbour)", ("k_q", "k_w"), leaderless_only=True
+    ),
 }
 SLEW_LAWS = ("slew", "slew_dob", "slew_ff")
 """The laws built on :class:`~baselines.saturated.SaturatedSlewController` (leader weight ``k_d``)."""
+OWN_DEFAULTS = (*SLEW_LAWS, "regulation")
+"""The laws whose untuned parameters are their own defaults, not the paper's gains: a comparison shows them
+tuned where they were tuned, untuned only elsewhere."""
+REGULATION_DEFAULTS = {"k_q": 10.0, "k_w": 40.0}
+"""The regulator's untuned gains (the best of a first 3 x 2 probe grid on the default scenario)."""
 FF_MAX = 0.1
 """The slew law's default feed-forward bound ``ff_max`` [rad/s] (twice the ``rotating_reference`` scenario's 0.05)."""
 
@@ -77,8 +89,10 @@ def _law(name: str) -> Law:
 
 
 def applies(name: str, config: SyncConfig) -> bool:
-    """Whether law ``name`` is defined on ``config`` (``slew_ff`` needs leader-follower mode)."""
-    return config.leader_follower or not _law(name).leader_follower_only
+    """Whether law ``name`` is defined on ``config`` (``slew_ff`` needs leader-follower mode, ``regulation``
+    leaderless mode)."""
+    law = _law(name)
+    return not law.leaderless_only if config.leader_follower else not law.leader_follower_only
 
 
 def law_keys(name: str, config: SyncConfig) -> tuple[str, ...]:
@@ -92,13 +106,17 @@ def default_params(name: str, config: SyncConfig) -> dict[str, float]:
     """The untuned parameters: the paper's Section VII gains for ``paper``, the paper's ``k_Q`` (and ``k_1``)
     with ``k_w = 0.03`` for the rate laws (low-pass ``T = 0.05`` s), :data:`~baselines.saturated.SLEW_DEFAULTS`
     for the slew laws (``slew_dob``: no filter, :data:`~baselines.saturated.OBSERVER_DEFAULTS` and the dead-beat
-    rate loop ``k_w = 1 / dt``; ``slew_ff``: ``ff_max`` :data:`FF_MAX`)."""
+    rate loop ``k_w = 1 / dt``; ``slew_ff``: ``ff_max`` :data:`FF_MAX`), :data:`REGULATION_DEFAULTS` for the
+    regulator."""
     from .differentiated import DEFAULT_FILTER_TIME
     from .saturated import OBSERVER_DEFAULTS, SLEW_DEFAULTS
 
     _law(name)
     if not applies(name, config):
-        raise ValueError(f"law {name!r} needs a leader-follower config, got mode={config.mode!r}")
+        need = "leaderless" if _law(name).leaderless_only else "leader-follower"
+        raise ValueError(f"law {name!r} needs a {need} config, got mode={config.mode!r}")
+    if name == "regulation":
+        return dict(REGULATION_DEFAULTS)
     g = Gains.paper(config.mode)
     if name in SLEW_LAWS:
         out = dict(SLEW_DEFAULTS)
@@ -132,6 +150,7 @@ def make_law(name: str, config: SyncConfig, params: dict[str, Any] | None = None
     :func:`default_params`)."""
     from .controllers import RateFeedbackController, VelocityFreeController
     from .differentiated import DifferentiatedRateController
+    from .regulation import IndependentRegulationController
     from .saturated import SaturatedSlewController
 
     p = {**default_params(name, config), **(params or {})}
@@ -148,6 +167,8 @@ def make_law(name: str, config: SyncConfig, params: dict[str, Any] | None = None
         return DifferentiatedRateController(
             config, k_q=p["k_q"], k_w=p["k_w"], k_1=p.get("k_1"), filter_time=p.get("filter_time", 0.0), n_envs=n_envs
         )
+    if name == "regulation":
+        return IndependentRegulationController(config, k_q=p["k_q"], k_w=p["k_w"], n_envs=n_envs)
     if name == "rate_ref":
         return RateFeedbackController(
             config_for(name, config), k_q=p["k_q"], k_w=p["k_w"], k_1=p.get("k_1"), n_envs=n_envs

@@ -25,16 +25,17 @@ def test_scenario_rows_score_rank_and_labels():
     rows, series = compare.evaluate_scenario(cfg, {}, {}, _args())
     by = {r["policy"]: r for r in rows}
     untuned_slew = compare.SLEW + " (untuned)"  # a config with overrides has no tuned gains
-    laws = {compare.BASELINE, compare.DIFF_RAW, compare.DIFF_LP, compare.RATE, untuned_slew, compare.ZERO}
+    untuned_reg = compare.REGULATION + " (untuned)"
+    laws = {compare.BASELINE, compare.DIFF_RAW, compare.DIFF_LP, compare.RATE, untuned_slew, untuned_reg, compare.ZERO}
     assert set(by) == laws | {compare.LIMIT}
     assert by[compare.BASELINE]["score"] == 1.0 and by[compare.ZERO]["score"] == 0.0
     assert by[compare.ZERO]["mean_effort"] == 0.0 and by[compare.ZERO]["mean_saturation"] == 0.0
     assert rows[0]["policy"] == compare.LIMIT and rows[0]["rank"] == "-"  # the bound first, unranked
-    assert [r["rank"] for r in rows[1:]] == [1, 2, 3, 4, 5, 6]
+    assert [r["rank"] for r in rows[1:]] == [1, 2, 3, 4, 5, 6, 7]
     assert rows[1:] == ev.rank(list(rows[1:]))  # already in ranking order
     assert series[compare.BASELINE]["error_deg"].shape == (3, 61)
     table = compare.markdown_table(rows)
-    assert len(table.splitlines()) == 2 + 7 and "| rank | policy |" in table
+    assert len(table.splitlines()) == 2 + 8 and "| rank | policy |" in table
 
 
 def test_tuned_rows_appear_on_a_named_scenario_beside_the_untuned_ones(monkeypatch):

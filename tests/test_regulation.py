@@ -99,3 +99,23 @@ def test_the_comparison_script_tunes_per_scenario_and_keeps_its_results(tmp_path
     with pytest.raises(SystemExit):
         mod.main(argv)  # the results file exists: refused, not overwritten
     assert json.loads(out.read_text()) == data
+
+
+def test_the_regulator_is_a_law_of_the_comparisons_in_leaderless_mode_only():
+    from baselines import tuned
+    from train import compare
+
+    cfg = SyncConfig(n_agents=3, max_steps=20)
+    lf = SyncConfig(n_agents=3, max_steps=20, mode="leader_follower")
+    assert tuned.applies("regulation", cfg) and not tuned.applies("regulation", lf)
+    assert tuned.default_params("regulation", cfg) == tuned.REGULATION_DEFAULTS
+    with pytest.raises(ValueError, match="needs a leaderless config"):
+        tuned.default_params("regulation", lf)
+    law = tuned.make_law("regulation", cfg, {"k_q": 3.0}, n_envs=2)
+    assert isinstance(law, IndependentRegulationController) and (law.k_q, law.k_w) == (3.0, 40.0)
+    args = compare.Args(episodes=2, plots=False)
+    assert compare.REGULATION + " (untuned)" in compare._analytic_policies(cfg, 2, args)
+    assert not any(k.startswith(compare.REGULATION) for k in compare._analytic_policies(lf, 2, args))
+    off = compare.Args(episodes=2, plots=False, include_regulation=False)
+    assert not any(k.startswith(compare.REGULATION) for k in compare._analytic_policies(cfg, 2, off))
+    assert tuned.LAWS["regulation"].label == compare.REGULATION

@@ -90,6 +90,10 @@ class Args:
     reps: int = field(default=2000, metadata={"help": "bootstrap resamples of the confidence intervals"})
     include_rate_reference: bool = field(default=True, metadata={"help": "evaluate the rate-feedback reference"})
     include_differentiation: bool = field(default=True, metadata={"help": "evaluate the differentiated laws"})
+    include_regulation: bool = field(
+        default=True,
+        metadata={"help": "evaluate the regulator that reads no neighbour (leaderless scenarios)"},
+    )
     include_tuned: bool = field(
         default=True, metadata={"help": "also evaluate each law with the gains tuned for the scenario"}
     )
@@ -185,6 +189,7 @@ LIMIT = "plant limit (lower bound on the time, not a policy)"
 SLEW = "velocity-free slew law (saturation-aware)"
 SLEW_DOB = "velocity-free slew law + disturbance observer"
 SLEW_FF = "velocity-free slew law + rate feed-forward"
+REGULATION = "independent regulation (reads no neighbour)"
 
 
 def _params_note(params: dict[str, float]) -> str:
@@ -199,7 +204,7 @@ def _analytic_policies(
     tuned), zero torque. The slew law's options come where they act or were tuned: the disturbance observer
     on a disturbed plant, the rate feed-forward on a turning reference."""
     from baselines import ZeroTorquePolicy
-    from baselines.tuned import LAWS, SLEW_LAWS, default_params, make_law, tuned_entry
+    from baselines.tuned import LAWS, OWN_DEFAULTS, default_params, make_law, tuned_entry
 
     laws = ["paper"]
     if args.include_differentiation:
@@ -212,6 +217,8 @@ def _analytic_policies(
     moving = bool((config.quat_d_rate != 0.0).any())
     if config.leader_follower and (moving or (scenario and tuned_entry("slew_ff", scenario))):
         laws += ["slew_ff"]
+    if args.include_regulation and not config.leader_follower:
+        laws += ["regulation"]
     out: dict[str, tuple[Any, SyncConfig, str]] = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the paper's repeated-eigenvalue warning, documented in docs/baselines.md
@@ -219,9 +226,9 @@ def _analytic_policies(
             label = LAWS[law].label
             cfg = config.replace(include_angular_velocity=True) if LAWS[law].measures_omega else config
             entry = tuned_entry(law, scenario) if (scenario and args.include_tuned) else None
-            if law not in SLEW_LAWS or entry is None:
+            if law not in OWN_DEFAULTS or entry is None:
                 base = default_params(law, config)
-                name = label + (" (untuned)" if law in SLEW_LAWS else "")
+                name = label + (" (untuned)" if law in OWN_DEFAULTS else "")
                 out[name] = (make_law(law, config, base, n_envs=episodes), cfg, "untuned: " + _params_note(base))
             if entry is not None:
                 p = entry["params"]

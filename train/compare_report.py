@@ -101,6 +101,8 @@ SHORT: dict[str, str] = {
     "rate feedback (REFERENCE: measures omega)": "rate ref.",
     "velocity-free, paper (eqs. 16/40), tuned": "paper, tuned",
     "velocity-free, paper (eqs. 16/40)": "paper",
+    "independent regulation (reads no neighbour), tuned": "regulation (no graph), tuned",
+    "independent regulation (reads no neighbour) (untuned)": "regulation (no graph)",
     "zero torque (floor)": "zero torque",
 }
 """The short name of each analytic row (plots and the README's summary table)."""

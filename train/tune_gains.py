@@ -66,9 +66,11 @@ RANGES: dict[str, tuple[float, float]] = {
     "dob_k_w": (5.0, 150.0),
     "l_w": (0.5, 1.99),
     "t_d": (0.05, 5.0),
+    "regulation_k_w": (1.0, 150.0),
 }
 """Log-uniform search ranges (the slew laws' ``k_w`` is a rate-loop gain in 1/s: ``slew_k_w``; with the
-disturbance observer up to past the dead-beat ``1 / dt``: ``dob_k_w``)."""
+disturbance observer up to past the dead-beat ``1 / dt``: ``dob_k_w``; the regulator's ``k_w`` is in 1/s too:
+``regulation_k_w``)."""
 
 EXTRA_STARTS: dict[str, list[dict[str, float]]] = {
     "diff_raw": [{"k_q": 4.0, "k_w": 0.5}, {"k_q": 1.2, "k_w": 0.274}],
@@ -76,6 +78,7 @@ EXTRA_STARTS: dict[str, list[dict[str, float]]] = {
     "slew": [{"k_e": 15.0, "a_c": 5.0, "k_w": 40.0}],
     "slew_dob": [{"k_e": 3.0, "a_c": 1.5}],
     "slew_ff": [{"k_e": 22.0, "a_c": 56.0, "k_w": 15.5, "k_d": 2.57}],
+    "regulation": [{"k_q": 4.0, "k_w": 20.0}, {"k_q": 2.0, "k_w": 20.0}, {"k_q": 2.0, "k_w": 60.0}],
 }
 """Further starting trials besides the untuned parameters (a plain grid's best points)."""
 
@@ -97,6 +100,8 @@ def search_space(law: str, config: Any) -> list[str]:
 def _range(law: str, key: str) -> tuple[float, float]:
     if key == "k_w" and law in tuned.SLEW_LAWS:
         return RANGES["dob_k_w" if law == "slew_dob" else "slew_k_w"]
+    if key == "k_w" and law == "regulation":
+        return RANGES["regulation_k_w"]
     return RANGES[key]
 
 
@@ -223,7 +228,8 @@ def main(argv: list[str] | None = None) -> Path:
     for scenario in a.scenarios:
         for law in a.laws:
             if not tuned.applies(law, make_scenario(scenario)):
-                print(f"[tune] {scenario} {law}: skipped (the law needs a leader-follower scenario)", flush=True)
+                need = "leaderless" if tuned.LAWS[law].leaderless_only else "leader-follower"
+                print(f"[tune] {scenario} {law}: skipped (the law needs a {need} scenario)", flush=True)
                 continue
             command = f"python -m train.tune_gains --scenarios {scenario} --laws {law} --trials {a.trials} "
             command += f"--episodes {a.episodes} --seed {a.seed}"
