@@ -18,8 +18,9 @@ formation synchronises whatever the graph, its delays and losses. This law is th
 It reads no neighbour slot: it is the floor a networked law must beat on a leaderless scenario, the
 comparison the consensus laws and the learned policies are not given by the paper's setting. It has no
 meaning in leader-follower mode, where the common attitude ``Q_d`` is known to the leader alone (``ValueError``).
-``scripts/independent_regulation.py`` tunes its two gains on training episodes and compares it with the tuned
-slew law on held-out ones (docs/baselines.md).
+The comparisons run it as law ``regulation`` (:mod:`baselines.tuned`; gains tuned by ``train.tune_gains``);
+``scripts/independent_regulation.py`` tunes its two gains by a plain grid and compares it with the tuned slew
+law on held-out episodes (docs/baselines.md).
 """
 
 from __future__ import annotations
