@@ -27,9 +27,9 @@ def test_the_readme_holds_the_tables_and_a_changed_cell_is_caught():
     text = readme.read_text()
     names = [n for n, _, _ in rt.blocks(readme)]
     assert {"default", "default_leader_follower", "hard_scenarios", "main_job"} <= set(names)
-    # one number edited by hand (the slew law's median time to 1 deg on the default scenario) is stale
-    row = next(line for line in text.splitlines() if line.startswith("| 1 | velocity-free slew law"))
-    edited = text.replace(row, row.replace("| 2.08 |", "| 2.05 |"), 1)
+    # one number edited by hand (the first-ranked law's median time to 1 deg on the default scenario) is stale
+    row = next(line for line in text.splitlines() if line.startswith("| 1 | independent regulation"))
+    edited = text.replace(row, row.replace("| 1.07 |", "| 1.05 |"), 1)
     assert edited != text
     assert [n for n, old, new in rt.blocks(readme, edited) if old != new] == ["default"]
 

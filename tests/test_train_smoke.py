@@ -409,8 +409,10 @@ def test_compare_end_to_end(ppo_run, sac_run, es_run, tmp_path):
     data = json.loads((out / "results.json").read_text())
     (rows,) = data["tables"].values()
     rows = {r["policy"]: r for r in rows}
-    # the plant limit, 5 analytic laws, the slew law (untuned: an overridden scenario has no tuned gains), 3 models
-    assert len(rows) == 10 and compare.LIMIT in rows and f"{compare.SLEW} (untuned)" in rows
+    # the plant limit, 5 analytic laws, the slew law and the regulator (untuned: an overridden scenario has no
+    # tuned gains), 3 models
+    assert len(rows) == 11 and compare.LIMIT in rows and f"{compare.SLEW} (untuned)" in rows
+    assert f"{compare.REGULATION} (untuned)" in rows
     assert not any(compare.TUNED in name for name in rows)
     rows.pop(compare.LIMIT)
     assert rows[compare.BASELINE]["score"] == 1.0 and rows[compare.ZERO]["score"] == 0.0
