@@ -110,11 +110,12 @@ def test_train_checkpoint_resume_and_policy(tmp_path):
 
     rows = rllib_policy.evaluate(run2, episodes=2, seed=5)
     by = {r["policy"]: r for r in rows}
-    # the plant limit, the paper's law, 2 differentiated, the slew law (untuned here), zero, the run
-    assert len(rows) == 7 and all(r["episodes"] == 2 for r in rows)
+    # the plant limit, the paper's law, 2 differentiated, the slew law and the regulator (untuned here), zero, the run
+    assert len(rows) == 8 and all(r["episodes"] == 2 for r in rows)
     assert rows[0]["policy"] == compare.LIMIT and f"{compare.SLEW} (untuned)" in by
+    assert f"{compare.REGULATION} (untuned)" in by
     assert by[compare.BASELINE]["score"] == pytest.approx(1.0) and by[compare.ZERO]["score"] == pytest.approx(0.0)
-    assert [r["rank"] for r in rows] == ["-", 1, 2, 3, 4, 5, 6]
+    assert [r["rank"] for r in rows] == ["-", 1, 2, 3, 4, 5, 6, 7]
     assert (run2 / "eval_final_2x_seed5.md").is_file()
     first = (run2 / "eval_final_2x_seed5.json").read_text()
     rllib.main(["--evaluate", str(run2), "--eval-episodes", "2", "--eval-seed", "5"])  # same settings again
