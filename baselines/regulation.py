@@ -11,7 +11,8 @@ formation synchronises whatever the graph, its delays and losses. This law is th
   vanishes at ``R_i = I`` (and at the unstable antipodal attitudes of a vector-measurement error);
 - **rate** by differentiating the own measurements, as :mod:`baselines.differentiated` does:
   ``omega_hat_i = (sum_l (I - b_l b_l^T))^-1 sum_l (d_l x b_l)``, ``d_l = (b_l(t) - b_l(t - dt)) / dt``
-  (0 on an episode's first period);
+  (0 on an episode's first period), optionally low-passed with time constant ``filter_time`` [s]
+  (``w_f <- w_f + a (omega_hat - w_f)``, ``a = dt / (filter_time + dt)``, the differentiated law's filter);
 - **torque** ``tau_i = -k_q e_i - k_w J_i omega_hat_i`` [N m] (``k_q`` [N m], ``k_w`` [1/s], ``J_i`` the
   agent's own inertia), scaled as a vector so that no component exceeds ``max_torque``.
 
@@ -44,13 +45,20 @@ class IndependentRegulationController(ObservationPolicy):
         k_q: attitude gain [N m] (> 0).
         k_w: rate gain [1/s] (> 0): ``tau = -k_q e - k_w J omega_hat``.
         c: per-vector weights (m,), None for ones.
+        filter_time: low-pass time constant of the rate estimate [s]; 0 for the raw difference.
         n_envs: number of environment copies B.
     """
 
     label = "independent regulation to R = I (no graph)"
 
     def __init__(
-        self, config: SyncConfig, k_q: float = 10.0, k_w: float = 40.0, c: NDArray | None = None, n_envs: int = 1
+        self,
+        config: SyncConfig,
+        k_q: float = 10.0,
+        k_w: float = 40.0,
+        c: NDArray | None = None,
+        filter_time: float = 0.0,
+        n_envs: int = 1,
     ) -> None:
         super().__init__(config, n_envs)
         if config.leader_follower:
@@ -65,6 +73,14 @@ class IndependentRegulationController(ObservationPolicy):
                 or not (np.isfinite(v) and v > 0)
             ):
                 raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+        if (
+            isinstance(filter_time, bool)
+            or not isinstance(filter_time, (int, float, np.integer, np.floating))
+            or not (np.isfinite(filter_time) and filter_time >= 0)
+        ):
+            raise ValueError(f"filter_time must be a finite number >= 0 [s], got {filter_time!r}")
+        self.filter_time = float(filter_time)
+        self._alpha = config.dt / (self.filter_time + config.dt)
         m = config.n_vectors
         weights = np.ones(m) if c is None else np.asarray(c, dtype=float)
         if weights.shape != (m,) or not np.all(np.isfinite(weights)) or np.any(weights <= 0):
@@ -75,10 +91,13 @@ class IndependentRegulationController(ObservationPolicy):
         self._inertia = np.broadcast_to(inertia, (self.n_agents, 3, 3)) if inertia.ndim == 2 else inertia
         self._prev = np.zeros((self.n_envs, self.n_agents, m, 3))
         self._has_prev = np.zeros((self.n_envs, self.n_agents), dtype=bool)
+        self.omega_hat = np.zeros((self.n_envs, self.n_agents, 3))
+        """The (filtered) rate estimate [rad/s] of the last call, (B, N, 3)."""
 
     def _reset_state(self, idx: NDArray) -> None:
         self._prev[idx] = 0.0
         self._has_prev[idx] = False
+        self.omega_hat[idx] = 0.0
 
     def _torque(self, parts: dict[str, NDArray], agents: NDArray | slice) -> NDArray:
         own = parts["own"]  # (B, K, m, 3)
@@ -87,6 +106,9 @@ class IndependentRegulationController(ObservationPolicy):
         self._prev[:, agents] = own
         self._has_prev[:, agents] = True
         omega = omega_from_vector_rates(own, d)
+        if self.filter_time > 0:
+            omega = self.omega_hat[:, agents] + self._alpha * (omega - self.omega_hat[:, agents])
+        self.omega_hat[:, agents] = omega
         e = np.einsum("l,...li->...i", self.c, np.cross(own, self._a))
         torque = -self.k_q * e - self.k_w * np.einsum("kij,bkj->bki", self._inertia[agents], omega)
         peak = np.max(np.abs(torque), axis=-1, keepdims=True) / self.config.max_torque

@@ -13,7 +13,8 @@ search (``python -m train.tune_gains``) and every comparison make them the same 
 - ``slew_ff``: the slew law with the rate feed-forward of a turning reference (leader-follower mode only;
   item 6): ``k_e``, ``a_c``, ``k_w``, ``filter_time``, ``ff_max`` (a bound the designer knows, not tuned);
 - ``regulation``: :class:`~baselines.regulation.IndependentRegulationController`, every body to the inertial
-  frame from its own measurements, reading no neighbour (leaderless mode only): ``k_q`` [N m], ``k_w`` [1/s].
+  frame from its own measurements, reading no neighbour (leaderless mode only): ``k_q`` [N m], ``k_w`` [1/s],
+  ``filter_time`` [s] (the rate estimate's low-pass; searched only where the sensors are noisy).
 
 The leader's gain ``k_1`` (``k_d`` for the slew laws) is added in leader-follower mode; the per-vector
 weights stay the paper's. The tuned values are data, in ``tuned_gains.json`` beside this module, with the
@@ -68,7 +69,10 @@ LAWS: dict[str, Law] = {
         leader_follower_only=True,
     ),
     "regulation": Law(
-        "regulation", "independent regulation (reads no neighbour)", ("k_q", "k_w"), leaderless_only=True
+        "regulation",
+        "independent regulation (reads no neighbour)",
+        ("k_q", "k_w", "filter_time"),
+        leaderless_only=True,
     ),
 }
 SLEW_LAWS = ("slew", "slew_dob", "slew_ff")
@@ -76,7 +80,7 @@ SLEW_LAWS = ("slew", "slew_dob", "slew_ff")
 OWN_DEFAULTS = (*SLEW_LAWS, "regulation")
 """The laws whose untuned parameters are their own defaults, not the paper's gains: a comparison shows them
 tuned where they were tuned, untuned only elsewhere."""
-REGULATION_DEFAULTS = {"k_q": 10.0, "k_w": 40.0}
+REGULATION_DEFAULTS = {"k_q": 10.0, "k_w": 40.0, "filter_time": 0.0}
 """The regulator's untuned gains (the best of a first 3 x 2 probe grid on the default scenario)."""
 FF_MAX = 0.1
 """The slew law's default feed-forward bound ``ff_max`` [rad/s] (twice the ``rotating_reference`` scenario's 0.05)."""
@@ -168,7 +172,9 @@ def make_law(name: str, config: SyncConfig, params: dict[str, Any] | None = None
             config, k_q=p["k_q"], k_w=p["k_w"], k_1=p.get("k_1"), filter_time=p.get("filter_time", 0.0), n_envs=n_envs
         )
     if name == "regulation":
-        return IndependentRegulationController(config, k_q=p["k_q"], k_w=p["k_w"], n_envs=n_envs)
+        return IndependentRegulationController(
+            config, k_q=p["k_q"], k_w=p["k_w"], filter_time=p["filter_time"], n_envs=n_envs
+        )
     if name == "rate_ref":
         return RateFeedbackController(
             config_for(name, config), k_q=p["k_q"], k_w=p["k_w"], k_1=p.get("k_1"), n_envs=n_envs

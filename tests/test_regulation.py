@@ -119,3 +119,23 @@ def test_the_regulator_is_a_law_of_the_comparisons_in_leaderless_mode_only():
     off = compare.Args(episodes=2, plots=False, include_regulation=False)
     assert not any(k.startswith(compare.REGULATION) for k in compare._analytic_policies(cfg, 2, off))
     assert tuned.LAWS["regulation"].label == compare.REGULATION
+
+
+def test_the_rate_estimate_can_be_low_passed():
+    """``filter_time > 0``: the differentiated rate passes a first-order low-pass, ``a = dt / (T + dt)``."""
+    config = SyncConfig(n_agents=1, edges=(), ref_vectors=((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)))
+    a = np.array(config.ref_vectors)
+    omega = np.array([0.0, 0.0, 0.2])
+    rows = np.zeros((2, 1, 1, IndependentRegulationController(config).obs_dim))
+    law = IndependentRegulationController(config, filter_time=0.05)
+    rows[0][..., law.layout.own] = a.reshape(-1)
+    rows[1][..., law.layout.own] = Rotation.from_rotvec(omega * config.dt).inv().apply(a).reshape(-1)
+    raw = IndependentRegulationController(config)
+    for r in rows:
+        law.act_batch(r)
+        raw.act_batch(r)
+    alpha = config.dt / (0.05 + config.dt)
+    np.testing.assert_allclose(law.omega_hat[0, 0], alpha * raw.omega_hat[0, 0], rtol=1e-12)
+    np.testing.assert_allclose(raw.omega_hat[0, 0], omega, rtol=1e-3, atol=1e-6)
+    with pytest.raises(ValueError, match="filter_time must be"):
+        IndependentRegulationController(config, filter_time=-1.0)

@@ -66,7 +66,7 @@ RANGES: dict[str, tuple[float, float]] = {
     "dob_k_w": (5.0, 150.0),
     "l_w": (0.5, 1.99),
     "t_d": (0.05, 5.0),
-    "regulation_k_w": (1.0, 150.0),
+    "regulation_k_w": (0.1, 150.0),
 }
 """Log-uniform search ranges (the slew laws' ``k_w`` is a rate-loop gain in 1/s: ``slew_k_w``; with the
 disturbance observer up to past the dead-beat ``1 / dt``: ``dob_k_w``; the regulator's ``k_w`` is in 1/s too:
@@ -92,7 +92,11 @@ def objective_value(res: dict[str, np.ndarray], horizon_s: float) -> float:
 
 def search_space(law: str, config: Any) -> list[str]:
     keys = [k for k in tuned.law_keys(law, config) if k != "ff_max"]  # a bound the designer knows, not tuned
-    if law in tuned.SLEW_LAWS and "filter_time" in keys and config.measurement_noise_std == 0.0:
+    if (
+        (law in tuned.SLEW_LAWS or law == "regulation")
+        and "filter_time" in keys
+        and config.measurement_noise_std == 0.0
+    ):
         keys.remove("filter_time")  # no noise: nothing to filter
     return keys
 
