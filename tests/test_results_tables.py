@@ -29,7 +29,9 @@ def test_the_readme_holds_the_tables_and_a_changed_cell_is_caught():
     assert {"default", "default_leader_follower", "hard_scenarios", "main_job"} <= set(names)
     # one number edited by hand (the first-ranked law's median time to 1 deg on the default scenario) is stale
     row = next(line for line in text.splitlines() if line.startswith("| 1 | independent regulation"))
-    edited = text.replace(row, row.replace("| 1.07 |", "| 1.05 |"), 1)
+    cells = row.split(" | ")  # rank, policy, success 1 deg, success 0.1 deg, median time to 1 deg, ...
+    cells[4] = f"{float(cells[4]) + 0.01:.2f}"
+    edited = text.replace(row, " | ".join(cells), 1)
     assert edited != text
     assert [n for n, old, new in rt.blocks(readme, edited) if old != new] == ["default"]
 
