@@ -46,6 +46,28 @@ __all__ = [
 ]
 
 
+def check_gain(name: str, v: Any) -> float:
+    """A law's gain: a positive finite real (no bool) as a float, else ``ValueError`` naming it."""
+    if (
+        isinstance(v, bool)
+        or not isinstance(v, (int, float, np.integer, np.floating))
+        or not (np.isfinite(v) and v > 0)
+    ):
+        raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+    return float(v)
+
+
+def check_filter_time(filter_time: Any) -> float:
+    """A rate estimate's low-pass time constant [s]: a finite real >= 0 (0: no filter), else ``ValueError``."""
+    if (
+        isinstance(filter_time, bool)
+        or not isinstance(filter_time, (int, float, np.integer, np.floating))
+        or not (np.isfinite(filter_time) and filter_time >= 0)
+    ):
+        raise ValueError(f"filter_time must be a finite number >= 0 [s], got {filter_time!r}")
+    return float(filter_time)
+
+
 def check_observation_dict(observations: Any, n_envs: int, agent_names: list[str]) -> None:
     """The checks of a policy's dict form (``{agent_name: obs}`` for one environment copy), shared by the
     analytic controllers and ``train.policy.LoadedPolicy``: one copy, a dict, no unknown agent."""

@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 
 from quatsync_env.config import SyncConfig
 
-from .controllers import ObservationPolicy, rate_feedback_gains
+from .controllers import ObservationPolicy, check_filter_time, rate_feedback_gains
 from .laws import omega_from_vector_rates, rate_feedback_law
 
 __all__ = ["DEFAULT_FILTER_TIME", "DifferentiatedRateController", "omega_from_vector_rates"]
@@ -75,13 +75,7 @@ class DifferentiatedRateController(ObservationPolicy):
     ) -> None:
         super().__init__(config, n_envs)
         self.gains, self.k_w = rate_feedback_gains(config, k_q=k_q, k_w=k_w, c=c, k_1=k_1, c_d=c_d)
-        if (
-            isinstance(filter_time, bool)
-            or not isinstance(filter_time, (int, float, np.integer, np.floating))
-            or not (np.isfinite(filter_time) and filter_time >= 0)
-        ):
-            raise ValueError(f"filter_time must be a finite number >= 0 [s], got {filter_time!r}")
-        self.filter_time = float(filter_time)
+        self.filter_time = check_filter_time(filter_time)
         self._alpha = config.dt / (self.filter_time + config.dt)
         m = config.n_vectors
         self._prev = np.zeros((self.n_envs, self.n_agents, m, 3))

@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 
 from quatsync_env.config import SyncConfig
 
-from .controllers import ObservationPolicy
+from .controllers import ObservationPolicy, check_filter_time, check_gain
 from .laws import omega_from_vector_rates
 
 __all__ = ["IndependentRegulationController"]
@@ -66,26 +66,13 @@ class IndependentRegulationController(ObservationPolicy):
                 "independent regulation is for leaderless scenarios: in leader-follower mode only the leader knows "
                 "the common attitude Q_d"
             )
-        for name, v in (("k_q", k_q), ("k_w", k_w)):
-            if (
-                isinstance(v, bool)
-                or not isinstance(v, (int, float, np.integer, np.floating))
-                or not (np.isfinite(v) and v > 0)
-            ):
-                raise ValueError(f"{name} must be a positive finite number, got {v!r}")
-        if (
-            isinstance(filter_time, bool)
-            or not isinstance(filter_time, (int, float, np.integer, np.floating))
-            or not (np.isfinite(filter_time) and filter_time >= 0)
-        ):
-            raise ValueError(f"filter_time must be a finite number >= 0 [s], got {filter_time!r}")
-        self.filter_time = float(filter_time)
+        self.filter_time = check_filter_time(filter_time)
         self._alpha = config.dt / (self.filter_time + config.dt)
         m = config.n_vectors
         weights = np.ones(m) if c is None else np.asarray(c, dtype=float)
         if weights.shape != (m,) or not np.all(np.isfinite(weights)) or np.any(weights <= 0):
             raise ValueError(f"c must be {m} positive finite weights (one per reference vector), got {c!r}")
-        self.k_q, self.k_w, self.c = float(k_q), float(k_w), weights
+        self.k_q, self.k_w, self.c = check_gain("k_q", k_q), check_gain("k_w", k_w), weights
         self._a = np.asarray(config.ref_vectors, dtype=float)  # (m, 3)
         inertia = np.asarray(config.inertia, dtype=float)
         self._inertia = np.broadcast_to(inertia, (self.n_agents, 3, 3)) if inertia.ndim == 2 else inertia

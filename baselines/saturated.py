@@ -84,7 +84,7 @@ from numpy.typing import NDArray
 from quatsync_env._jit import njit
 from quatsync_env.config import SyncConfig
 
-from .controllers import ObservationPolicy
+from .controllers import ObservationPolicy, check_filter_time, check_gain
 
 __all__ = ["OBSERVER_DEFAULTS", "SLEW_DEFAULTS", "SaturatedSlewController", "relative_rotvec", "rotate_by_rotvec"]
 
@@ -211,19 +211,9 @@ class SaturatedSlewController(ObservationPolicy):
         ff_max: float = 0.0,
     ) -> None:
         super().__init__(config, n_envs)
-        for name, v, lo in (("k_e", k_e, 0.0), ("a_c", a_c, 0.0), ("k_w", k_w, 0.0), ("k_d", k_d, 0.0)):
-            if (
-                isinstance(v, bool)
-                or not isinstance(v, (int, float, np.integer, np.floating))
-                or not (np.isfinite(v) and v > lo)
-            ):
-                raise ValueError(f"{name} must be a positive finite number, got {v!r}")
-        if (
-            isinstance(filter_time, bool)
-            or not isinstance(filter_time, (int, float, np.integer, np.floating))
-            or not (np.isfinite(filter_time) and filter_time >= 0)
-        ):
-            raise ValueError(f"filter_time must be a finite number >= 0 [s], got {filter_time!r}")
+        for name, v in (("k_e", k_e), ("a_c", a_c), ("k_w", k_w), ("k_d", k_d)):
+            check_gain(name, v)
+        check_filter_time(filter_time)
         for name, v, lo, hi in (("l_w", l_w, 0.0, 2.0), ("t_d", t_d, 0.0, math.inf)):
             if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (lo < v < hi):
                 raise ValueError(f"{name} must be a number in ({lo:g}, {hi:g}), got {v!r}")
