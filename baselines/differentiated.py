@@ -46,7 +46,38 @@ DEFAULT_FILTER_TIME = 0.05
 chosen from the noise scan of ``train.crossover`` (see docs/baselines.md)."""
 
 
-class DifferentiatedRateController(ObservationPolicy):
+class DifferentiatedRate(ObservationPolicy):
+    """The rate estimate of this module for a law's own measurements: ``omega_hat`` from the frame difference
+    (0 on an episode's first period), low-passed with ``filter_time`` > 0; a base of the laws that use it."""
+
+    def _init_rate(self, filter_time: float) -> None:
+        self.filter_time = check_filter_time(filter_time)
+        self._alpha = self.config.dt / (self.filter_time + self.config.dt)
+        self._prev = np.zeros((self.n_envs, self.n_agents, self.config.n_vectors, 3))
+        self._has_prev = np.zeros((self.n_envs, self.n_agents), dtype=bool)
+        self.omega_hat = np.zeros((self.n_envs, self.n_agents, 3))
+        """The (filtered) rate estimate [rad/s] used by the last call, (B, N, 3)."""
+
+    def _reset_state(self, idx: NDArray) -> None:
+        self._prev[idx] = 0.0
+        self._has_prev[idx] = False
+        self.omega_hat[idx] = 0.0
+
+    def _rate(self, own: NDArray, agents: NDArray | slice) -> NDArray:
+        """The rate estimate (B, K, 3) [rad/s] of agents ``agents`` from their own vectors ``own`` (B, K, m, 3),
+        remembered for the next period."""
+        had = self._has_prev[:, agents]
+        d = np.where(had[..., None, None], own - self._prev[:, agents], 0.0) / self.config.dt
+        raw = omega_from_vector_rates(own, d)
+        est = self.omega_hat[:, agents]
+        est = est + self._alpha * (raw - est) if self.filter_time > 0 else raw
+        self.omega_hat[:, agents] = est
+        self._prev[:, agents] = own
+        self._has_prev[:, agents] = True
+        return est
+
+
+class DifferentiatedRateController(DifferentiatedRate):
     """Rate feedback with the body rate estimated by differentiating the agent's own measurements.
 
     "Velocity-free by differentiation": it reads the same observation rows as the paper's law and keeps
@@ -75,32 +106,13 @@ class DifferentiatedRateController(ObservationPolicy):
     ) -> None:
         super().__init__(config, n_envs)
         self.gains, self.k_w = rate_feedback_gains(config, k_q=k_q, k_w=k_w, c=c, k_1=k_1, c_d=c_d)
-        self.filter_time = check_filter_time(filter_time)
-        self._alpha = config.dt / (self.filter_time + config.dt)
-        m = config.n_vectors
-        self._prev = np.zeros((self.n_envs, self.n_agents, m, 3))
-        self._has_prev = np.zeros((self.n_envs, self.n_agents), dtype=bool)
-        self.omega_hat = np.zeros((self.n_envs, self.n_agents, 3))
-        """The (filtered) rate estimate [rad/s] used by the last call, (B, N, 3)."""
+        self._init_rate(filter_time)
 
     @property
     def label(self) -> str:  # type: ignore[override]
         form = "raw difference" if self.filter_time == 0 else f"low-pass T = {self.filter_time:g} s"
         return f"velocity-free by differentiation ({form})"
 
-    def _reset_state(self, idx: NDArray) -> None:
-        self._prev[idx] = 0.0
-        self._has_prev[idx] = False
-        self.omega_hat[idx] = 0.0
-
     def _torque(self, parts: dict[str, NDArray], agents: NDArray | slice) -> NDArray:
-        own = parts["own"]  # (B, K, m, 3)
-        had = self._has_prev[:, agents]
-        d = np.where(had[..., None, None], own - self._prev[:, agents], 0.0) / self.config.dt
-        raw = omega_from_vector_rates(own, d)
-        est = self.omega_hat[:, agents]
-        est = est + self._alpha * (raw - est) if self.filter_time > 0 else raw
-        self.omega_hat[:, agents] = est
-        self._prev[:, agents] = own
-        self._has_prev[:, agents] = True
+        est = self._rate(parts["own"], agents)
         return rate_feedback_law(parts, self.gains, self.k_w, est)

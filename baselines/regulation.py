@@ -31,13 +31,13 @@ from numpy.typing import NDArray
 
 from quatsync_env.config import SyncConfig
 
-from .controllers import ObservationPolicy, check_filter_time, check_gain
-from .laws import omega_from_vector_rates
+from .controllers import check_gain
+from .differentiated import DifferentiatedRate
 
 __all__ = ["IndependentRegulationController"]
 
 
-class IndependentRegulationController(ObservationPolicy):
+class IndependentRegulationController(DifferentiatedRate):
     """Each body regulates to ``R_i = I`` from its own measurements (see the module docstring).
 
     Args:
@@ -66,8 +66,7 @@ class IndependentRegulationController(ObservationPolicy):
                 "independent regulation is for leaderless scenarios: in leader-follower mode only the leader knows "
                 "the common attitude Q_d"
             )
-        self.filter_time = check_filter_time(filter_time)
-        self._alpha = config.dt / (self.filter_time + config.dt)
+        self._init_rate(filter_time)
         m = config.n_vectors
         weights = np.ones(m) if c is None else np.asarray(c, dtype=float)
         if weights.shape != (m,) or not np.all(np.isfinite(weights)) or np.any(weights <= 0):
@@ -76,26 +75,10 @@ class IndependentRegulationController(ObservationPolicy):
         self._a = np.asarray(config.ref_vectors, dtype=float)  # (m, 3)
         inertia = np.asarray(config.inertia, dtype=float)
         self._inertia = np.broadcast_to(inertia, (self.n_agents, 3, 3)) if inertia.ndim == 2 else inertia
-        self._prev = np.zeros((self.n_envs, self.n_agents, m, 3))
-        self._has_prev = np.zeros((self.n_envs, self.n_agents), dtype=bool)
-        self.omega_hat = np.zeros((self.n_envs, self.n_agents, 3))
-        """The (filtered) rate estimate [rad/s] of the last call, (B, N, 3)."""
-
-    def _reset_state(self, idx: NDArray) -> None:
-        self._prev[idx] = 0.0
-        self._has_prev[idx] = False
-        self.omega_hat[idx] = 0.0
 
     def _torque(self, parts: dict[str, NDArray], agents: NDArray | slice) -> NDArray:
         own = parts["own"]  # (B, K, m, 3)
-        had = self._has_prev[:, agents]
-        d = np.where(had[..., None, None], own - self._prev[:, agents], 0.0) / self.config.dt
-        self._prev[:, agents] = own
-        self._has_prev[:, agents] = True
-        omega = omega_from_vector_rates(own, d)
-        if self.filter_time > 0:
-            omega = self.omega_hat[:, agents] + self._alpha * (omega - self.omega_hat[:, agents])
-        self.omega_hat[:, agents] = omega
+        omega = self._rate(own, agents)
         e = np.einsum("l,...li->...i", self.c, np.cross(own, self._a))
         torque = -self.k_q * e - self.k_w * np.einsum("kij,bkj->bki", self._inertia[agents], omega)
         peak = np.max(np.abs(torque), axis=-1, keepdims=True) / self.config.max_torque
